@@ -1,0 +1,1 @@
+"""physhead_mi.eval"""
