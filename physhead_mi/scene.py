@@ -70,6 +70,11 @@ def explain_parser_error(path: str, message: str) -> str:
         hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
         return (f"{where}{element}: unknown plugin type {name!r}.{hint}\n"
                 f"Known plugin types: {', '.join(known)}")
+    if "Traceback (most recent call last):" in message:
+        # a Python plugin raised: keep Mitsuba's context and the exception line, not the traceback
+        head, _, tb = message.partition("Traceback (most recent call last):")
+        last = [ln for ln in tb.strip().splitlines() if ln.strip()][-1].strip()
+        message = head.rstrip() + " " + last
     detail = message.split("): ", 1)[-1] if "): " in message else message
     detail = re.sub(r"^\[[\w.]+:\d+\]\s*", "", detail.strip())
     return f"{where}{element}: {detail}"

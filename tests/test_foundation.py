@@ -166,3 +166,26 @@ def test12_png_is_srgb_encoded(tmp_path):
     assert np.all(np.abs(raw.astype(int) - 188) <= 1)
     with pytest.raises(ValueError, match="NaN"):
         write_image(tmp_path / "n.png", np.full((2, 2, 3), np.nan, np.float32))
+
+
+def test13_python_plugin_errors_keep_file_and_element(tmp_path):
+    """A Python plugin's own validation error reaches the user with file, line and element."""
+    import mitsuba as mi
+
+    class _Probe(mi.SamplingIntegrator):
+        def __init__(self, props):
+            super().__init__(props)
+            self.cfg = read_props(props, "probe_integrator", (Param("k", 4, low=1, high=8),))
+
+        def sample(self, scene, sampler, ray, medium=None, active=True):
+            return mi.Spectrum(1.0), True, []
+
+    mi.register_integrator("probe_integrator", lambda p: _Probe(p))
+    f = tmp_path / "probe.xml"
+    f.write_text('<scene version="3.0.0">\n <integrator type="probe_integrator">\n'
+                 '  <integer name="k" value="99"/>\n </integrator>\n</scene>\n')
+    with pytest.raises(SceneError) as e:
+        load_scene(f)
+    msg = str(e.value)
+    assert f"{f}, line 2" in msg and '<integrator type="probe_integrator">' in msg
+    assert "k=99 is out of range [1, 8]" in msg and "Traceback" not in msg
