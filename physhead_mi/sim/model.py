@@ -1,0 +1,173 @@
+"""Model (static), State (time-varying) and Control (inputs) of the strand simulator.
+
+The split follows Newton / warp.sim: a :class:`Model` holds what never changes during a run
+(rest shape in the head frame, pinned particles, masses); a :class:`State` holds positions and
+velocities, by particle column (``x[j]`` is particle ``j`` of every strand: the layout the
+one-thread-per-strand kernel reads contiguously); a :class:`Control` holds the inputs of one
+frame (the head's rigid transform at its start and end, the mean wind, the time).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Model", "State", "Control", "build_model", "check_finite", "HAIR_LINEAR_DENSITY"]
+
+#: kg/m of a 70 µm hair (π·35e-6² m² · 1300 kg/m³)
+HAIR_LINEAR_DENSITY = 5.0e-6
+
+
+def check_finite(name: str, a) -> np.ndarray:
+    """``a`` as float64, or a ValueError naming the first NaN/inf entry."""
+    a = np.asarray(a, dtype=np.float64)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(f"{name}: non-finite value {a[idx]} at index {idx}; NaN/inf input is rejected")
+    return a
+
+
+@dataclass
+class Model:
+    """Static description of m strands × n particles (head frame, metres).
+
+    ``rest [m, n, 3]`` rest positions in the head frame; ``pinned [m, n]`` particles that follow
+    the head (the root, column 0, by default); ``linear_density`` kg/m (masses are used for the
+    kinetic energy only: the dynamics of an arc-length resampled strand do not depend on them);
+    ``kept [m]`` / ``dropped`` indices into the input strands (strands with < 2 points are dropped).
+    """
+    rest: np.ndarray
+    pinned: np.ndarray
+    linear_density: float = HAIR_LINEAR_DENSITY
+    kept: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    dropped: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    @property
+    def strand_count(self) -> int:
+        return self.rest.shape[0]
+
+    @property
+    def point_count(self) -> int:
+        return self.rest.shape[1]
+
+    @property
+    def seg_length(self) -> np.ndarray:
+        """``[m, n-1]`` rest segment lengths, m."""
+        return np.linalg.norm(np.diff(self.rest, axis=1), axis=2)
+
+    @property
+    def bend_length(self) -> np.ndarray:
+        """``[m, n-2]`` rest distances between particles j and j+2, m."""
+        return np.linalg.norm(self.rest[:, 2:] - self.rest[:, :-2], axis=2)
+
+    @property
+    def arc_length(self) -> np.ndarray:
+        """``[m, n]`` rest arc length from the root, m."""
+        return np.concatenate([np.zeros((self.strand_count, 1)), np.cumsum(self.seg_length, axis=1)], axis=1)
+
+    @property
+    def particle_mass(self) -> np.ndarray:
+        """``[m, n]`` kg: half of each adjacent segment's mass."""
+        seg = self.seg_length * self.linear_density
+        m = np.zeros(self.rest.shape[:2])
+        m[:, :-1] += 0.5 * seg
+        m[:, 1:] += 0.5 * seg
+        return m
+
+
+def build_model(strands, *, pinned: np.ndarray | None = None, points: int | None = None,
+                linear_density: float = HAIR_LINEAR_DENSITY) -> Model:
+    """A :class:`Model` from rest strands (head frame, metres).
+
+    ``strands``: dense ``[m, n, 3]`` or a list of ``(n_i, 3)`` polylines; ragged input (or
+    ``points``) is resampled by arc length to ``points`` (default: the longest strand's count).
+    Strands with fewer than 2 points are dropped and listed in ``model.dropped``; NaN/inf points
+    raise ValueError. ``pinned [m, n]`` bool (after dropping), default: the roots.
+    """
+    if isinstance(strands, np.ndarray) and strands.dtype != object:
+        if strands.ndim != 3 or strands.shape[2] != 3:
+            raise ValueError(f"strands: expected [m, n, 3], got shape {strands.shape}")
+        check_finite("strands", strands)
+        arrays = list(strands)
+    else:
+        arrays = [check_finite(f"strands[{i}]", s).reshape(-1, 3) for i, s in enumerate(strands)]
+    counts = np.array([len(a) for a in arrays], dtype=np.int64)
+    kept = np.where(counts >= 2)[0]
+    dropped = np.where(counts < 2)[0]
+    if len(kept) == 0:
+        raise ValueError("strands: no strand has 2 or more points")
+    ragged = len(set(counts[kept].tolist())) > 1
+    if ragged or (points is not None and points != counts[kept[0]]):
+        from ..hair.resample import resample_arclength
+
+        n = int(points or counts[kept].max())
+        rest = resample_arclength([arrays[i] for i in kept], n)
+    else:
+        rest = np.stack([arrays[i] for i in kept]).astype(np.float64)
+    if pinned is None:
+        pinned = np.zeros(rest.shape[:2], bool)
+        pinned[:, 0] = True
+    pinned = np.asarray(pinned, bool)
+    if pinned.shape != rest.shape[:2]:
+        raise ValueError(f"pinned: expected shape {rest.shape[:2]}, got {pinned.shape}")
+    if not (linear_density > 0 and np.isfinite(linear_density)):
+        raise ValueError(f"linear_density must be a positive finite number (kg/m), got {linear_density}")
+    return Model(rest=np.asarray(rest, np.float64), pinned=pinned, linear_density=float(linear_density),
+                 kept=kept, dropped=dropped)
+
+
+@dataclass
+class State:
+    """Positions ``x[j]`` and velocities ``v[j]`` by particle column (world frame, m and m/s).
+
+    Each entry is a vector over the m strands: ``mi.Vector3f`` (Dr.Jit) or ``[3, m]`` (NumPy).
+    A dataclass, hence a Dr.Jit PyTree (``dr.freeze`` traverses it).
+    """
+    x: list
+    v: list
+
+    def positions(self) -> np.ndarray:
+        """``[m, n, 3]`` float64 positions."""
+        return _stack(self.x)
+
+    def velocities(self) -> np.ndarray:
+        return _stack(self.v)
+
+
+def _stack(cols: list) -> np.ndarray:
+    return np.stack([np.asarray(c, dtype=np.float64).reshape(3, -1).T for c in cols], axis=1)
+
+
+@dataclass
+class Control:
+    """Inputs of one frame: the head transform at its start and end, the mean wind, the time.
+
+    ``world = R · head + t``; ``R*`` [3, 3], ``t*`` [3] metres; ``wind_*`` [3] m/s (mean wind
+    including gusts; turbulence is added in space by the solver); ``time`` s at the frame start.
+    Inside the frame the rotation is slerped and the rest interpolated linearly per substep.
+    """
+    rotation_start: np.ndarray = field(default_factory=lambda: np.eye(3))
+    translation_start: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rotation_end: np.ndarray = field(default_factory=lambda: np.eye(3))
+    translation_end: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    wind_start: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    wind_end: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    time: float = 0.0
+
+    def rows(self, substeps: int, dt: float) -> np.ndarray:
+        """``[substeps + 1, 16]``: per substep boundary R (9), t (3), wind (3), time (1)."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        for name in ("rotation_start", "translation_start", "rotation_end", "translation_end",
+                     "wind_start", "wind_end"):
+            check_finite(f"control.{name}", getattr(self, name))
+        check_finite("control.time", self.time)
+        u = np.arange(substeps + 1) / substeps
+        rots = Rotation.from_matrix(np.stack([self.rotation_start, self.rotation_end]))
+        R = Slerp([0.0, 1.0], rots)(u).as_matrix()
+        t = (1 - u)[:, None] * np.asarray(self.translation_start) + u[:, None] * np.asarray(self.translation_end)
+        w = (1 - u)[:, None] * np.asarray(self.wind_start) + u[:, None] * np.asarray(self.wind_end)
+        time = self.time + u * dt
+        return np.concatenate([R.reshape(-1, 9), t, w, time[:, None]], axis=1)

@@ -1,0 +1,534 @@
+"""Simulation scene files: a ``<simulation type="xpbd">`` element in Mitsuba XML syntax.
+
+A scene file is a Mitsuba-syntax document. Its ``<simulation>`` element (the root, or a child of
+``<scene>``) declares the head, its motion, the groom, the guide strands and the physical
+*effects*; the solver's step is assembled from the declared effects alone. Example::
+
+    <scene version="3.0.0">
+        <default name="frames" value="48"/>
+        <simulation type="xpbd">
+            <float name="fps" value="24"/>
+            <integer name="substeps" value="4"/>
+            <head type="flame"/>                          <!-- the bundled head -->
+            <motion type="shake"><float name="amplitude" value="30"/></motion>
+            <groom type="procedural"><integer name="count" value="2000"/></groom>
+            <guides type="fps"><integer name="count" value="300"/></guides>
+            <effect type="gravity"/>
+            <effect type="stretch"/>
+            <effect type="bending"><float name="compliance" value="1e-3"/></effect>
+            <effect type="collision"><collider type="sdf"/></effect>
+        </simulation>
+    </scene>
+
+Values are written as in Mitsuba (``<float>``, ``<integer>``, ``<boolean>``, ``<string>``,
+``<vector>``/``<point>`` with ``value="x, y, z"`` or ``x= y= z=``); ``<default name value>``
+and ``$name`` substitutions work as in Mitsuba, and :func:`load_sim_scene` takes overrides as
+keyword arguments. Anything unknown, mistyped or out of range raises :class:`SimSceneError`
+naming the file, the line, the element and what is allowed. :func:`strip_simulation` removes the
+``<simulation>`` element so that the same file can be given to ``mi.load_string`` for rendering.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import re
+import xml.etree.ElementTree as ET
+import xml.parsers.expat
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..scene import SceneError
+
+__all__ = [
+    "SimSceneError", "SimScene", "SolverConfig", "HeadConfig", "MotionConfig", "GroomSpec",
+    "GuidesConfig", "EFFECTS", "load_sim_scene", "parse_sim_string", "strip_simulation",
+]
+
+
+class SimSceneError(SceneError):
+    """A simulation scene that cannot be used; the message names file, line and element."""
+
+
+def _p(doc: str, low: float | None = None, high: float | None = None, choices=None):
+    """Field metadata: documentation, inclusive range, allowed values (used by the parser)."""
+    return {"doc": doc, "low": low, "high": high, "choices": choices}
+
+
+Vec3 = tuple[float, float, float]
+
+# ---------------------------------------------------------------- effects (one per type)
+
+
+@dataclass
+class GravityConfig:
+    """Uniform acceleration on every free particle."""
+    acceleration: Vec3 = field(default=(0.0, -9.81, 0.0), metadata=_p("m/s², world frame"))
+
+
+@dataclass
+class StretchConfig:
+    """Segment-length (inextensibility) constraints, Gauss-Seidel root → tip."""
+    compliance: float = field(default=0.0, metadata=_p(
+        "mass-normalised XPBD compliance, s² (0 = inextensible; 1/√c is the natural angular frequency)", 0.0, 1.0))
+    lra: bool = field(default=True, metadata=_p(
+        "long-range attachment: no particle farther from its root than its rest arc length"))
+    ftl: bool = field(default=True, metadata=_p(
+        "final follow-the-leader pass root → tip: exact segment lengths (compliance 0 only)"))
+
+
+@dataclass
+class BendingConfig:
+    """Rest-angle bending: XPBD constraint on the distance between particles j and j+2."""
+    compliance: float = field(default=1e-3, metadata=_p("mass-normalised compliance, s²", 0.0, 1e3))
+
+
+@dataclass
+class ShapeConfig:
+    """Global shape attraction near the root: particles pulled to their rest pose in the head frame."""
+    compliance: float = field(default=1e-3, metadata=_p("compliance at the root, s²", 0.0, 1e3))
+    extent: float = field(default=0.3, metadata=_p(
+        "fraction of the strand (by arc length) over which the attraction fades to zero", 0.0, 1.0))
+
+
+@dataclass
+class DampingConfig:
+    """Velocity damping relative to the moving head (rigid head motion is not damped)."""
+    rate: float = field(default=2.0, metadata=_p("1/s: relative velocity decays as exp(-rate·t)", 0.0, 1e4))
+
+
+@dataclass
+class DragConfig:
+    """Linear drag against still air (implicit, unconditionally stable)."""
+    coefficient: float = field(default=0.5, metadata=_p("1/s: acceleration = -coefficient · v", 0.0, 1e4))
+
+
+@dataclass
+class WindConfig:
+    """Air velocity field: mean wind × (1 + gusts in time) + turbulence in space; couples by drag."""
+    direction: Vec3 = field(default=(1.0, 0.0, 0.0), metadata=_p("world frame, normalised on use"))
+    speed: float = field(default=2.0, metadata=_p("mean wind speed, m/s", 0.0, 200.0))
+    coupling: float = field(default=1.0, metadata=_p("1/s: acceleration = coupling · (v_air − v)", 0.0, 1e4))
+    gust_amplitude: float = field(default=0.3, metadata=_p("relative gust strength", 0.0, 10.0))
+    gust_frequency: float = field(default=0.5, metadata=_p("Hz, base frequency of the gusts", 0.0, 100.0))
+    turbulence: float = field(default=0.3, metadata=_p("relative amplitude of the spatial turbulence", 0.0, 10.0))
+    turbulence_scale: float = field(default=0.1, metadata=_p("m, wavelength of the turbulence", 1e-4, 100.0))
+    seed: int = field(default=0, metadata=_p("seed of the gust phases and turbulence wave vectors", 0))
+
+
+@dataclass
+class ColliderSpec:
+    """One collider of a ``collision`` effect (head frame)."""
+    type: str = "sdf"
+    center: Vec3 = (0.0, 0.0, 0.0)
+    radius: float = 0.1
+    a: Vec3 = (0.0, 0.0, 0.0)
+    b: Vec3 = (0.0, 0.1, 0.0)
+    resolution: int = 64
+    count: int = 12
+    margin: float = 0.03
+
+
+COLLIDER_PARAMS = {
+    "sphere": {"center": _p("m, head frame"), "radius": _p("m", 1e-6, 10.0)},
+    "capsule": {"a": _p("m, head frame"), "b": _p("m, head frame"), "radius": _p("m", 1e-6, 10.0)},
+    "sdf": {"resolution": _p("grid cells along the longest side of the head box", 8, 512),
+            "margin": _p("m of empty space around the head in the grid", 0.0, 1.0)},
+    "fitted": {"count": _p("number of spheres fitted inside the head mesh", 1, 256),
+               "resolution": _p("resolution of the signed-distance grid the fit uses", 8, 512)},
+}
+
+
+@dataclass
+class CollisionConfig:
+    """Collisions with the head (head frame) and Coulomb friction."""
+    thickness: float = field(default=1e-3, metadata=_p("m, particle radius kept outside the collider", 0.0, 0.05))
+    friction: float = field(default=0.2, metadata=_p("Coulomb friction coefficient", 0.0, 10.0))
+    colliders: list = field(default_factory=list)
+
+
+@dataclass
+class BodyConfig:
+    """A half-space the hair stays above (shoulders, body), world frame."""
+    normal: Vec3 = field(default=(0.0, 1.0, 0.0), metadata=_p("outward normal, normalised on use"))
+    point: Vec3 = field(default=(0.0, -0.25, 0.0), metadata=_p("a point on the plane, m"))
+    friction: float = field(default=0.5, metadata=_p("Coulomb friction coefficient", 0.0, 10.0))
+
+
+EFFECTS: dict[str, type] = {
+    "gravity": GravityConfig, "stretch": StretchConfig, "bending": BendingConfig,
+    "shape": ShapeConfig, "damping": DampingConfig, "drag": DragConfig, "wind": WindConfig,
+    "collision": CollisionConfig, "body": BodyConfig,
+}
+
+# ---------------------------------------------------------------- the other elements
+
+
+@dataclass
+class SolverConfig:
+    fps: float = field(default=24.0, metadata=_p("frames per second (the frame time step is 1/fps)", 1e-3, 1e5))
+    substeps: int = field(default=4, metadata=_p("semi-implicit Euler substeps per frame", 1, 256))
+    iterations: int = field(default=4, metadata=_p("constraint iterations per substep", 1, 256))
+    max_speed: float = field(default=50.0, metadata=_p("m/s velocity clamp (0 = none)", 0.0, 1e5))
+    frames: int = field(default=48, metadata=_p("default number of frames for `simulate`", 1, 10**7))
+
+
+@dataclass
+class HeadConfig:
+    type: str = "flame"  # flame | sphere
+    filename: str = field(default="", metadata=_p("FLAME model file (.pkl/.npz); empty = the bundled head"))
+    center: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_p("sphere head: centre, m"))
+    radius: float = field(default=0.09, metadata=_p("sphere head: radius, m", 1e-3, 10.0))
+
+
+HEAD_PARAMS = {"flame": ("filename",), "sphere": ("center", "radius")}
+
+
+@dataclass
+class MotionConfig:
+    type: str = "still"  # still | shake | nod | turn
+    amplitude: float = field(default=30.0, metadata=_p("degrees (shake/nod)", 0.0, 360.0))
+    frequency: float = field(default=1.0, metadata=_p("Hz (shake/nod)", 0.0, 100.0))
+    angular_speed: float = field(default=360.0, metadata=_p("degrees/s (turn)", -1e5, 1e5))
+    stop: float = field(default=0.5, metadata=_p("s, when a turn stops dead", 0.0))
+    axis: Vec3 = field(default=(0.0, 1.0, 0.0), metadata=_p("rotation axis (turn), head frame"))
+    pivot: Vec3 = field(default=(0.0, -0.1, -0.02), metadata=_p("m, the neck pivot the head rotates about"))
+    translation: Vec3 = field(default=(0.0, 0.0, 0.0), metadata=_p("m/s, constant velocity of the head"))
+
+
+MOTION_PARAMS = {
+    "still": ("translation",),
+    "shake": ("amplitude", "frequency", "pivot", "translation"),
+    "nod": ("amplitude", "frequency", "pivot", "translation"),
+    "turn": ("angular_speed", "stop", "axis", "pivot", "translation"),
+}
+
+
+@dataclass
+class GroomSpec:
+    type: str = "procedural"  # procedural | file
+    filename: str = ""
+    params: dict = field(default_factory=dict)  # GroomConfig fields (procedural)
+    seed: int = 0
+    settle: float = field(default=0.0, metadata=_p("s of simulation under gravity to find the rest pose", 0.0, 60.0))
+
+
+@dataclass
+class GuidesConfig:
+    type: str = "fps"  # fps | all
+    count: int = field(default=300, metadata=_p("number of guide strands", 1))
+    points: int = field(default=16, metadata=_p("points per simulated strand", 2, 256))
+    k: int = field(default=10, metadata=_p("guides per dense strand in the propagation", 1, 64))
+    power: float = field(default=1.0, metadata=_p("inverse-distance weight power", 0.0, 8.0))
+
+
+GUIDES_PARAMS = {"fps": ("count", "points", "k", "power"), "all": ("points",)}
+
+
+@dataclass
+class SimScene:
+    """Everything a simulation scene declares (typed)."""
+    path: str
+    solver: SolverConfig
+    head: HeadConfig
+    motion: MotionConfig
+    groom: GroomSpec
+    guides: GuidesConfig
+    effects: dict  # effect type -> config dataclass, in declaration order
+
+    def effect_names(self) -> list[str]:
+        return list(self.effects)
+
+
+# ---------------------------------------------------------------- XML reading
+
+
+@dataclass
+class _Node:
+    tag: str
+    attrs: dict
+    line: int
+    children: list
+
+
+def _parse_xml(text: str, path: str) -> _Node:
+    """XML → a tree of :class:`_Node` with line numbers (expat, the parser behind xml.etree)."""
+    parser = xml.parsers.expat.ParserCreate()
+    stack: list[_Node] = []
+    root: list[_Node] = []
+
+    def start(tag, attrs):
+        node = _Node(tag, dict(attrs), parser.CurrentLineNumber, [])
+        (stack[-1].children if stack else root).append(node)
+        stack.append(node)
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = lambda tag: stack.pop()
+    try:
+        parser.Parse(text, True)
+    except xml.parsers.expat.ExpatError as e:
+        raise SimSceneError(f"{path}, line {e.lineno}: malformed XML: {xml.parsers.expat.ErrorString(e.code)}") from None
+    return root[0]
+
+
+_VALUE_TAGS = {"float", "integer", "boolean", "string", "vector", "point"}
+
+
+class _Reader:
+    """Reads one XML document with Mitsuba's ``<default>`` / ``$name`` rules."""
+
+    def __init__(self, path: str, defines: dict):
+        self.path = path
+        self.defines = {k: str(v) for k, v in defines.items()}
+
+    def where(self, node: _Node) -> str:
+        return f"{self.path}, line {node.line}, <{node.tag}{' type=' + repr(node.attrs['type']) if 'type' in node.attrs else ''}>"
+
+    def fail(self, node: _Node, msg: str):
+        raise SimSceneError(f"{self.where(node)}: {msg}")
+
+    def attr(self, node: _Node, key: str, default=None) -> str | None:
+        raw = node.attrs.get(key, default)
+        if raw is None:
+            return None
+
+        def sub(m):
+            name = m.group(1)
+            if name not in self.defines:
+                self.fail(node, f"${name} is not defined (add <default name=\"{name}\" value=\"...\"/> "
+                                f"or pass it as -D {name}=...)")
+            return self.defines[name]
+
+        return re.sub(r"\$([A-Za-z_]\w*)", sub, raw)
+
+    # -- values
+    def value(self, node: _Node, kind: str, meta: dict):
+        tag = node.tag
+        name = node.attrs.get("name", "?")
+        try:
+            if kind == "vec":
+                if tag not in ("vector", "point"):
+                    raise TypeError
+                if "value" in node.attrs:
+                    parts = [float(s) for s in re.split(r"[,\s]+", self.attr(node, "value").strip()) if s]
+                    if len(parts) == 1:
+                        parts = parts * 3
+                else:
+                    parts = [float(self.attr(node, c, "0")) for c in "xyz"]
+                if len(parts) != 3:
+                    raise ValueError
+                out = tuple(parts)
+                if not all(math.isfinite(x) for x in out):
+                    self.fail(node, f"{name} must be finite, got {out}")
+                return out
+            raw = self.attr(node, "value")
+            if raw is None:
+                self.fail(node, "missing value=\"...\"")
+            if kind == "float":
+                if tag not in ("float", "integer"):
+                    raise TypeError
+                out = float(raw)
+                if not math.isfinite(out):
+                    self.fail(node, f"{name}={raw!r} is not a finite number")
+            elif kind == "int":
+                if tag != "integer":
+                    raise TypeError
+                out = int(raw)
+            elif kind == "bool":
+                if tag != "boolean" or raw.lower() not in ("true", "false", "1", "0"):
+                    raise TypeError
+                out = raw.lower() in ("true", "1")
+            else:
+                if tag != "string":
+                    raise TypeError
+                out = raw
+        except TypeError:
+            want = {"vec": "<vector>/<point>", "float": "<float>", "int": "<integer>",
+                    "bool": "<boolean> (true/false)", "str": "<string>"}[kind]
+            self.fail(node, f"parameter {name!r} must be given as {want}, not <{tag}>")
+        except ValueError:
+            self.fail(node, f"parameter {name!r}: cannot read {node.attrs} as a {kind}")
+        low, high = meta.get("low"), meta.get("high")
+        if isinstance(out, (int, float)) and not isinstance(out, bool):
+            if (low is not None and out < low) or (high is not None and out > high):
+                self.fail(node, f"{name}={out!r} is out of range [{'-inf' if low is None else low}, "
+                                f"{'inf' if high is None else high}] ({meta.get('doc', '')})")
+        if meta.get("choices") and out not in meta["choices"]:
+            self.fail(node, f"{name}={out!r}; choose one of {', '.join(map(repr, meta['choices']))}")
+        return out
+
+    def fill(self, node: _Node, cls, allowed: tuple | None = None, skip_children=()) -> Any:
+        """Build dataclass ``cls`` from the value children of ``node``."""
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        names = [n for n in fields if n not in ("type", "colliders", "params") and (allowed is None or n in allowed)]
+        kw = {}
+        for child in node.children:
+            if child.tag in skip_children:
+                continue
+            if child.tag == "default":
+                continue
+            if child.tag not in _VALUE_TAGS:
+                self.fail(child, f"unexpected element <{child.tag}> inside <{node.tag}>")
+            name = child.attrs.get("name")
+            if name not in names:
+                self.fail(child, f"unknown parameter {name!r} of <{node.tag}"
+                                 f"{' type=' + repr(node.attrs.get('type')) if 'type' in node.attrs else ''}>; "
+                                 f"allowed: {', '.join(sorted(names)) or '(none)'}")
+            if name in kw:
+                self.fail(child, f"parameter {name!r} given twice")
+            kw[name] = self.value(child, _kind(fields[name]), dict(fields[name].metadata))
+        return kw
+
+
+def _kind(f: dataclasses.Field) -> str:
+    t = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    return {"float": "float", "int": "int", "bool": "bool", "str": "str", "Vec3": "vec"}.get(t, "str")
+
+
+def _find_simulation(reader: _Reader, root: _Node) -> _Node:
+    if root.tag == "simulation":
+        return root
+    if root.tag != "scene":
+        reader.fail(root, "the document must be a <scene> or a <simulation>")
+    sims = [c for c in root.children if c.tag == "simulation"]
+    if len(sims) != 1:
+        reader.fail(root, f"expected exactly one <simulation> element, found {len(sims)}")
+    return sims[0]
+
+
+def _read_defaults(reader: _Reader, root: _Node, overrides: dict):
+    nodes = [c for c in root.children if c.tag == "default"]
+    sim = [c for c in root.children if c.tag == "simulation"]
+    if sim:
+        nodes += [c for c in sim[0].children if c.tag == "default"]
+    for d in nodes:
+        name = d.attrs.get("name")
+        if not name or "value" not in d.attrs:
+            reader.fail(d, "<default> needs name=\"...\" and value=\"...\"")
+        reader.defines.setdefault(name, d.attrs["value"])
+    reader.defines.update({k: str(v) for k, v in overrides.items()})
+
+
+def _typed(reader: _Reader, node: _Node, choices) -> str:
+    t = reader.attr(node, "type")
+    if t is None:
+        reader.fail(node, f"<{node.tag}> needs type=\"...\"; one of {', '.join(map(repr, choices))}")
+    if t not in choices:
+        reader.fail(node, f"unknown {node.tag} type {t!r}; allowed: {', '.join(map(repr, choices))}")
+    return t
+
+
+def _read_effect(reader: _Reader, node: _Node):
+    t = _typed(reader, node, list(EFFECTS))
+    cls = EFFECTS[t]
+    kw = reader.fill(node, cls, skip_children=("collider",) if t == "collision" else ())
+    cfg = cls(**kw)
+    if t == "collision":
+        for c in node.children:
+            if c.tag != "collider":
+                continue
+            ct = _typed(reader, c, list(COLLIDER_PARAMS))
+            spec_fields = {f.name: f for f in dataclasses.fields(ColliderSpec)}
+            allowed = COLLIDER_PARAMS[ct]
+            ckw = {}
+            for v in c.children:
+                name = v.attrs.get("name")
+                if v.tag not in _VALUE_TAGS or name not in allowed:
+                    reader.fail(v, f"unknown parameter {name!r} of <collider type={ct!r}>; allowed: "
+                                   f"{', '.join(sorted(allowed))}")
+                ckw[name] = reader.value(v, _kind(spec_fields[name]), allowed[name])
+            cfg.colliders.append(ColliderSpec(type=ct, **ckw))
+        if not cfg.colliders:
+            cfg.colliders.append(ColliderSpec(type="sdf"))
+    return t, cfg
+
+
+def _read_groom(reader: _Reader, node: _Node) -> GroomSpec:
+    from ..hair.groom import GroomConfig
+
+    t = _typed(reader, node, ["procedural", "file"])
+    gfields = {f.name: f for f in dataclasses.fields(GroomConfig)}
+    own = {"seed": _p("random seed", 0), "settle": dict(dataclasses.fields(GroomSpec)[4].metadata)}
+    allowed = (set(gfields) if t == "procedural" else {"filename"}) | set(own)
+    spec = GroomSpec(type=t)
+    for v in node.children:
+        name = v.attrs.get("name")
+        if v.tag not in _VALUE_TAGS or name not in allowed:
+            reader.fail(v, f"unknown parameter {name!r} of <groom type={t!r}>; allowed: {', '.join(sorted(allowed))}")
+        if name == "filename":
+            spec.filename = reader.value(v, "str", {})
+        elif name == "seed":
+            spec.seed = reader.value(v, "int", own["seed"])
+        elif name == "settle":
+            spec.settle = reader.value(v, "float", own["settle"])
+        else:
+            spec.params[name] = reader.value(v, _kind(gfields[name]), dict(gfields[name].metadata))
+    if t == "file":
+        if not spec.filename:
+            reader.fail(node, "<groom type=\"file\"> needs <string name=\"filename\" value=\"...\"/>")
+        fp = Path(spec.filename)
+        if not fp.is_absolute():
+            fp = Path(reader.path).parent / fp
+        spec.filename = str(fp)
+    return spec
+
+
+def parse_sim_string(text: str, path: str = "<string>", **defines) -> SimScene:
+    """Parse scene XML text (see the module docstring) into a :class:`SimScene`."""
+    reader = _Reader(path, {})
+    root = _parse_xml(text, path)
+    _read_defaults(reader, root, defines)
+    sim = _find_simulation(reader, root)
+    _typed(reader, sim, ["xpbd"])
+    solver = SolverConfig(**reader.fill(sim, SolverConfig, skip_children=(
+        "head", "motion", "groom", "guides", "effect")))
+    head, motion, groom, guides, effects = HeadConfig(), MotionConfig(), GroomSpec(), GuidesConfig(), {}
+    seen = set()
+    for c in sim.children:
+        if c.tag in ("head", "motion", "groom", "guides"):
+            if c.tag in seen:
+                reader.fail(c, f"<{c.tag}> given twice")
+            seen.add(c.tag)
+        if c.tag == "head":
+            t = _typed(reader, c, list(HEAD_PARAMS))
+            head = HeadConfig(type=t, **reader.fill(c, HeadConfig, HEAD_PARAMS[t]))
+        elif c.tag == "motion":
+            t = _typed(reader, c, list(MOTION_PARAMS))
+            motion = MotionConfig(type=t, **reader.fill(c, MotionConfig, MOTION_PARAMS[t]))
+        elif c.tag == "guides":
+            t = _typed(reader, c, list(GUIDES_PARAMS))
+            guides = GuidesConfig(type=t, **reader.fill(c, GuidesConfig, GUIDES_PARAMS[t]))
+        elif c.tag == "groom":
+            groom = _read_groom(reader, c)
+        elif c.tag == "effect":
+            t, cfg = _read_effect(reader, c)
+            if t in effects:
+                reader.fail(c, f"effect {t!r} declared twice")
+            effects[t] = cfg
+        elif c.tag not in _VALUE_TAGS and c.tag != "default":
+            reader.fail(c, f"unknown element <{c.tag}> in <simulation>; allowed: <head>, <motion>, "
+                           f"<groom>, <guides>, <effect type=...> ({', '.join(EFFECTS)}) and values")
+    if head.filename and not Path(head.filename).is_absolute():
+        head.filename = str(Path(path).parent / head.filename)
+    return SimScene(path=path, solver=solver, head=head, motion=motion, groom=groom, guides=guides,
+                    effects=effects)
+
+
+def load_sim_scene(path: str | os.PathLike, **defines) -> SimScene:
+    """Read a simulation scene file; ``defines`` override its ``<default>`` values."""
+    path = str(path)
+    if not os.path.isfile(path):
+        raise SimSceneError(f"simulation scene file not found: {path}")
+    with open(path, encoding="utf-8") as fh:
+        return parse_sim_string(fh.read(), path, **defines)
+
+
+def strip_simulation(text: str) -> str:
+    """The scene XML without its ``<simulation>`` element, for ``mi.load_string`` (rendering)."""
+    root = ET.fromstring(text)
+    for child in list(root):
+        if child.tag == "simulation":
+            root.remove(child)
+    return ET.tostring(root, encoding="unicode")

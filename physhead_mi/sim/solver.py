@@ -1,0 +1,253 @@
+"""``SolverStrandXPBD``: the strand solver, its step assembled from the declared effects.
+
+.. list-table:: effects (see ``scene.py`` for every parameter)
+   :header-rows: 1
+
+   * - effect
+     - what it adds to the step
+   * - ``gravity``
+     - explicit acceleration (m/s²)
+   * - ``damping``
+     - decay of the velocity relative to the head's (1/s)
+   * - ``drag`` / ``wind``
+     - implicit linear drag against still air / against the wind field
+   * - ``stretch``
+     - XPBD segment-length constraints (+ long-range attachment)
+   * - ``bending``
+     - XPBD distance of particles j, j+2 (keeps the rest angle at j+1)
+   * - ``shape``
+     - XPBD attraction to the rest pose near the root (head frame)
+   * - ``collision``
+     - push-out of the head's spheres / capsules / SDF grid, Coulomb friction
+   * - ``body``
+     - push-out of a half-space (shoulders), friction
+
+The Dr.Jit backend traces one frame (all substeps and iterations, one thread per strand, the
+particles unrolled) and replays it with ``dr.freeze``; the NumPy backend runs the same code in
+float64 (``step.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import step as _step
+from .model import Control, Model, State, check_finite
+from .scene import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig, DragConfig,
+                    GravityConfig, ShapeConfig, SolverConfig, StretchConfig, WindConfig)
+
+__all__ = ["SolverStrandXPBD", "TERM_ORDER"]
+
+#: execution order of the terms inside a substep
+TERM_ORDER = ("gravity", "damping", "drag", "wind", "stretch", "bending", "shape", "collision", "body")
+
+
+def _unit(v) -> tuple:
+    v = np.asarray(v, float)
+    n = np.linalg.norm(v)
+    if n == 0:
+        raise ValueError(f"direction {tuple(v)} has zero length")
+    return tuple(v / n)
+
+
+def _turbulence_modes(w: WindConfig) -> tuple:
+    """Three fixed random plane waves k, with polarisation e ⟂ k (divergence free)."""
+    rng = np.random.default_rng(w.seed)
+    modes = []
+    for _ in range(3):
+        k = rng.normal(size=3)
+        k *= 2 * math.pi / w.turbulence_scale / np.linalg.norm(k)
+        e = np.cross(k, rng.normal(size=3))
+        e /= np.linalg.norm(e)
+        omega = 2 * math.pi * max(w.gust_frequency, 0.1) * rng.uniform(0.5, 2.0)
+        modes.append((tuple(map(float, k)), tuple(map(float, e / math.sqrt(3))), float(omega), float(rng.uniform(0, 2 * math.pi))))
+    return tuple(modes)
+
+
+def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) -> _step.FrameConfig:
+    """Static frame configuration from the declared effects (only those become terms)."""
+    unknown = set(effects) - set(TERM_ORDER)
+    if unknown:
+        raise ValueError(f"unknown effect(s) {sorted(unknown)}; allowed: {', '.join(TERM_ORDER)}")
+    terms = tuple(t for t in TERM_ORDER if t in effects)
+    kw = {}
+    g: GravityConfig | None = effects.get("gravity")
+    if g is not None:
+        kw["gravity"] = tuple(float(a) for a in g.acceleration)
+    s: StretchConfig | None = effects.get("stretch")
+    if s is not None:
+        kw["stretch_compliance"], kw["lra"] = float(s.compliance), bool(s.lra)
+        kw["ftl"] = bool(s.ftl) and s.compliance == 0.0
+    b: BendingConfig | None = effects.get("bending")
+    if b is not None:
+        kw["bend_compliance"] = float(b.compliance)
+    sh: ShapeConfig | None = effects.get("shape")
+    if sh is not None:
+        comp = []
+        for j in range(n):
+            weight = 1.0 - (j / max(n - 1, 1)) / max(sh.extent, 1e-12)
+            comp.append(sh.compliance / weight if weight > 0 else math.inf)
+        kw["shape_compliance"] = tuple(comp)
+    d: DampingConfig | None = effects.get("damping")
+    if d is not None:
+        kw["damping_rate"] = float(d.rate)
+    dr_: DragConfig | None = effects.get("drag")
+    if dr_ is not None:
+        kw["drag"] = float(dr_.coefficient)
+    w: WindConfig | None = effects.get("wind")
+    if w is not None:
+        kw["wind_coupling"], kw["turbulence"] = float(w.coupling), float(w.turbulence)
+        kw["turbulence_modes"] = _turbulence_modes(w)
+    c: CollisionConfig | None = effects.get("collision")
+    if c is not None:
+        if colliders is None:
+            raise ValueError("effect 'collision' needs colliders (build them with colliders.build_colliders)")
+        kw["thickness"], kw["friction"] = float(c.thickness), float(c.friction)
+        kw["spheres"] = tuple((tuple(map(float, ctr)), float(r)) for ctr, r in colliders.spheres)
+        kw["capsules"] = tuple((tuple(map(float, a)), tuple(map(float, b_)), float(r)) for a, b_, r in colliders.capsules)
+        if colliders.grid is not None:
+            gr = colliders.grid
+            kw["grid"] = (tuple(map(float, gr.origin)), float(gr.spacing), tuple(int(x) for x in gr.shape))
+    bd: BodyConfig | None = effects.get("body")
+    if bd is not None:
+        nrm = tuple(map(float, _unit(bd.normal)))
+        kw["body"] = (nrm, float(np.dot(nrm, bd.point)), float(bd.friction))
+    return _step.FrameConfig(n=n, substeps=solver.substeps, iterations=solver.iterations, terms=terms,
+                             max_speed=float(solver.max_speed), **kw)
+
+
+class SolverStrandXPBD:
+    """XPBD strand solver (semi-implicit Euler + Gauss-Seidel constraint sweeps, per strand).
+
+    .. list-table::
+       :header-rows: 1
+
+       * - argument
+         - meaning
+       * - ``model``
+         - :class:`~physhead_mi.sim.model.Model` (rest shape in the head frame, pinned particles)
+       * - ``effects``
+         - ``{type: config}`` from the scene (only these are assembled into the step)
+       * - ``solver``
+         - :class:`~physhead_mi.sim.scene.SolverConfig` (substeps, iterations, max_speed)
+       * - ``colliders``
+         - :class:`~physhead_mi.sim.colliders.Colliders` (needed by ``collision``)
+       * - ``backend``
+         - ``"drjit"`` (the current Mitsuba variant, frozen) or ``"numpy"`` (float64)
+    """
+
+    def __init__(self, model: Model, effects: dict, solver: SolverConfig | None = None,
+                 colliders=None, backend: str = "drjit"):
+        if backend not in ("drjit", "numpy"):
+            raise ValueError(f"backend must be 'drjit' or 'numpy', got {backend!r}")
+        self.model = model
+        self.solver = solver or SolverConfig()
+        self.config = frame_config(effects, self.solver, model.point_count, colliders)
+        self.backend = backend
+        self.B = _step.DrJitBackend() if backend == "drjit" else _step.NumpyBackend()
+        self.arrays = self._arrays(colliders)
+        self._frozen = None
+        if backend == "drjit":
+            import drjit as dr
+
+            self._frozen = dr.freeze(self._frame_drjit)
+
+    # -- what the step contains
+    @property
+    def terms(self) -> tuple:
+        """The terms assembled into the step, in execution order."""
+        return self.config.terms
+
+    def to_string(self) -> str:
+        c = self.config
+        return (f"SolverStrandXPBD[backend={self.backend}, strands={self.model.strand_count}, "
+                f"points={c.n}, substeps={c.substeps}, iterations={c.iterations}, terms={list(c.terms)}]")
+
+    __repr__ = to_string
+
+    # -- arrays
+    def _column(self, a: np.ndarray):
+        """``[m]`` or ``[m, 3]`` NumPy → backend Float / vector."""
+        if self.backend == "numpy":
+            return a.T.copy() if a.ndim == 2 else a.copy()
+        mi = self.B.mi
+        return mi.Vector3f(a.T.astype(np.float32)) if a.ndim == 2 else mi.Float(a.astype(np.float32))
+
+    def _arrays(self, colliders) -> _step.Arrays:
+        m = self.model
+        w = []
+        for j in range(m.point_count):
+            col = m.pinned[:, j]
+            w.append(0.0 if col.all() else 1.0 if not col.any() else self._column((~col).astype(float)))
+        arc = m.arc_length
+        grid = None
+        if colliders is not None and colliders.grid is not None and "collision" in self.config.terms:
+            flat = colliders.grid.values.reshape(-1)
+            grid = flat.copy() if self.backend == "numpy" else self.B.mi.Float(flat.astype(np.float32))
+        arrays = _step.Arrays(
+            rest=[self._column(m.rest[:, j]) for j in range(m.point_count)],
+            seg=[self._column(m.seg_length[:, j]) for j in range(m.point_count - 1)],
+            bend=[self._column(m.bend_length[:, j]) for j in range(max(m.point_count - 2, 0))],
+            arc=[self._column(arc[:, j]) for j in range(m.point_count)], w=w, grid=grid)
+        if self.backend == "drjit":
+            self.B.dr.make_opaque(arrays.rest, arrays.seg, arrays.bend, arrays.arc, arrays.grid,
+                                  [x for x in w if not isinstance(x, float)])
+        return arrays
+
+    # -- states
+    def state(self, positions: np.ndarray | None = None, velocities: np.ndarray | None = None) -> State:
+        """A State from ``positions [m, n, 3]`` (default: the rest pose) and ``velocities`` (default 0)."""
+        m = self.model
+        x = m.rest if positions is None else check_finite("positions", positions)
+        v = np.zeros_like(x) if velocities is None else check_finite("velocities", velocities)
+        if x.shape != m.rest.shape or v.shape != m.rest.shape:
+            raise ValueError(f"state: expected shape {m.rest.shape}, got {x.shape} / {v.shape}")
+        s = State(x=[self._column(x[:, j]) for j in range(m.point_count)],
+                  v=[self._column(v[:, j]) for j in range(m.point_count)])
+        if self.backend == "drjit":  # opaque: a literal zero would make the frozen frame recompile
+            self.B.dr.make_opaque(s.x, s.v)
+        return s
+
+    # -- the step
+    def _frame_drjit(self, arrays, x, v, rows, dt):
+        dr, mi = self.B.dr, self.B.mi
+        S = self.config.substeps
+        parsed = []
+        for s in range(S + 1):
+            val = [dr.gather(mi.Float, rows, mi.UInt32(16 * s + k)) for k in range(16)]
+            R = [[val[3 * i + k] for k in range(3)] for i in range(3)]
+            parsed.append(((R, mi.Vector3f(val[9], val[10], val[11])), mi.Vector3f(val[12], val[13], val[14]), val[15]))
+        xs, vs = _step.frame(self.B, self.config, arrays, list(x), list(v), parsed, dt)
+        return xs, vs
+
+    def _rows_numpy(self, rows: np.ndarray) -> list:
+        out = []
+        for r in rows:
+            R = r[:9].reshape(3, 3)
+            out.append(((R, r[9:12].reshape(3, 1)), r[12:15].reshape(3, 1), float(r[15])))
+        return out
+
+    def step(self, state_in: State, state_out: State, control: Control, dt: float) -> State:
+        """Advance ``state_in`` by one frame of ``dt`` seconds into ``state_out`` (returned)."""
+        if not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {dt}")
+        rows = control.rows(self.config.substeps, dt)
+        if self.backend == "numpy":
+            xs, vs = _step.frame(self.B, self.config, self.arrays, list(state_in.x), list(state_in.v),
+                                 self._rows_numpy(rows), float(dt))
+        else:
+            dr, mi = self.B.dr, self.B.mi
+            buf = mi.Float(rows.reshape(-1).astype(np.float32))
+            dr.make_opaque(buf)
+            xs, vs = self._frozen(self.arrays, state_in.x, state_in.v, buf, float(dt))
+        state_out.x, state_out.v = list(xs), list(vs)
+        return state_out
+
+    def sync(self, state: State) -> None:
+        """Evaluate a Dr.Jit state (for timing; a no-op in NumPy)."""
+        if self.backend == "drjit":
+            self.B.dr.eval(state.x, state.v)
+            self.B.dr.sync_thread()

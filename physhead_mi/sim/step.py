@@ -1,0 +1,437 @@
+"""One simulation frame, written once for two array backends (Dr.Jit and NumPy).
+
+The frame is ``substeps`` semi-implicit Euler steps, each followed by ``iterations`` sweeps of
+XPBD constraint projection (Macklin et al. 2016), one strand per thread: every function below
+works on *columns* — particle ``j`` of all strands at once — so the particle loop is unrolled
+in Python and Dr.Jit traces the whole frame into one kernel (``dr.freeze`` replays it). The same
+code with the :class:`NumpyBackend` (float64) is the NumPy peer of the benchmark and the
+reference the Dr.Jit kernel is tested against.
+
+A vector is ``B.vec(x, y, z)``: ``mi.Vector3f`` in Dr.Jit, an array ``[3, m]`` in NumPy, so that
+``float [m] * vector`` broadcasts in both. Transforms are ``(R, t)`` with ``R`` a 3×3 nested list
+of scalars (width-1 arrays in Dr.Jit) and ``t`` a vector: ``world = R·head + t``.
+
+Only the terms listed in ``FrameConfig.terms`` are traced: a scene without wind runs no wind code.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# ---------------------------------------------------------------- backends
+
+
+class NumpyBackend:
+    """float64 NumPy; a vector is ``[3, m]``."""
+    name = "numpy"
+
+    @staticmethod
+    def vec(x, y, z):
+        # scalars become [3, 1] so that they broadcast against [3, m]
+        return np.stack(np.broadcast_arrays(*(np.atleast_1d(np.asarray(c, float)) for c in (x, y, z))))
+
+    dot = staticmethod(lambda a, b: (a * b).sum(axis=0))
+    select = staticmethod(np.where)
+    maximum = staticmethod(np.maximum)
+    minimum = staticmethod(np.minimum)
+    sqrt = staticmethod(np.sqrt)
+    sin = staticmethod(np.sin)
+
+    @staticmethod
+    def gather(values, index):
+        return values[index]
+
+    @staticmethod
+    def to_int(x):
+        return x.astype(np.int64)
+
+    floor = staticmethod(np.floor)
+
+    @staticmethod
+    def copy(x):
+        return np.array(x, copy=True)
+
+
+class DrJitBackend:
+    """Dr.Jit (the current Mitsuba variant); a vector is ``mi.Vector3f``."""
+    name = "drjit"
+
+    def __init__(self):
+        import drjit as dr
+        import mitsuba as mi
+
+        self.dr, self.mi = dr, mi
+        self.select, self.maximum, self.minimum = dr.select, dr.maximum, dr.minimum
+        self.sqrt, self.sin, self.floor, self.dot = dr.sqrt, dr.sin, dr.floor, dr.dot
+
+    def vec(self, x, y, z):
+        return self.mi.Vector3f(x, y, z)
+
+    def gather(self, values, index):
+        return self.dr.gather(self.mi.Float, values, index)
+
+    def to_int(self, x):
+        return self.mi.UInt32(x)
+
+    @staticmethod
+    def copy(x):
+        return x
+
+
+def _norm(B, v):
+    return B.sqrt(B.dot(v, v))
+
+
+def _rot(B, R, v):
+    return B.vec(*(R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2] for i in range(3)))
+
+
+def _rot_t(B, R, v):
+    return B.vec(*(R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2] for i in range(3)))
+
+
+def to_world(B, T, q):
+    return _rot(B, T[0], q) + T[1]
+
+
+def to_head(B, T, x):
+    return _rot_t(B, T[0], x - T[1])
+
+
+def _is_const(w, value) -> bool:
+    return isinstance(w, (int, float)) and w == value
+
+
+# ---------------------------------------------------------------- static configuration
+
+
+@dataclass
+class FrameConfig:
+    """Everything static about a frame (Python scalars: baked into the traced kernel)."""
+    n: int                       # particles per strand
+    substeps: int
+    iterations: int
+    terms: tuple                 # declared terms, in execution order
+    gravity: tuple = (0.0, -9.81, 0.0)
+    stretch_compliance: float = 0.0
+    lra: bool = True
+    ftl: bool = True
+    bend_compliance: float = 1e-3
+    shape_compliance: tuple = ()  # per column (inf = no attraction)
+    damping_rate: float = 0.0
+    drag: float = 0.0
+    wind_coupling: float = 0.0
+    turbulence: float = 0.0
+    turbulence_modes: tuple = ()  # ((k [3], e [3], omega, phase), ...)
+    thickness: float = 1e-3
+    friction: float = 0.0
+    spheres: tuple = ()           # ((center, radius), ...)
+    capsules: tuple = ()          # ((a, b, radius), ...)
+    grid: tuple | None = None     # (origin [3], spacing, shape [3])
+    body: tuple | None = None     # (normal [3], offset, friction)
+    max_speed: float = 0.0
+    trace_log: list = field(default_factory=list, compare=False)  # terms traced (test of assembly)
+
+
+@dataclass
+class Arrays:
+    """Per-strand static arrays, by column (a PyTree for ``dr.freeze``).
+
+    ``rest[j]`` vector (head frame, m); ``seg[j]`` rest length of segment j (m, j < n-1);
+    ``bend[j]`` rest distance of particles j, j+2 (m); ``arc[j]`` rest arc length root → j (m);
+    ``w[j]`` inverse mass: 0.0 / 1.0 when the whole column is pinned / free, else an array;
+    ``grid`` the flat SDF values (or None).
+    """
+    rest: list
+    seg: list
+    bend: list
+    arc: list
+    w: list
+    grid: object = None
+
+
+# ---------------------------------------------------------------- velocity terms
+
+
+def _air_velocity(B, cfg, x, wind, time):
+    """Wind at ``x``: the mean wind (with gusts, from the control) plus divergence-free turbulence."""
+    v = wind
+    if cfg.turbulence > 0.0:
+        speed = _norm(B, wind)
+        for k, e, omega, phase in cfg.turbulence_modes:
+            s = B.sin(k[0] * x[0] + k[1] * x[1] + k[2] * x[2] + omega * time + phase)
+            v = v + B.vec(e[0], e[1], e[2]) * (cfg.turbulence * speed * s)
+    return v
+
+
+def _predict_velocity(B, cfg, arr, j, x, v, Tp, Tc, wind, time, h):
+    """Velocity of free particle ``j`` after the explicit forces and the implicit drag."""
+    t = cfg.terms
+    if "gravity" in t:
+        cfg.trace_log.append("gravity")
+        v = v + B.vec(*[h * g for g in cfg.gravity])
+    if "damping" in t:  # relative to the head's own velocity at x: rigid motion is not damped
+        cfg.trace_log.append("damping")
+        v_head = (to_world(B, Tc, to_head(B, Tp, x)) - x) * (1.0 / h)
+        v = v_head + (v - v_head) * math.exp(-cfg.damping_rate * h)
+    k_air = (cfg.drag if "drag" in t else 0.0) + (cfg.wind_coupling if "wind" in t else 0.0)
+    if k_air > 0.0:  # implicit: v' = (v + h·k_w·v_air) / (1 + h·(k_w + k_d)), stable for any h
+        if "drag" in t:
+            cfg.trace_log.append("drag")
+        if "wind" in t:
+            cfg.trace_log.append("wind")
+            v = v + _air_velocity(B, cfg, x, wind, time) * (h * cfg.wind_coupling)
+        v = v * (1.0 / (1.0 + h * k_air))
+    return v
+
+
+# ---------------------------------------------------------------- constraints
+
+
+def _distance(B, p, i, j, rest, wi, wj, alpha, lam):
+    """XPBD distance constraint |p_j − p_i| = rest; returns the updated multiplier."""
+    if _is_const(wi, 0.0) and _is_const(wj, 0.0):
+        return lam
+    d = p[j] - p[i]
+    length = _norm(B, d)
+    c = length - rest
+    wsum = wi + wj
+    if lam is None:  # compliance 0: plain PBD projection, no multiplier needed
+        dl = -c / wsum if isinstance(wsum, float) else B.select(wsum > 0, -c / B.maximum(wsum, 1e-30), 0.0)
+    else:
+        dl = (-c - alpha * lam) / (wsum + alpha)
+        lam = lam + dl
+    n = d * (1.0 / B.maximum(length, 1e-12))
+    if not _is_const(wi, 0.0):
+        p[i] = p[i] - n * (wi * dl)
+    if not _is_const(wj, 0.0):
+        p[j] = p[j] + n * (wj * dl)
+    return lam
+
+
+def _project_stretch(B, cfg, arr, p, lam, h):
+    cfg.trace_log.append("stretch")
+    alpha = cfg.stretch_compliance / (h * h)
+    for j in range(cfg.n - 1):
+        lam[j] = _distance(B, p, j, j + 1, arr.seg[j], arr.w[j], arr.w[j + 1], alpha, lam[j])
+
+
+def _project_lra(B, cfg, arr, p):
+    """Long-range attachment: |p_j − p_0| ≤ arc_j (only where the root is pinned)."""
+    cfg.trace_log.append("lra")
+    root_pinned = arr.w[0]
+    for j in range(2, cfg.n):
+        if _is_const(arr.w[j], 0.0) or _is_const(root_pinned, 1.0):
+            continue
+        d = p[j] - p[0]
+        length = _norm(B, d)
+        too_far = length > arr.arc[j]
+        if not _is_const(root_pinned, 0.0):
+            too_far = too_far & (root_pinned == 0)
+        p[j] = B.select(too_far, p[0] + d * (arr.arc[j] / B.maximum(length, 1e-12)), p[j])
+
+
+def _project_bending(B, cfg, arr, p, lam, h):
+    cfg.trace_log.append("bending")
+    alpha = cfg.bend_compliance / (h * h)
+    for j in range(cfg.n - 2):
+        lam[j] = _distance(B, p, j, j + 2, arr.bend[j], arr.w[j], arr.w[j + 2], alpha, lam[j])
+
+
+def _project_shape(B, cfg, arr, p, lam, Tc, h):
+    """Attraction of particle j to its rest position carried by the head (vector XPBD)."""
+    cfg.trace_log.append("shape")
+    for j, comp in enumerate(cfg.shape_compliance):
+        if not math.isfinite(comp) or _is_const(arr.w[j], 0.0):
+            continue
+        alpha = comp / (h * h)
+        c = p[j] - to_world(B, Tc, arr.rest[j])
+        dl = (c * -1.0 - lam[j] * alpha) * (1.0 / (arr.w[j] + alpha))
+        lam[j] = lam[j] + dl
+        p[j] = p[j] + dl * arr.w[j]
+
+
+def _push_out(B, q, normal, depth, hit, new_depth, new_normal):
+    """Move head-frame point q out by new_depth along new_normal where positive; track the contact."""
+    inside = new_depth > 0.0
+    q = B.select(inside, q + new_normal * new_depth, q)
+    hit = inside if hit is None else (hit | inside)
+    depth = B.select(inside, new_depth, depth)
+    normal = B.select(inside, new_normal, normal)
+    return q, normal, depth, hit
+
+
+def _grid_sample(B, cfg, values, q):
+    """Trilinear SDF value and gradient at head-frame point q (clamped to the grid)."""
+    origin, spacing, shape = cfg.grid
+    u = [B.minimum(B.maximum((q[a] - origin[a]) * (1.0 / spacing), 0.0), shape[a] - 1.000001) for a in range(3)]
+    i0 = [B.floor(u[a]) for a in range(3)]
+    f = [u[a] - i0[a] for a in range(3)]
+    ii = [B.to_int(i0[a]) for a in range(3)]
+    sy, sx = shape[2], shape[1] * shape[2]
+    base = ii[0] * sx + ii[1] * sy + ii[2]
+    c = {}
+    for a in (0, 1):
+        for b in (0, 1):
+            for e in (0, 1):
+                c[a, b, e] = B.gather(values, base + (a * sx + b * sy + e))
+    fx, fy, fz = f
+    cx = {(b, e): c[0, b, e] * (1 - fx) + c[1, b, e] * fx for b in (0, 1) for e in (0, 1)}
+    dx = {(b, e): c[1, b, e] - c[0, b, e] for b in (0, 1) for e in (0, 1)}
+    cxy = [cx[0, e] * (1 - fy) + cx[1, e] * fy for e in (0, 1)]
+    dist = cxy[0] * (1 - fz) + cxy[1] * fz
+    gz = cxy[1] - cxy[0]
+    gy = (cx[1, 0] - cx[0, 0]) * (1 - fz) + (cx[1, 1] - cx[0, 1]) * fz
+    gxe = [dx[0, e] * (1 - fy) + dx[1, e] * fy for e in (0, 1)]
+    gx = gxe[0] * (1 - fz) + gxe[1] * fz
+    return dist, B.vec(gx, gy, gz)
+
+
+def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass):
+    """Point ``x`` pushed out of every head collider (head frame); Coulomb friction if asked.
+
+    ``x_prev`` is the particle's position at the start of the substep (friction acts on the
+    motion relative to the head over the substep).
+    """
+    q = to_head(B, Tc, x)
+    hit, normal, depth = None, B.vec(0.0, 0.0, 0.0), 0.0 * q[0]
+    th = cfg.thickness
+    for c, r in cfg.spheres:
+        d = q - B.vec(*c)
+        dist = _norm(B, d)
+        q, normal, depth, hit = _push_out(B, q, normal, depth, hit, r + th - dist, d * (1.0 / B.maximum(dist, 1e-12)))
+    for a, b, r in cfg.capsules:
+        ab = np.subtract(b, a)
+        t = B.minimum(B.maximum(B.dot(q - B.vec(*a), B.vec(*ab)) * (1.0 / max(float(ab @ ab), 1e-30)), 0.0), 1.0)
+        d = q - (B.vec(*a) + B.vec(*ab) * t)
+        dist = _norm(B, d)
+        q, normal, depth, hit = _push_out(B, q, normal, depth, hit, r + th - dist, d * (1.0 / B.maximum(dist, 1e-12)))
+    if cfg.grid is not None:
+        dist, g = _grid_sample(B, cfg, arr.grid, q)
+        g = g * (1.0 / B.maximum(_norm(B, g), 1e-12))
+        q, normal, depth, hit = _push_out(B, q, normal, depth, hit, th - dist, g)
+    if friction_pass and cfg.friction > 0.0:
+        disp = q - to_head(B, Tp, x_prev)
+        tang = disp - normal * B.dot(disp, normal)
+        tlen = _norm(B, tang)
+        scale = B.minimum(cfg.friction * depth / B.maximum(tlen, 1e-12), 1.0)
+        q = B.select(hit, q - tang * scale, q)
+    return to_world(B, Tc, q)
+
+
+def _collide_body(B, cfg, x, x_prev, friction_pass):
+    """Point ``x`` pushed above the body plane (world frame), with friction if asked."""
+    nrm, offset, mu = cfg.body
+    n = B.vec(*nrm)
+    depth = cfg.thickness + offset - B.dot(x, n)
+    inside = depth > 0.0
+    q = B.select(inside, x + n * depth, x)
+    if friction_pass and mu > 0.0:
+        disp = q - x_prev
+        tang = disp - n * B.dot(disp, n)
+        scale = B.minimum(mu * depth / B.maximum(_norm(B, tang), 1e-12), 1.0)
+        q = B.select(inside, q - tang * scale, q)
+    return q
+
+
+def _contacts(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass):
+    if _has_head_colliders(cfg):
+        x = _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass)
+    if "body" in cfg.terms:
+        x = _collide_body(B, cfg, x, x_prev, friction_pass)
+    return x
+
+
+def _has_head_colliders(cfg) -> bool:
+    return "collision" in cfg.terms and bool(cfg.spheres or cfg.capsules or cfg.grid is not None)
+
+
+def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
+    """Final root → tip pass: each particle at exactly its rest distance from its parent.
+
+    Contacts are resolved per particle inside the pass and the particle is put back on the
+    sphere of radius L around its parent, so the segment length stays exact and the remaining
+    penetration is second order (Müller et al. 2012, without the velocity correction).
+    """
+    cfg.trace_log.append("ftl")
+    contacts = _has_head_colliders(cfg) or "body" in cfg.terms
+    for j in range(1, cfg.n):
+        if _is_const(arr.w[j], 0.0):
+            continue
+        L = arr.seg[j - 1]
+        new = _rescale(B, p[j - 1], p[j], L)
+        if contacts:
+            new = _rescale(B, p[j - 1], _contacts(B, cfg, arr, new, xs[j], Tp, Tc, True), L)
+        p[j] = new if _is_const(arr.w[j], 1.0) else B.select(arr.w[j] == 0, p[j], new)
+
+
+def _rescale(B, parent, x, L):
+    d = x - parent
+    return parent + d * (L / B.maximum(_norm(B, d), 1e-12))
+
+
+# ---------------------------------------------------------------- the frame
+
+
+def substep(B, cfg: FrameConfig, arr: Arrays, xs: list, vs: list, Tp, Tc, wind, time, h):
+    """One semi-implicit Euler step of length h (s) from transform Tp to Tc; returns (xs, vs)."""
+    n, t = cfg.n, cfg.terms
+    p = list(xs)
+    new_v = list(vs)
+    for j in range(n):
+        target = None
+        if not _is_const(arr.w[j], 1.0):
+            target = to_world(B, Tc, arr.rest[j])  # pinned: follow the head
+        if _is_const(arr.w[j], 0.0):
+            p[j] = target
+            continue
+        v = _predict_velocity(B, cfg, arr, j, xs[j], vs[j], Tp, Tc, wind, time, h)
+        new_v[j] = v
+        p[j] = xs[j] + v * h
+        if target is not None:
+            p[j] = B.select(arr.w[j] == 0, target, p[j])
+
+    zero = 0.0 * xs[0][0]
+    lam_s = [None if cfg.stretch_compliance == 0.0 else zero for _ in range(n - 1)]
+    lam_b = [zero for _ in range(max(n - 2, 0))]
+    lam_g = [B.vec(zero, zero, zero) for _ in range(len(cfg.shape_compliance))]
+    ftl = "stretch" in t and cfg.ftl
+    contacts = _has_head_colliders(cfg) or "body" in t
+    for it in range(cfg.iterations):
+        last = it == cfg.iterations - 1
+        if "stretch" in t:
+            _project_stretch(B, cfg, arr, p, lam_s, h)
+        if "bending" in t:
+            _project_bending(B, cfg, arr, p, lam_b, h)
+        if "shape" in t:
+            _project_shape(B, cfg, arr, p, lam_g, Tc, h)
+        if "stretch" in t and cfg.lra:
+            _project_lra(B, cfg, arr, p)
+        if contacts:
+            cfg.trace_log.extend(n_ for n_ in ("collision", "body") if n_ in t)
+            for j in range(n):
+                if not _is_const(arr.w[j], 0.0):
+                    p[j] = _contacts(B, cfg, arr, p[j], xs[j], Tp, Tc, last and not ftl)
+    if ftl:
+        _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc)
+
+    inv_h = 1.0 / h
+    for j in range(n):
+        v = (p[j] - xs[j]) * inv_h
+        if cfg.max_speed > 0.0:
+            speed = _norm(B, v)
+            v = B.select(speed > cfg.max_speed, v * (cfg.max_speed / B.maximum(speed, 1e-12)), v)
+        new_v[j] = v
+    return p, new_v
+
+
+def frame(B, cfg: FrameConfig, arr: Arrays, xs: list, vs: list, rows: list, dt: float):
+    """``cfg.substeps`` substeps over one frame of ``dt`` s; ``rows[s] = (T, wind, time)``, s = 0…S."""
+    h = dt / cfg.substeps
+    for s in range(1, cfg.substeps + 1):
+        Tp, Tc = rows[s - 1][0], rows[s][0]
+        xs, vs = substep(B, cfg, arr, xs, vs, Tp, Tc, rows[s][1], rows[s][2], h)
+    return xs, vs
