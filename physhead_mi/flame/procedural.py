@@ -22,15 +22,15 @@ from functools import lru_cache
 
 import numpy as np
 
-N_COLS = 84                      # columns around the head (even: mirror symmetric in x)
-N_ROWS = 60                      # skin rings below the top pole
+N_COLS = 80                      # columns around the head (even: mirror symmetric in x)
+N_ROWS = 64                      # skin rings below the top pole
 EYE_ROWS, EYE_COLS = 10, 16      # eyeball lat-long resolution (rings between the poles)
 EYE_RADIUS = 0.0125              # m
 N_SHAPE_MAX, N_EXPR_MAX = 300, 100
 SEED = 20260613                  # fixes the generated components (deterministic)
 
-SKULL_CENTER = np.array([0.0, 0.025, -0.012])
-SKULL_AXES = np.array([0.076, 0.108, 0.098])   # half-axes x, y, z (m)
+SKULL_CENTER = np.array([0.0, 0.028, -0.012])
+SKULL_AXES = np.array([0.077, 0.104, 0.098])   # half-axes x, y, z (m)
 NECK_CENTER_Z, NECK_RADII = -0.02, np.array([0.055, 0.058])
 NECK_BOTTOM_Y = -0.20
 MOUTH_Y, MOUTH_HALF_WIDTH = -0.040, 0.023
@@ -98,6 +98,7 @@ def _skull_point(theta, phi):
     z = z + 0.016 * front * lower                       # muzzle forward
     y = y - 0.012 * front * smoothstep(np.radians(110), np.radians(150), theta)  # longer chin
     x = x * (1.0 - 0.12 * smoothstep(np.radians(100), np.radians(150), theta))   # jaw taper
+    x = x * (1.0 + 0.07 * smoothstep(np.radians(70), np.radians(25), theta))     # broad crown
     return np.stack([x, y, z], axis=-1) + SKULL_CENTER
 
 
@@ -131,10 +132,10 @@ def _front(p):
 
 def _eye_almond(p, side):
     """1 inside the eye opening of one eye (side = ±1), smooth falloff at the lid margin."""
-    dx = (p[:, 0] - side * EYE_X) / 0.0145
-    dy = (p[:, 1] - EYE_Y - 0.0015 * (p[:, 0] * side - EYE_X) / 0.0145) / 0.0068
+    dx = (p[:, 0] - side * EYE_X) / 0.016
+    dy = (p[:, 1] - EYE_Y - 0.0015 * (p[:, 0] * side - EYE_X) / 0.016) / 0.0075
     rho = np.sqrt(dx * dx + dy * dy)
-    return smoothstep(1.0, 0.55, rho) * _front(p)
+    return smoothstep(1.0, 0.7, rho) * _front(p)
 
 
 def feature_offsets(p: np.ndarray) -> dict[str, np.ndarray]:
@@ -144,9 +145,9 @@ def feature_offsets(p: np.ndarray) -> dict[str, np.ndarray]:
     ez = np.array([0.0, 0.0, 1.0])
     out = {}
     # nose: a ridge that grows from the bridge to the tip, then the base and the wings
-    ridge_t = smoothstep(0.036, -0.006, y)
-    ridge = (0.004 + 0.022 * ridge_t) * smoothstep(-0.024, -0.008, y)
-    sig_x = 0.0065 + 0.006 * ridge_t
+    ridge_t = smoothstep(0.04, -0.006, y)
+    ridge = (0.005 + 0.022 * ridge_t) * smoothstep(-0.022, -0.008, y)
+    sig_x = 0.006 + 0.005 * ridge_t
     nose = ridge * np.exp(-0.5 * (x / sig_x) ** 2) * smoothstep(0.045, 0.032, y)
     wings = 0.006 * _mirror(lambda q: gauss(q, [0.015, -0.012, 0], [0.006, 0.006, np.inf]), p)
     out["nose"] = (nose + wings)[:, None] * front[:, None] * ez
@@ -279,10 +280,11 @@ def _skin_weights(v: np.ndarray, skin: slice, slit_upper, slit_lower) -> np.ndar
     head = smoothstep(-0.055, 0.01, y + 0.085 + 0.25 * z)        # tilted head/neck boundary
     z_m = 0.09
     d = (MOUTH_Y + (z_m - z) * 0.30) - y                        # > 0 below the mouth-hinge line
-    width = 0.0016 + 0.45 * np.maximum(np.abs(x) - MOUTH_HALF_WIDTH, 0.0)
+    width = 0.0016 + 0.30 * np.maximum(np.abs(x) - 0.5 * MOUTH_HALF_WIDTH, 0.0)
     jaw = smoothstep(-width, width, d) * smoothstep(-0.03, 0.005, z - HINGE[2])
     jaw[slit_upper] = 0.0
-    jaw[slit_lower] = 1.0
+    # the lower lip follows the jaw fully at the centre, less towards the corners (an oval opening)
+    jaw[slit_lower] = smoothstep(1.1 * MOUTH_HALF_WIDTH, 0.25 * MOUTH_HALF_WIDTH, np.abs(x[slit_lower]))
     w = np.zeros((len(v), 5))
     w[:, 0] = 1.0 - head
     w[:, 2] = head * jaw
