@@ -1,0 +1,236 @@
+"""Exact per-hit Gaussian evaluation for the ``gaussian_splat`` integrator (Dr.Jit, differentiable).
+
+:func:`build_pack` gathers every Gaussian shape of a scene into one structure-of-arrays
+:class:`SplatPack` (global index = shape offset + Gaussian index), computed from the shapes' own
+parameter arrays (``data``, ``opacities``, ``sh_coeffs``) and, for shapes with the footprint
+filter, from the sensor being rendered. :func:`peak_eval` evaluates a Gaussian at its peak
+response along a ray in the Gaussian's local frame (3D Gaussian Ray Tracing):
+
+    o_l = diag(1/σ′) Rᵀ (o − μ),  d_l = diag(1/σ′) Rᵀ d,
+    t*  = −(o_l · d_l) / (d_l · d_l),   m² = |o_l + t* d_l|²,   G = exp(−m²/2)
+
+(no world covariance is formed or inverted). The footprint filter widens σ to
+σ′ = sqrt(σ² + s²) (s = ``footprint_scale`` pixels at the Gaussian's distance) and scales the
+opacity by the ratio of the projected (2D) Gaussian areas seen along the ray,
+
+    κ = sqrt(det Σ⊥ / det Σ′⊥) = (Π σ / Π σ′) · |diag(1/σ) Rᵀ d| / |d_l|,
+
+using det Σ⊥ = det Σ · dᵀ Σ⁻¹ d; for a hair segment seen from the side this is σ/σ′ of the
+thin axis (the rule of the issue), for a disc seen face-on it is 1. α = min(opacity · κ · G, 0.99).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .proxy import FACES_PER_GAUSSIAN, face_normals_local
+
+ALPHA_MAX = 0.99
+
+
+class SplatSceneError(ValueError):
+    """A scene the integrator cannot render (no Gaussian shapes, mixed colour spaces, …)."""
+
+
+def gaussian_shapes(scene) -> list:
+    """The scene's shapes made by the ``gaussians`` plugin, in scene order."""
+    return [s for s in scene.shapes() if getattr(s, "is_gaussian_shape", False)]
+
+
+def pixel_angle(sensor) -> float:
+    """Angle (radians) one pixel subtends at the centre of a perspective sensor."""
+    import mitsuba as mi
+
+    params = mi.traverse(sensor)
+    if "x_fov" not in params:
+        raise SplatSceneError(f"footprint_filter needs a perspective sensor (with x_fov); "
+                              f"got {type(sensor).__name__}")
+    fov = float(np.asarray(params["x_fov"]).reshape(-1)[0])
+    width = sensor.film().crop_size()[0]
+    return 2.0 * np.tan(np.radians(fov) / 2.0) / width
+
+
+def sensor_origin(sensor):
+    import mitsuba as mi
+
+    m = np.asarray(sensor.world_transform().matrix.numpy()).reshape(-1, 4, 4)[0]
+    return mi.ScalarPoint3f(*[float(v) for v in m[:3, 3]])
+
+
+@dataclass
+class SplatPack:
+    """All Gaussians of a scene, structure of arrays (each ``mi.Float [N_total]``)."""
+
+    mu: list            # 3 arrays, metres
+    q: list             # 4 arrays, unit quaternion x, y, z, w
+    inv_sf: list        # 3 arrays, 1/σ′ (filtered; = 1/σ without the filter)
+    inv_s: list         # 3 arrays, 1/σ (only used when `filtered`)
+    opacity: object     # opacity · Π σ/σ′
+    sh: list            # K_max · 3 arrays, coefficient-major, zero-padded
+    inv_h: list         # 3 arrays, 1 / hull half-axes (entry test; detached)
+    offsets: list = field(default_factory=list)   # first global index of each shape
+    counts: list = field(default_factory=list)
+    extents: list = field(default_factory=list)
+    sh_degree: int = 0
+    filtered: bool = False
+
+    def leaves(self) -> list:
+        """The differentiable arrays (the order :meth:`with_leaves` expects)."""
+        return [*self.mu, *self.q, *self.inv_sf, *self.inv_s, self.opacity, *self.sh]
+
+    def with_leaves(self, arrays: list) -> "SplatPack":
+        it = iter(arrays)
+        take = lambda n: [next(it) for _ in range(n)]  # noqa: E731
+        return SplatPack(mu=take(3), q=take(4), inv_sf=take(3), inv_s=take(3),
+                         opacity=next(it), sh=take(len(self.sh)), inv_h=self.inv_h,
+                         offsets=self.offsets, counts=self.counts, extents=self.extents,
+                         sh_degree=self.sh_degree, filtered=self.filtered)
+
+
+def _shape_arrays(shape, sensor, k_max: int):
+    import drjit as dr
+    import mitsuba as mi
+
+    n = shape.count
+    idx = dr.arange(mi.UInt32, n)
+    col = lambda arr, stride, j: dr.gather(mi.Float, arr, idx * stride + j)  # noqa: E731
+    mu = [col(shape.data, 10, j) for j in range(3)]
+    s = [col(shape.data, 10, 3 + j) for j in range(3)]
+    q = [col(shape.data, 10, 6 + j) for j in range(4)]
+    qn = dr.rsqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    q = [c * qn for c in q]
+    opacity = mi.Float(shape.opacities)
+    if shape.footprint_filter:
+        o = sensor_origin(sensor)
+        dist = dr.detach(dr.sqrt(sum(dr.square(mu[j] - o[j]) for j in range(3))))
+        s_px = shape.footprint_scale * pixel_angle(sensor) * dist
+        if shape.ensure_footprint(s_px):
+            shape._hulls_changed = True
+        sf = [dr.sqrt(dr.square(c) + dr.square(s_px)) for c in s]
+        opacity = opacity * (s[0] / sf[0]) * (s[1] / sf[1]) * (s[2] / sf[2])
+        fp = shape.proxy_footprint
+    else:
+        sf, fp = s, None
+    k = (shape.sh_degree + 1) ** 2
+    sh = [col(shape.sh_coeffs, 3 * k, j) for j in range(3 * k)]
+    sh += [dr.zeros(mi.Float, n) for _ in range(3 * (k_max - k))]
+    sd = [dr.detach(c) for c in s]
+    if fp is not None:
+        sd = [dr.sqrt(dr.square(c) + dr.square(fp)) for c in sd]
+    inv_h = [dr.rcp(c * shape.extent) for c in sd]
+    return dict(mu=mu, q=q, inv_sf=[dr.rcp(c) for c in sf], inv_s=[dr.rcp(c) for c in s],
+                opacity=opacity, sh=sh, inv_h=inv_h)
+
+
+def build_pack(scene, sensor) -> SplatPack:
+    """One :class:`SplatPack` for every Gaussian shape of ``scene`` (differentiable where
+    gradients are enabled on the shapes' parameters and not suspended)."""
+    import drjit as dr
+
+    shapes = gaussian_shapes(scene)
+    if not shapes:
+        raise SplatSceneError("gaussian_splat: the scene holds no 'gaussians' shape")
+    k_max = max((s.sh_degree + 1) ** 2 for s in shapes)
+    per = [_shape_arrays(s, sensor, k_max) for s in shapes]
+    if any(getattr(s, "_hulls_changed", False) for s in shapes):
+        scene.parameters_changed([])  # hulls grew for this sensor's footprint: rebuild the BVH
+        for s in shapes:
+            s._hulls_changed = False
+    cat = (lambda xs: xs[0]) if len(per) == 1 else dr.concat
+
+    def join(key):
+        first = per[0][key]
+        if isinstance(first, list):
+            return [cat([p[key][j] for p in per]) for j in range(len(first))]
+        return cat([p[key] for p in per])
+
+    offsets = list(np.cumsum([0] + [s.count for s in shapes])[:-1].astype(int))
+    return SplatPack(mu=join("mu"), q=join("q"), inv_sf=join("inv_sf"), inv_s=join("inv_s"),
+                     opacity=join("opacity"), sh=join("sh"), inv_h=join("inv_h"),
+                     offsets=offsets, counts=[s.count for s in shapes],
+                     extents=[s.extent for s in shapes], sh_degree=int(np.sqrt(k_max)) - 1,
+                     filtered=any(s.footprint_filter for s in shapes))
+
+
+def _gather3(arrs, g, active):
+    import drjit as dr
+    import mitsuba as mi
+
+    return mi.Vector3f(*[dr.gather(mi.Float, a, g, active) for a in arrs])
+
+
+def rotation_t(pack: SplatPack, g, active):
+    """Rᵀ (world → local) of Gaussians ``g``."""
+    import drjit as dr
+    import mitsuba as mi
+
+    q = mi.Quaternion4f(*[dr.gather(mi.Float, a, g, active) for a in pack.q])
+    return dr.quat_to_matrix(mi.Matrix3f, q).T
+
+
+def peak_eval(pack: SplatPack, g, o, d, active):
+    """Evaluate Gaussians ``g`` along rays ``o + t d`` (``d`` unit) at their peak.
+
+    Returns ``(t_peak, m2, alpha, rt_d)``: ``t_peak`` relative to ``o`` (metres), the squared
+    Mahalanobis distance of the peak, ``α = min(opacity·κ·G, 0.99)`` and ``Rᵀ d``. Put ``o`` near
+    the Gaussian (the hit point, or the peak itself) for float32 accuracy.
+    """
+    import drjit as dr
+
+    rt = rotation_t(pack, g, active)
+    mu = _gather3(pack.mu, g, active)
+    inv_sf = _gather3(pack.inv_sf, g, active)
+    rt_d = rt @ d
+    dl = rt_d * inv_sf
+    ol = (rt @ (o - mu)) * inv_sf
+    dd = dr.dot(dl, dl)
+    t = -dr.dot(ol, dl) / dd
+    pl = dr.fma(dl, t, ol)
+    m2 = dr.dot(pl, pl)
+    opacity = dr.gather(type(t), pack.opacity, g, active)
+    if pack.filtered:
+        du = rt_d * _gather3(pack.inv_s, g, active)
+        opacity = opacity * dr.sqrt(dr.dot(du, du) / dd)
+    alpha = dr.minimum(opacity * dr.exp(-0.5 * m2), ALPHA_MAX)
+    return t, m2, alpha, rt_d
+
+
+def is_entry(pack: SplatPack, g, face, rt_d, active):
+    """True where the hull face ``face`` (0..19) of Gaussian ``g`` is entered (n · d < 0)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    normals = face_normals_local()
+    nf = mi.Vector3f(*[dr.gather(mi.Float, mi.Float(normals[:, j]), face, active)
+                       for j in range(3)])
+    return dr.dot(nf, rt_d * _gather3(pack.inv_h, g, active)) < 0
+
+
+def sh_colour(pack: SplatPack, g, d, active):
+    """3DGS colour of Gaussians ``g`` seen along unit ``d`` (``mi.Color3f``)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from .sh import eval_sh
+
+    k = (pack.sh_degree + 1) ** 2
+    coeffs = [mi.Color3f(*[dr.gather(mi.Float, pack.sh[3 * i + c], g, active) for c in range(3)])
+              for i in range(k)]
+    return eval_sh(d, coeffs, pack.sh_degree)
+
+
+def shape_index(pack: SplatPack, g):
+    """Index (into :func:`gaussian_shapes`) of the shape holding global Gaussian ``g``."""
+    import drjit as dr
+    import mitsuba as mi
+
+    out = mi.UInt32(0)
+    for k, off in enumerate(pack.offsets[1:], start=1):
+        out = dr.select(g >= off, mi.UInt32(k), out)
+    return out
+
+
+def faces_per_gaussian() -> int:
+    return FACES_PER_GAUSSIAN

@@ -1,0 +1,432 @@
+"""The ``gaussian_splat`` integrator: exact, peak-ordered Gaussian splatting by ray tracing.
+
+.. _integrator-gaussian_splat:
+
+Gaussian splatting (:monosp:`gaussian_splat`)
+---------------------------------------------
+
+.. pluginparameters::
+
+ * - max_hits
+   - |int|
+   - Most proxy hits (loop iterations) per ray. (Default: 512)
+ * - min_transmittance
+   - |float|
+   - A ray stops once its transmittance falls below this. (Default: 1e-3)
+ * - buffer_size
+   - |int|
+   - K, the hits a ray keeps pending, sorted by peak t (1..16). (Default: 8)
+ * - background
+   - |color|
+   - Linear RGB behind the Gaussians when the scene has no environment emitter. (Default: 0)
+ * - aovs
+   - |bool|
+   - Also output ``alpha``, ``depth`` (expected peak distance, m, normalised by alpha) and
+     ``coverage_<shape id>`` per Gaussian shape. (Default: false)
+
+Per ray: the scene's ``gaussians`` shapes are intersected through their triangle hulls; each
+hull entry gives one Gaussian, evaluated exactly at its peak response along the ray from the
+shape's own parameters (``physhead_mi.gaussians.splat``), α = min(opacity·G, 0.99). Hits arrive
+in hull-entry order; a buffer of K pending hits sorted by peak t composites a hit once the next
+hull entry lies beyond its peak (no later hit can peak earlier), so the order is exact while the
+buffer does not overflow (overflows per ray of the last primal pass:
+``self.last_overflows``). Rays continue from just past the hit, skipping a re-hit of the Gaussian just entered
+and hull exits. Colours: SH degree 0–3 (3DGS convention); shapes with ``srgb=true`` are
+composited in sRGB and converted to linear (differentiated through). Other shapes are opaque
+black occluders.
+
+Differentiable (forward and reverse) w.r.t. every ``<id>.data``, ``<id>.opacities`` and
+``<id>.sh_coeffs``, by replaying the traversal (radiative-backpropagation style).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+
+from physhead_mi.gaussians import splat
+from physhead_mi.props import Param, read_props
+
+PLUGIN_NAME = "gaussian_splat"
+
+PARAMS = (
+    Param("max_hits", 512, "most hits per ray", low=1, high=1 << 20, convert=int),
+    Param("min_transmittance", 1e-3, "stop below this transmittance", low=0.0, high=1.0,
+          convert=float),
+    Param("buffer_size", 8, "pending hits per ray", low=1, high=16, convert=int),
+    Param("background", None, "linear RGB background"),
+    Param("aovs", False, "alpha, depth, per-shape coverage AOVs", convert=bool),
+)
+
+
+@dataclass
+class SplatLoopState:
+    """What flows through the traversal loop (one lane per ray)."""
+
+    t_off: mi.Float = None      # distance of the traversal origin from the camera along d
+    prev_g: mi.UInt32 = None    # Gaussian entered last (a re-hit of it is skipped)
+    T: mi.Float = None          # transmittance
+    acc: list = None            # channel accumulators (primal) / remaining radiance (replay)
+    dacc: list = None           # forward-mode tangents (replay, forward mode only)
+    slot_t: list = None         # K pending peaks (global t, +inf = empty), sorted
+    slot_g: list = None         # K pending Gaussians
+    slot_a: list = None         # K pending alphas
+    n_iter: mi.UInt32 = None
+    n_overflow: mi.UInt32 = None
+    active: mi.Bool = None
+
+    DRJIT_STRUCT = {"t_off": mi.Float, "prev_g": mi.UInt32, "T": mi.Float, "acc": list,
+                    "dacc": list, "slot_t": list, "slot_g": list, "slot_a": list,
+                    "n_iter": mi.UInt32, "n_overflow": mi.UInt32, "active": mi.Bool}
+
+
+INF = float("inf")
+NUDGE = 2.0 ** -22  # relative: a few ulps of the coordinates, not a metric offset
+
+
+class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
+    __doc__ = __doc__
+
+    def __init__(self, props):
+        cfg = read_props(props, PLUGIN_NAME, PARAMS)
+        super().__init__(props)
+        self.max_hits = cfg["max_hits"]
+        self.min_transmittance = cfg["min_transmittance"]
+        self.buffer_size = cfg["buffer_size"]
+        bg = cfg["background"]
+        self.background = [0.0, 0.0, 0.0] if bg is None else [float(bg[i]) for i in range(3)]
+        self.use_aovs = cfg["aovs"]
+        self._scene = None
+        self._sensor = None
+        self.last_overflows = None
+
+    # ------------------------------------------------------- render entry
+    def _remember(self, scene, sensor):
+        self._scene = scene
+        self._sensor = scene.sensors()[sensor] if isinstance(sensor, int) else sensor
+
+    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        self._remember(scene, sensor)
+        return super().render(scene, sensor, seed, spp, develop, evaluate)
+
+    def render_forward(self, scene, params, sensor=0, seed=0, spp=0):
+        self._remember(scene, sensor)
+        return super().render_forward(scene, params, sensor, seed, spp)
+
+    def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0):
+        self._remember(scene, sensor)
+        return super().render_backward(scene, params, grad_in, sensor, seed, spp)
+
+    def aov_names(self):
+        if not self.use_aovs:
+            return []
+        shapes = splat.gaussian_shapes(self._scene) if self._scene is not None else []
+        return ["alpha", "depth"] + [f"coverage_{s.id()}" for s in shapes]
+
+    # ------------------------------------------------------------- helpers
+    def _srgb(self, scene) -> bool:
+        flags = {bool(s.srgb) for s in splat.gaussian_shapes(scene)}
+        if len(flags) > 1:
+            raise splat.SplatSceneError("gaussian_splat: all Gaussian shapes of a scene must "
+                                        "agree on 'srgb' (composited in one colour space)")
+        return flags.pop()
+
+    def _background(self, scene, ray, srgb):
+        env = scene.environment()
+        if env is not None:
+            si = dr.zeros(mi.SurfaceInteraction3f)
+            si.wi = -ray.d
+            bg = mi.Color3f(env.eval(si))
+        else:
+            bg = mi.Color3f(*self.background)
+        return mi.math.linear_to_srgb(bg) if srgb else bg
+
+    def _values(self, pack, g, t, colour, n_shapes):
+        """Channels a hit adds (weighted by T·α): rgb, alpha, depth, coverage per shape."""
+        vals = [colour.x, colour.y, colour.z, mi.Float(1.0), t]
+        if n_shapes > 1 or self.use_aovs:
+            k = splat.shape_index(pack, g)
+            vals += [dr.select(k == i, 1.0, 0.0) for i in range(n_shapes)]
+        return vals
+
+    # ------------------------------------------------------------ composite
+    def _composite(self, st, pack, o, d, t_slot, g, a_slot, mask, mode, lo_sum, n_shapes):
+        """Composite one pending hit into ``st`` where ``mask``; replay modes add to ``lo_sum``."""
+        primal = mode == dr.ADMode.Primal
+        mask = mask & (st.T >= self.min_transmittance)
+        with dr.resume_grad(when=not primal):
+            if primal:
+                alpha, t = a_slot, t_slot
+            else:
+                t_rel, _, alpha, _ = splat.peak_eval(pack, g, o + d * dr.detach(t_slot), d, mask)
+                t = t_slot + t_rel
+            colour = splat.sh_colour(pack, g, d, mask)
+            w = dr.detach(st.T) * alpha
+            vals = self._values(pack, g, t, colour, n_shapes)
+            le = [w * v for v in vals]
+            if primal:
+                st.acc = [dr.select(mask, a + e, a) for a, e in zip(st.acc, le)]
+            else:
+                trans = 1.0 - alpha
+                rem = [dr.select(mask, a - dr.detach(e), a) for a, e in zip(st.acc, le)]
+                st.acc = rem
+                ratio = trans / dr.detach(trans)
+                for i, (e, r) in enumerate(zip(le, rem)):
+                    lo_sum[i] = lo_sum[i] + dr.select(mask, e + r * ratio, 0.0)
+        st.T = dr.select(mask, st.T * (1.0 - dr.detach(alpha)), st.T)
+
+    def _flush_prefix(self, st, pack, o, d, t_limit, mode, lo_sum, n_shapes):
+        """Composite (in order) pending hits with peak ≤ ``t_limit``; shift the rest forward."""
+        k_buf = self.buffer_size
+        take = [(st.slot_t[i] < INF) & (st.slot_t[i] <= t_limit)  # a prefix (slots are sorted)
+                for i in range(k_buf)]
+        for i in range(k_buf):
+            self._composite(st, pack, o, d, st.slot_t[i], st.slot_g[i], st.slot_a[i],
+                            take[i], mode, lo_sum, n_shapes)
+        count = mi.UInt32(0)
+        for i in range(k_buf):
+            count += dr.select(take[i], 1, 0)
+        new_t, new_g, new_a = [], [], []
+        for i in range(k_buf):
+            nt, ng, na = mi.Float(INF), mi.UInt32(0), mi.Float(0)
+            for c in range(k_buf - i):
+                sel = count == c
+                nt = dr.select(sel, st.slot_t[i + c], nt)
+                ng = dr.select(sel, st.slot_g[i + c], ng)
+                na = dr.select(sel, st.slot_a[i + c], na)
+            new_t.append(nt), new_g.append(ng), new_a.append(na)
+        st.slot_t, st.slot_g, st.slot_a = new_t, new_g, new_a
+
+    def _insert(self, st, pack, o, d, t_new, g_new, a_new, accept, mode, lo_sum, n_shapes):
+        """Insert a hit into the sorted buffer; when full, composite the earliest peak first."""
+        k_buf = self.buffer_size
+        full = accept & (st.slot_t[k_buf - 1] < INF)
+        st.n_overflow += dr.select(full, 1, 0)
+        new_first = full & (t_new <= st.slot_t[0])
+        # overflow: the earliest of (buffer, new) is composited now (counted: order may break)
+        self._composite(st, pack, o, d, t_new, g_new, a_new, new_first, mode, lo_sum, n_shapes)
+        pop = full & ~new_first
+        self._composite(st, pack, o, d, st.slot_t[0], st.slot_g[0], st.slot_a[0], pop, mode,
+                        lo_sum, n_shapes)
+        ins = accept & ~new_first
+        sl_t = [dr.select(pop, st.slot_t[i + 1] if i + 1 < k_buf else INF, st.slot_t[i])
+                for i in range(k_buf)]
+        sl_g = [dr.select(pop, st.slot_g[i + 1] if i + 1 < k_buf else 0, st.slot_g[i])
+                for i in range(k_buf)]
+        sl_a = [dr.select(pop, st.slot_a[i + 1] if i + 1 < k_buf else 0.0, st.slot_a[i])
+                for i in range(k_buf)]
+        pos = mi.UInt32(0)
+        for i in range(k_buf):
+            pos += dr.select(sl_t[i] <= t_new, 1, 0)
+        out_t, out_g, out_a = [], [], []
+        for i in range(k_buf):
+            here, after = ins & (pos == i), ins & (pos < i)
+            out_t.append(dr.select(here, t_new, dr.select(after, sl_t[i - 1] if i else INF, sl_t[i])))
+            out_g.append(dr.select(here, g_new, dr.select(after, sl_g[i - 1] if i else 0, sl_g[i])))
+            out_a.append(dr.select(here, a_new, dr.select(after, sl_a[i - 1] if i else 0.0, sl_a[i])))
+        st.slot_t, st.slot_g, st.slot_a = out_t, out_g, out_a
+
+    def _emit(self, mode, lo_sum, dvec):
+        """Replay: push one iteration's differentiable contributions."""
+        if mode == dr.ADMode.Backward:
+            obj = mi.Float(0.0)
+            for lo, dv in zip(lo_sum, dvec):
+                obj += dv * lo
+            dr.backward_from(obj, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
+            return None
+        out = [mi.Float(0.0) for _ in lo_sum]
+        live = [i for i, lo in enumerate(lo_sum) if dr.grad_enabled(lo)]
+        if live:  # one traversal: edges are cleared after it
+            res = dr.forward_to(*[lo_sum[i] for i in live])
+            res = res if isinstance(res, (tuple, list)) else (res,)
+            for i, r in zip(live, res):
+                out[i] = mi.Float(r)
+        return out
+
+    # ---------------------------------------------------------------- loop
+    def _trace(self, scene, pack, shapes, ray, mode, acc0, dvec, active):
+        primal = mode == dr.ADMode.Primal
+        k_buf = self.buffer_size
+        n_shapes = len(shapes)
+        n_ch = 5 + (n_shapes if (n_shapes > 1 or self.use_aovs) else 0)
+        o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
+        omax = dr.max(dr.abs(o))
+        ptrs = [mi.ShapePtr(s) for s in shapes]
+        ext2 = [e * e for e in pack.extents]
+        fpg = splat.faces_per_gaussian()
+        st = SplatLoopState(
+            t_off=mi.Float(0.0), prev_g=mi.UInt32(0xFFFFFFFF), T=mi.Float(1.0),
+            acc=[mi.Float(a) for a in acc0],
+            dacc=[mi.Float(0.0) for _ in range(n_ch)] if mode == dr.ADMode.Forward else [],
+            slot_t=[mi.Float(INF) for _ in range(k_buf)],
+            slot_g=[mi.UInt32(0) for _ in range(k_buf)],
+            slot_a=[mi.Float(0.0) for _ in range(k_buf)],
+            n_iter=mi.UInt32(0), n_overflow=mi.UInt32(0), active=mi.Bool(active))
+
+        def cond(st):
+            return st.active
+
+        def body(st):
+            lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
+            # ----------------------------- next hull crossing
+            r = mi.Ray3f(o + d * st.t_off, d)
+            pi = scene.ray_intersect_preliminary(r, coherent=False, active=st.active)
+            hit = st.active & pi.is_valid()
+            t_hit = dr.select(hit, st.t_off + pi.t, INF)
+            # ----------------------------- composite what peaks before it
+            self._flush_prefix(st, pack, o, d, t_hit, mode, lo_sum, n_shapes)
+            # ----------------------------- which Gaussian, entry or exit
+            off, is_g, e2 = mi.UInt32(0), mi.Bool(False), mi.Float(0.0)
+            for ptr, base, x2 in zip(ptrs, pack.offsets, ext2):
+                sel = pi.shape == ptr
+                off, is_g, e2 = dr.select(sel, base, off), is_g | sel, dr.select(sel, x2, e2)
+            is_g &= hit
+            g = off + pi.prim_index // fpg
+            face = pi.prim_index % fpg
+            p_hit = o + d * t_hit
+            t_rel, m2, alpha, rt_d = splat.peak_eval(pack, g, dr.select(is_g, p_hit, o), d, is_g)
+            entry = is_g & splat.is_entry(pack, g, face, rt_d, is_g)
+            accept = entry & (g != st.prev_g) & (m2 <= e2) & (alpha > 0)
+            st.prev_g = dr.select(entry, g, st.prev_g)
+            t_peak = t_hit + dr.maximum(t_rel, 0.0)
+            self._insert(st, pack, o, d, t_peak, g, alpha, accept, mode, lo_sum, n_shapes)
+            # ----------------------------- other shapes are opaque occluders
+            st.T = dr.select(hit & ~is_g, 0.0, st.T)
+            # ----------------------------- replay: push gradients of this iteration
+            if not primal:
+                with dr.resume_grad():
+                    res = self._emit(mode, lo_sum, dvec)
+                if res is not None:
+                    st.dacc = [a + r_ for a, r_ in zip(st.dacc, res)]
+            # ----------------------------- continue just past the hit
+            st.t_off = dr.select(hit, t_hit + NUDGE * (omax + t_hit), st.t_off)
+            st.n_iter += 1
+            st.active = hit & (st.T >= self.min_transmittance) & (st.n_iter < self.max_hits)
+            return (st,)
+
+        (st,) = dr.while_loop(state=(st,), cond=cond, body=body,
+                              max_iterations=-1,  # replay: the loop state carries no AD
+                              label=f"gaussian_splat ({mode.name})")
+        # ----------------------------- flush what is left, in order
+        lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
+        self._flush_prefix(st, pack, o, d, mi.Float(INF), mode, lo_sum, n_shapes)
+        if not primal:
+            with dr.resume_grad():
+                res = self._emit(mode, lo_sum, dvec)
+            if res is not None:
+                st.dacc = [a + r_ for a, r_ in zip(st.dacc, res)]
+        return st
+
+    # -------------------------------------------------------------- sample
+    def sample(self, mode, scene, sampler, ray, δL=None, state_in=None, active=True,
+               δaovs=None, **kwargs):
+        primal = mode == dr.ADMode.Primal
+        ray = mi.Ray3f(dr.detach(ray))
+        active = mi.Bool(active)
+        shapes = splat.gaussian_shapes(scene)
+        srgb = self._srgb(scene)
+        with dr.resume_grad(when=not primal):
+            pack = splat.build_pack(scene, self._sensor)
+        n_shapes = len(shapes)
+        n_ch = 5 + (n_shapes if (n_shapes > 1 or self.use_aovs) else 0)
+        bg = self._background(scene, ray, srgb)
+
+        if primal:
+            st = self._trace(scene, pack, shapes, ray, mode, [0.0] * n_ch, None, active)
+            self.last_overflows = st.n_overflow  # per ray; dr.sum() for the total
+            acc = list(st.acc)
+            for i in range(3):
+                acc[i] = acc[i] + st.T * bg[i]
+            return self._outputs(acc, srgb, n_shapes), acc[3] > 0, self._aovs(acc, n_shapes), acc
+
+        # ------------------------------- replay with the pack as a fresh leaf
+        leaves = pack.leaves()
+        leaf = [dr.detach(a) for a in leaves]
+        with dr.resume_grad():  # enable_grad is a no-op while gradients are suspended
+            dr.enable_grad(leaf)
+        if mode == dr.ADMode.Forward:
+            live = [i for i, a in enumerate(leaves) if dr.grad_enabled(a)]
+            if live:
+                with dr.resume_grad():
+                    tang = dr.forward_to(*[leaves[i] for i in live])
+                tang = tang if isinstance(tang, (tuple, list)) else (tang,)
+                with dr.resume_grad():
+                    for i, tg in zip(live, tang):
+                        dr.set_grad(leaf[i], tg)
+        lpack = pack.with_leaves(leaf)
+        acc0 = [mi.Float(a) for a in state_in]
+        dvec = None
+        if mode == dr.ADMode.Backward:
+            dvec = self._adjoint(δL, δaovs, acc0, srgb, n_ch, n_shapes)
+        st = self._trace(scene, lpack, shapes, ray, mode, acc0, dvec, active)
+        if mode == dr.ADMode.Backward:
+            dr.eval()
+            with dr.resume_grad():  # dr.grad reads zero while gradients are suspended
+                grads = [dr.grad(lf) for lf in leaf]
+                for a, gr in zip(leaves, grads):
+                    if dr.grad_enabled(a):
+                        dr.set_grad(a, gr)
+                        dr.enqueue(dr.ADMode.Backward, a)
+                dr.traverse(dr.ADMode.Backward)
+            return mi.Spectrum(0.0), True, [mi.Float(0.0)] * len(self.aov_names()), None
+        δ = self._tangent_outputs(st.dacc, acc0, srgb, n_shapes)
+        return δ[0], True, δ[1], None
+
+    # ----------------------------------------------------- output channels
+    def _outputs(self, acc, srgb, n_shapes):
+        rgb = mi.Color3f(acc[0], acc[1], acc[2])
+        return mi.Spectrum(mi.math.srgb_to_linear(rgb) if srgb else rgb)
+
+    def _aovs(self, acc, n_shapes):
+        if not self.use_aovs:
+            return []
+        a = acc[3]
+        depth = dr.select(a > 0, acc[4] / dr.maximum(a, 1e-12), 0.0)
+        return [a, depth] + list(acc[5:5 + n_shapes])
+
+    def _srgb_jacobian(self, acc):
+        """Diagonal of d srgb_to_linear / dx at the composited colour (AD of Mitsuba's own)."""
+        x = dr.detach(mi.Color3f(acc[0], acc[1], acc[2]))
+        with dr.resume_grad():
+            dr.enable_grad(x)
+            y = mi.math.srgb_to_linear(x)
+            dr.backward_from(y.x + y.y + y.z)  # the conversion is per channel
+            g = dr.grad(x)
+        return [dr.detach(g[c]) for c in range(3)]
+
+    def _adjoint(self, δL, δaovs, acc, srgb, n_ch, n_shapes):
+        """Per-channel weights δ of the composited channels (rgb in compositing space)."""
+        δ = [mi.Float(0.0) for _ in range(n_ch)]
+        dl = mi.Color3f(δL) if δL is not None else mi.Color3f(0.0)
+        jac = self._srgb_jacobian(acc) if srgb else [mi.Float(1.0)] * 3
+        for c in range(3):
+            δ[c] = dl[c] * jac[c]
+        if self.use_aovs and δaovs is not None:
+            a, dsum = acc[3], acc[4]
+            ainv = dr.select(a > 0, dr.rcp(dr.maximum(a, 1e-12)), 0.0)
+            δ[3] = δaovs[0] - δaovs[1] * dsum * ainv * ainv
+            δ[4] = δaovs[1] * ainv
+            for i in range(n_shapes):
+                δ[5 + i] = δaovs[2 + i]
+        return δ
+
+    def _tangent_outputs(self, dacc, acc, srgb, n_shapes):
+        jac = self._srgb_jacobian(acc) if srgb else [mi.Float(1.0)] * 3
+        rgb = mi.Spectrum(*[dacc[c] * jac[c] for c in range(3)])
+        aovs = []
+        if self.use_aovs:
+            a, dsum = acc[3], acc[4]
+            ainv = dr.select(a > 0, dr.rcp(dr.maximum(a, 1e-12)), 0.0)
+            aovs = [dacc[3], dacc[4] * ainv - dsum * dacc[3] * ainv * ainv] + \
+                list(dacc[5:5 + n_shapes])
+        return rgb, aovs
+
+    def to_string(self):
+        return (f"GaussianSplatIntegrator[max_hits={self.max_hits}, "
+                f"min_transmittance={self.min_transmittance}, buffer_size={self.buffer_size}, "
+                f"background={self.background}, aovs={self.use_aovs}]")
+
+
+mi.register_integrator(PLUGIN_NAME, lambda props: GaussianSplatIntegrator(props))
