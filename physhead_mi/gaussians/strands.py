@@ -1,0 +1,397 @@
+"""Strand-bound Gaussians: one thin Gaussian per strand segment, rebuilt from moved strands in one call.
+
+For strands ``[m, n, 3]`` (metres) segment ``j`` of strand ``i`` becomes Gaussian ``i·(n−1) + j``
+(strand-major, the order the integrator's curve proxy relies on):
+
+- mean  = the segment midpoint
+- local x axis (the long axis) = the segment direction; local y, z = the frame's N, B
+  (``frame="rmf"`` rotation-minimizing, or ``"tnb"`` Frenet; see :mod:`physhead_mi.hair.frames`)
+- scales = ``(max(c·L, thickness), thickness, thickness)``: L the segment length, c =
+  ``long_axis_factor`` (default ½), thin axes ``thickness`` (default 1e-4 m); a zero-length
+  segment becomes a sphere of radius ``thickness`` instead of a degenerate Gaussian
+- opacity 1; colour (+ SH) per strand or per segment (the optimized parameters)
+
+Why c = ½ (the "half segment length"): along a straight strand the Gaussians' summed density is
+``f(x) = Σ_k exp(−(x − kL)² / 2s²)``; by Poisson summation
+``f(x) = (s√(2π)/L) · [1 + 2 Σ_{q≥1} exp(−2π² q² s²/L²) cos(2π q x/L)]``.
+Its relative ripple ±2·exp(−2π² c²) is ±58 % (gaps) at c = ¼, ±8.6 % at c = 0.4, ±1.4 % at
+c = ½ and ±5·10⁻⁹ at c = 1; its mean level s√(2π)/L is 1.25 peaks at c = ½ and 2.5 (density
+doubled against c = ½) at c = 1 (the full segment length). c = ½ is the smallest round factor
+that is flat to within ±1.5 %; ``tests/test_strand_gaussians.py`` checks these numbers on the
+Gaussians this module builds.
+
+:func:`strand_geometry` is one Dr.Jit kernel (one thread per strand, the segments unrolled),
+wrapped in ``dr.freeze`` so an animation frame costs no Python tracing.
+:func:`strand_geometry_numpy` is the float64 NumPy reference (and the benchmark's peer).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .core import GaussianSet
+
+
+def dr_syntax(f):
+    """``dr.syntax`` applied at import (Dr.Jit itself is variant-free; Mitsuba is not touched)."""
+    import drjit as dr
+
+    return dr.syntax(f)
+
+SH_C0 = 0.28209479177387814            # Y_0^0: colour = 0.5 + SH_C0 · dc (3DGS convention)
+DEFAULT_THICKNESS = 1e-4               # metres (the paper's k)
+DEFAULT_LONG_AXIS_FACTOR = 0.5         # s = ½ · segment length (see the module docstring)
+DEFAULT_HAIR_COLOR = (0.08, 0.05, 0.03)  # linear RGB, dark brown
+EPS_LEN = 1e-12                        # metres: shorter segments have no direction
+EPS_TURN = 1e-6                        # |turn binormal| below this: Frenet frame undefined
+EPS_ORTHO = 1e-6
+FRAMES = ("rmf", "tnb")
+
+
+@dataclass
+class StrandGaussianConfig:
+    """Options of :func:`strand_gaussians` (scene keys of the ``strand_hair`` shape)."""
+
+    thickness: float = DEFAULT_THICKNESS
+    frame: str = "rmf"
+    long_axis_factor: float = DEFAULT_LONG_AXIS_FACTOR
+    sh_degree: int = 0
+
+    def __post_init__(self):
+        if self.frame not in FRAMES:
+            raise ValueError(f"frame={self.frame!r}: choose one of {', '.join(FRAMES)}")
+        if not self.thickness > 0:
+            raise ValueError(f"thickness={self.thickness!r} must be > 0 (metres)")
+        if not self.long_axis_factor > 0:
+            raise ValueError(f"long_axis_factor={self.long_axis_factor!r} must be > 0")
+        if self.sh_degree not in (0, 1, 2, 3):
+            raise ValueError(f"sh_degree={self.sh_degree!r}: choose 0, 1, 2 or 3")
+
+
+# ---------------------------------------------------------------------------------------------
+# public API
+
+def strand_gaussians(strands, thickness: float = DEFAULT_THICKNESS, frame: str = "rmf",
+                     colors=None, *, sh_degree: int = 0,
+                     long_axis_factor: float = DEFAULT_LONG_AXIS_FACTOR) -> GaussianSet:
+    """Gaussians ``[m·(n−1)]`` (Dr.Jit tensors) of strands ``[m, n, 3]`` metres.
+
+    ``colors``: linear RGB in [0, 1] — ``[3]`` (all), ``[m, 3]`` (per strand) or ``[m, n−1, 3]``
+    (per segment); default dark brown. SH coefficients beyond the DC term start at 0.
+    """
+    import mitsuba as mi
+
+    cfg = StrandGaussianConfig(thickness, frame, long_axis_factor, sh_degree)
+    flat, m, n = _flat_points(strands)
+    means, scales, quats = strand_geometry(flat, m, n, cfg.frame, cfg.long_axis_factor, cfg.thickness)
+    count = m * (n - 1)
+    sh = sh_from_colors(segment_colors(colors, m, n - 1), cfg.sh_degree)
+    return GaussianSet(means=means, scales=scales, quats=quats,
+                       opacities=mi.TensorXf(np.ones(count, np.float32)), sh=mi.TensorXf(sh))
+
+
+def strand_geometry(points, m: int, n: int, frame: str = "rmf",
+                    long_axis_factor: float = DEFAULT_LONG_AXIS_FACTOR,
+                    thickness: float = DEFAULT_THICKNESS):
+    """(means ``[N, 3]``, scales ``[N, 3]``, quats ``[N, 4]`` w first) as ``mi.TensorXf``, N = m·(n−1).
+
+    ``points``: ``mi.Float`` (or NumPy) of ``m·n·3`` values, strand-major. One frozen Dr.Jit call;
+    a new (m, n, frame, factor, thickness) combination traces once.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    if frame not in FRAMES:
+        raise ValueError(f"frame={frame!r}: choose one of {', '.join(FRAMES)}")
+    if n < 2 or m < 1:
+        raise ValueError(f"strand_geometry: need m >= 1 strands of n >= 2 points (m={m}, n={n})")
+    if not isinstance(points, mi.Float):
+        points = mi.Float(np.ascontiguousarray(points, np.float32).reshape(-1))
+    if dr.width(points) != m * n * 3:
+        raise ValueError(f"strand_geometry: {dr.width(points)} values for m={m}, n={n} (need m·n·3)")
+    means, scales, quats = _frozen_geometry()(points, m, n, frame, float(long_axis_factor),
+                                              float(thickness))
+    count = m * (n - 1)
+    return (mi.TensorXf(means, (count, 3)), mi.TensorXf(scales, (count, 3)),
+            mi.TensorXf(quats, (count, 4)))
+
+
+def segment_colors(colors, m: int, s: int) -> np.ndarray:
+    """Colours ``[m·s, 3]`` from ``None``, ``[3]``, ``[m, 3]`` or ``[m, s, 3]``."""
+    c = np.asarray(DEFAULT_HAIR_COLOR if colors is None else colors, np.float32)
+    if c.shape == (3,):
+        c = np.broadcast_to(c, (m, s, 3))
+    elif c.shape == (m, 3):
+        c = np.broadcast_to(c[:, None], (m, s, 3))
+    elif c.shape != (m, s, 3):
+        raise ValueError(f"colors has shape {c.shape}; expected (3,), ({m}, 3) per strand or "
+                         f"({m}, {s}, 3) per segment")
+    if not np.isfinite(c).all():
+        raise ValueError("colors contain NaN/inf")
+    return np.ascontiguousarray(c.reshape(m * s, 3))
+
+
+def sh_from_colors(colors: np.ndarray, sh_degree: int = 0) -> np.ndarray:
+    """``[N, 3]`` linear RGB → SH ``[N, K, 3]``, DC = (c − 0.5)/SH_C0, higher bands 0."""
+    k = (sh_degree + 1) ** 2
+    sh = np.zeros((len(colors), k, 3), np.float32)
+    sh[:, 0] = (np.asarray(colors, np.float32) - 0.5) / SH_C0
+    return sh
+
+
+def per_strand_to_segments(values: np.ndarray, s: int) -> np.ndarray:
+    """Repeat per-strand values ``[m, …]`` for the ``s`` segments of each strand → ``[m·s, …]``."""
+    return np.repeat(np.asarray(values), s, axis=0)
+
+
+def _flat_points(strands):
+    import mitsuba as mi
+
+    if isinstance(strands, mi.TensorXf):
+        shape = tuple(strands.shape)
+        if len(shape) != 3 or shape[2] != 3:
+            raise ValueError(f"strands tensor has shape {shape}, expected [m, n, 3]")
+        return strands.array, shape[0], shape[1]
+    a = np.asarray(strands if not hasattr(strands, "dense") else strands.dense(), np.float32)
+    if a.ndim != 3 or a.shape[2] != 3 or a.shape[1] < 2:
+        raise ValueError(f"strands has shape {a.shape}, expected [m, n >= 2, 3]")
+    if not np.isfinite(a).all():
+        raise ValueError("strands contain NaN/inf (clean them first: physhead_mi.hair.clean)")
+    return mi.Float(a.reshape(-1)), a.shape[0], a.shape[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# the Dr.Jit kernel (one thread per strand; Python loops below unroll over the segments)
+
+_FROZEN = {}
+
+
+def _frozen_geometry():
+    """The frozen kernel for the current variant (frozen functions are per backend)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    key = mi.variant()
+    if key not in _FROZEN:
+        _FROZEN[key] = dr.freeze(_geometry_kernel, warn_after=20)
+    return _FROZEN[key]
+
+
+@dr_syntax
+def _geometry_kernel(points, m: int, n: int, frame: str, factor: float, thickness: float):
+    """One thread per strand, a symbolic loop over its segments (one kernel, whatever n is).
+
+    Loop state: the previous segment's filled tangent, midpoint and normal (for the double
+    reflection) and the current segment's end points. Every output value is scattered inside
+    the loop: a scatter recorded once in a symbolic loop costs no extra kernel (unrolled
+    scatters into one buffer each launched their own kernel, measured: 4 scatters, 4 kernels).
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    s = n - 1
+    strand = dr.arange(mi.UInt32, m)
+    base = strand * (3 * n)
+    tnb = frame == "tnb"
+
+    # the first segment with a length gives the direction of any zero-length ones before it
+    t_first = mi.Vector3f(0.0, 1.0, 0.0)
+    found = mi.Bool(False)
+    j = mi.UInt32(0)
+    while (j < s) & ~found:
+        d = _point(points, base, j + 1) - _point(points, base, j)
+        length = dr.norm(d)
+        ok = length > EPS_LEN
+        t_first = dr.select(ok, d / dr.maximum(length, EPS_LEN), t_first)
+        found |= ok
+        j += 1
+
+    means = dr.empty(mi.Float, m * s * 3)
+    scales = dr.empty(mi.Float, m * s * 3)
+    quats = dr.empty(mi.Float, m * s * 4)
+    t_prev = mi.Vector3f(t_first)
+    x_prev = mi.Vector3f(0.0)
+    r = mi.Vector3f(0.0)
+    pa = _point(points, base, mi.UInt32(0))
+    pb = _point(points, base, mi.UInt32(1))
+    j = mi.UInt32(0)
+    while j < s:
+        d = pb - pa
+        length = dr.norm(d)
+        t = _fill(d, length, t_prev)                     # zero-length: the previous direction
+        x = 0.5 * (pa + pb)
+        r = dr.select(j == 0, _initial_normal_dr(t), _rmf_step_dr(x_prev, x, t_prev, t, r))
+        if tnb:
+            pc = _point(points, base, dr.minimum(j + 2, s))
+            d_next = pc - pb
+            t_next = _fill(d_next, dr.norm(d_next), t)
+            b = dr.select(j > 0, dr.cross(t_prev, t), 0.0) + \
+                dr.select(j + 1 < s, dr.cross(t, t_next), 0.0)
+            nb = dr.norm(b)
+            frenet = _orthonormal_dr(t, dr.cross(b / dr.maximum(nb, EPS_TURN), t))
+            r = dr.select(nb > EPS_TURN, frenet, r)
+        q = _quat_from_columns(t, r, dr.cross(t, r))      # (w, x, y, z)
+        g = strand * s + j
+        dr.scatter(means, x.x, 3 * g)
+        dr.scatter(means, x.y, 3 * g + 1)
+        dr.scatter(means, x.z, 3 * g + 2)
+        dr.scatter(scales, dr.maximum(factor * length, thickness), 3 * g)
+        dr.scatter(scales, mi.Float(thickness), 3 * g + 1)
+        dr.scatter(scales, mi.Float(thickness), 3 * g + 2)
+        dr.scatter(quats, q[0], 4 * g)
+        dr.scatter(quats, q[1], 4 * g + 1)
+        dr.scatter(quats, q[2], 4 * g + 2)
+        dr.scatter(quats, q[3], 4 * g + 3)
+        t_prev = t
+        x_prev = x
+        pa = pb
+        pb = _point(points, base, dr.minimum(j + 2, s))
+        j += 1
+    dr.eval(means, scales, quats)
+    return means, scales, quats
+
+
+def _point(points, base, j):
+    import drjit as dr
+    import mitsuba as mi
+
+    i = base + 3 * j
+    return mi.Vector3f(dr.gather(mi.Float, points, i), dr.gather(mi.Float, points, i + 1),
+                       dr.gather(mi.Float, points, i + 2))
+
+
+def _fill(d, length, fallback):
+    import drjit as dr
+
+    return dr.select(length > EPS_LEN, d / dr.maximum(length, EPS_LEN), fallback)
+
+
+def _rmf_step_dr(x0, x1, t0, t1, r0):
+    """Double reflection (Wang et al. 2008): normal r0 at (x0, t0) → normal at (x1, t1)."""
+    import drjit as dr
+
+    v1 = x1 - x0
+    c1 = dr.dot(v1, v1)
+    r_l = _reflect_dr(r0, v1, c1)
+    t_l = _reflect_dr(t0, v1, c1)
+    v2 = t1 - t_l
+    c2 = dr.dot(v2, v2)
+    return _orthonormal_dr(t1, _reflect_dr(r_l, v2, c2))
+
+
+def _initial_normal_dr(t):
+    import drjit as dr
+    import mitsuba as mi
+
+    a = dr.abs(t)
+    use_x = (a.x <= a.y) & (a.x <= a.z)
+    use_y = ~use_x & (a.y <= a.z)
+    axis = mi.Vector3f(dr.select(use_x, 1.0, 0.0), dr.select(use_y, 1.0, 0.0),
+                       dr.select(~use_x & ~use_y, 1.0, 0.0))
+    return dr.normalize(axis - dr.dot(axis, t) * t)
+
+
+def _orthonormal_dr(t, r):
+    import drjit as dr
+
+    r = r - dr.dot(r, t) * t
+    norm = dr.norm(r)
+    return dr.select(norm < EPS_ORTHO, _initial_normal_dr(t), r / dr.maximum(norm, EPS_ORTHO))
+
+
+def _reflect_dr(v, a, c):
+    import drjit as dr
+
+    return v - dr.select(c > 0, 2.0 * dr.dot(a, v) / dr.select(c > 0, c, 1.0), 0.0) * a
+
+
+def _quat_from_columns(c0, c1, c2):
+    """Unit quaternion (w, x, y, z) of the rotation with columns c0, c1, c2 (Shepperd, branch-free)."""
+    import drjit as dr
+
+    r00, r10, r20 = c0.x, c0.y, c0.z
+    r01, r11, r21 = c1.x, c1.y, c1.z
+    r02, r12, r22 = c2.x, c2.y, c2.z
+    tr = r00 + r11 + r22
+    # the four candidate formulas; the one with the largest divisor is the stable one
+    cand = [
+        (1.0 + tr, (r21 - r12), (r02 - r20), (r10 - r01), 0),
+        (1.0 + r00 - r11 - r22, (r21 - r12), (r01 + r10), (r02 + r20), 1),
+        (1.0 - r00 + r11 - r22, (r02 - r20), (r01 + r10), (r12 + r21), 2),
+        (1.0 - r00 - r11 + r22, (r10 - r01), (r02 + r20), (r12 + r21), 3),
+    ]
+    quats = []
+    for k, (q4, a, b, c, which) in enumerate(cand):
+        sq = dr.sqrt(dr.maximum(q4, 1e-12)) * 2.0        # = 4·|component `which`|
+        inv = 1.0 / sq
+        if which == 0:
+            quats.append((0.25 * sq, a * inv, b * inv, c * inv))
+        elif which == 1:
+            quats.append((a * inv, 0.25 * sq, b * inv, c * inv))
+        elif which == 2:
+            quats.append((a * inv, b * inv, 0.25 * sq, c * inv))
+        else:
+            quats.append((a * inv, b * inv, c * inv, 0.25 * sq))
+    d = [cand[0][0], cand[1][0], cand[2][0], cand[3][0]]
+    best = quats[0]
+    best_d = d[0]
+    for k in range(1, 4):
+        take = d[k] > best_d
+        best = tuple(dr.select(take, qk, qb) for qk, qb in zip(quats[k], best))
+        best_d = dr.select(take, d[k], best_d)
+    w, xq, yq, zq = best
+    sign = dr.select(w < 0, -1.0, 1.0)                    # canonical: w >= 0
+    inv_n = sign / dr.sqrt(w * w + xq * xq + yq * yq + zq * zq)
+    return (w * inv_n, xq * inv_n, yq * inv_n, zq * inv_n)
+
+
+# ---------------------------------------------------------------------------------------------
+# NumPy reference (float64) — the tests' reference and the benchmark's peer
+
+def strand_geometry_numpy(strands: np.ndarray, frame: str = "rmf",
+                          long_axis_factor: float = DEFAULT_LONG_AXIS_FACTOR,
+                          thickness: float = DEFAULT_THICKNESS):
+    """(means, scales, quats) ``[N, 3] [N, 3] [N, 4]`` float64, same conventions as :func:`strand_geometry`."""
+    from ..hair.frames import segment_frames
+
+    strands = np.asarray(strands, np.float64)
+    m, n, _ = strands.shape
+    f = segment_frames(strands, frame).reshape(-1, 3, 3)
+    means = (0.5 * (strands[:, 1:] + strands[:, :-1])).reshape(-1, 3)
+    length = np.linalg.norm(np.diff(strands, axis=1), axis=2).reshape(-1)
+    scales = np.empty((len(length), 3))
+    scales[:, 0] = np.maximum(long_axis_factor * length, thickness)
+    scales[:, 1:] = thickness
+    return means, scales, quat_from_matrix_numpy(f)
+
+
+def quat_from_matrix_numpy(r: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``[N, 3, 3]`` → unit quaternions ``[N, 4]`` (w, x, y, z), w >= 0."""
+    r = np.asarray(r, np.float64)
+    tr = np.trace(r, axis1=1, axis2=2)
+    d = np.stack([1 + tr, 1 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2],
+                  1 - r[:, 0, 0] + r[:, 1, 1] - r[:, 2, 2], 1 - r[:, 0, 0] - r[:, 1, 1] + r[:, 2, 2]], 1)
+    k = np.argmax(d, axis=1)
+    sq = 2 * np.sqrt(np.maximum(d[np.arange(len(r)), k], 1e-300))
+    q = np.empty((len(r), 4))
+    a21, a02, a10 = r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]
+    s01, s02, s12 = r[:, 0, 1] + r[:, 1, 0], r[:, 0, 2] + r[:, 2, 0], r[:, 1, 2] + r[:, 2, 1]
+    table = [np.stack([sq / 4, a21 / sq, a02 / sq, a10 / sq], 1),
+             np.stack([a21 / sq, sq / 4, s01 / sq, s02 / sq], 1),
+             np.stack([a02 / sq, s01 / sq, sq / 4, s12 / sq], 1),
+             np.stack([a10 / sq, s02 / sq, s12 / sq, sq / 4], 1)]
+    for i in range(4):
+        q[k == i] = table[i][k == i]
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def quat_to_matrix_numpy(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``[N, 4]`` (w, x, y, z) → rotation matrices ``[N, 3, 3]``."""
+    w, x, y, z = np.asarray(q, np.float64).T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], 1)
