@@ -110,3 +110,46 @@ def test05_densify_in_root_space(rng):
     # given roots exactly at guide roots copy the guide's shape
     same = densify_strands(strands, 102, new_roots=roots[[5, 17]])
     np.testing.assert_allclose(same[100:], strands[[5, 17]], atol=1e-12)
+
+
+# ------------------------------------------------------------------------------ neighbours
+from physhead_mi.hair.neighbours import knn_edges, strand_features, strand_knn  # noqa: E402
+
+
+def test06_knn_matches_brute_force(rng):
+    s = np.cumsum(rng.normal(size=(200, 8, 3)) * 0.01, axis=1)
+    nb, dist = strand_knn(s, k=5, shape_weight=0.5)
+    f = strand_features(s, 0.5)
+    d = np.linalg.norm(f[:, None] - f[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    ref = np.argsort(d, axis=1)[:, :5]
+    np.testing.assert_array_equal(nb, ref)
+    np.testing.assert_allclose(dist, np.take_along_axis(d, ref, axis=1), rtol=1e-12)
+    assert not (nb == np.arange(200)[:, None]).any()
+
+
+def test07_shape_changes_the_neighbours():
+    """Same roots, two strand directions: with shape_weight the neighbours share the direction."""
+    roots = np.stack([np.arange(40) * 1e-3, np.zeros(40), np.zeros(40)], 1)
+    direction = np.where((np.arange(40) % 2 == 0)[:, None], [0, -1.0, 0], [0, 0, 1.0])
+    s = roots[:, None] + np.linspace(0, 0.1, 6)[None, :, None] * direction[:, None]
+    same = lambda nb: np.mean(np.arange(40)[:, None] % 2 == nb % 2)  # noqa: E731
+    assert same(strand_knn(s, 2, shape_weight=0.0)[0]) < 0.6    # roots only: both kinds mix
+    assert same(strand_knn(s, 2, shape_weight=1.0)[0]) == 1.0   # roots + shape: by direction
+
+
+def test08_edges_symmetric_union_and_mutual(rng):
+    s = np.cumsum(rng.normal(size=(300, 6, 3)), axis=1)
+    nb, _ = strand_knn(s, k=4)
+    union, mutual, directed = knn_edges(nb), knn_edges(nb, "mutual"), knn_edges(nb, "directed")
+    assert directed.shape == (1200, 2)
+    listed = {(int(a), int(b)) for a, b in directed}
+    sym = {(int(a), int(b)) for a, b in union} | {(int(b), int(a)) for a, b in union}
+    assert listed <= sym                                          # every listed pair is an edge
+    assert all((b, a) in sym for a, b in sym)                     # and the graph is symmetric
+    assert (union[:, 0] < union[:, 1]).all() and len(np.unique(union, axis=0)) == len(union)
+    mut = {(int(a), int(b)) for a, b in mutual}
+    assert mut == {(a, b) for a, b in listed if a < b and (b, a) in listed}
+    assert 0 < len(mutual) < len(union)                           # both differ on random data
+    with pytest.raises(ValueError, match="k=300 must be in"):
+        strand_knn(s, k=300)
