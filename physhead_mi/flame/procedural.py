@@ -383,8 +383,9 @@ def _expr_fields(p, feats, face_w, n_random, rng):
 def _pose_fields(p, w, rng):
     """Pose correctives [V,3,36] (FLAME file layout): small smooth fields for neck and jaw."""
     V = len(p)
-    neck_region = gauss(p, [0, -0.07, -0.01], [0.06, 0.03, 0.06]) * (w[:, 1] + w[:, 0] > 0)
-    jaw_region = w[:, 2] * (1.0 - w[:, 2]) * 4.0 + gauss(p, [0, -0.095, 0.04], [0.04, 0.02, 0.03])
+    skin = _below_hairline(p) * (w[:, 3] + w[:, 4] == 0)   # scalp and eyeballs: no correctives
+    neck_region = gauss(p, [0, -0.07, -0.01], [0.06, 0.03, 0.06]) * skin
+    jaw_region = (w[:, 2] * (1.0 - w[:, 2]) * 4.0 + gauss(p, [0, -0.095, 0.04], [0.04, 0.02, 0.03])) * skin
     out = np.zeros((V, 3, 36))
     for k, (region, scale) in enumerate([(neck_region, 0.004), (jaw_region, 0.003)]):
         fields = _random_fields(p, 9, scale, region, rng, n_bumps=2)   # [9, V, 3]
@@ -454,14 +455,11 @@ def bundled_arrays() -> dict:
     S = np.concatenate([S[:, :n_skin], np.repeat(S[:, n_skin:n_skin + 1], n_eye, 1),
                         np.repeat(S[:, n_skin + 1:], n_eye, 1)], axis=1)
     regions = _regions(v, skin, feats, is_skin, eye_l, eye_r, weights)
-    face_w = smoothstep(0.0, 1.0, regions["face"].astype(np.float64))
     expr_names, E = _expr_fields(skin, feats, _soft_face(skin), N_EXPR_MAX - 10, rng)
     E = np.concatenate([E, np.zeros((len(E), 2 * n_eye, 3))], axis=1)
     shapedirs = np.transpose(np.concatenate([S, E]), (1, 2, 0))            # [V, 3, 400]
     posedirs = _pose_fields(v, weights, rng)
-    posedirs[~is_skin] = 0.0
-    posedirs[regions["scalp"]] = 0.0     # the scalp moves rigidly: hair roots follow head_transform
-    del face_w
+    assert not np.any(posedirs[regions["scalp"]]) and not np.any(posedirs[~is_skin])
     out = dict(
         v_template=v, f=np.concatenate(faces), shapedirs=shapedirs, posedirs=posedirs,
         J_regressor=J_reg, weights=weights,
@@ -475,10 +473,27 @@ def bundled_arrays() -> dict:
     return out
 
 
+def _hairline(p):
+    """(elevation above the hairline in degrees, azimuth |φ| in degrees) of points p [N,3].
+
+    The hairline is high at the front (40°) and low at the nape (−42°), seen from the skull
+    centre; the scalp is where the first value is ≥ 0.
+    """
+    rel = p - SKULL_CENTER
+    el = np.degrees(np.arctan2(rel[:, 1], np.hypot(rel[:, 0], rel[:, 2])))
+    az = np.degrees(np.abs(np.arctan2(rel[:, 0], rel[:, 2])))
+    line = np.interp(az, [0, 35, 60, 80, 100, 125, 180], [40, 36, 24, 20, 16, -15, -42])
+    return el - line, az
+
+
+def _below_hairline(p):
+    """Smooth weight, exactly 0 on the scalp and 1 from 6° below the hairline."""
+    return smoothstep(0.0, -6.0, _hairline(p)[0])
+
+
 def _soft_face(p):
     """Smooth weight of the face area (for expressions): front, below the hairline, above the neck."""
-    rel = p - SKULL_CENTER
-    return (_front(p) * smoothstep(0.085, 0.06, rel[:, 1]) * smoothstep(-0.115, -0.09, p[:, 1])
+    return (_front(p) * _below_hairline(p) * smoothstep(-0.115, -0.09, p[:, 1])
             * smoothstep(0.072, 0.058, np.abs(p[:, 0])))
 
 
@@ -486,13 +501,10 @@ def _regions(v, skin, feats, is_skin, eye_l, eye_r, weights) -> dict[str, np.nda
     """Semantic vertex regions (bool [V]) from rest positions and the feature fields."""
     n = len(skin)
     pad = lambda m: np.concatenate([m, np.zeros(len(v) - n, bool)])  # noqa: E731
-    rel = skin - SKULL_CENTER
-    el = np.degrees(np.arctan2(rel[:, 1], np.hypot(rel[:, 0], rel[:, 2])))
-    az = np.degrees(np.abs(np.arctan2(rel[:, 0], rel[:, 2])))
+    above, az = _hairline(skin)
     mag = {k: np.linalg.norm(d, axis=1) for k, d in feats.items()}
     ears = mag["ears"] > 0.002
-    hairline = np.interp(az, [0, 35, 60, 80, 100, 125, 180], [40, 36, 24, 20, 16, -15, -42])
-    scalp = (el > hairline) & ~ears & (weights[:n, 0] < 0.5)
+    scalp = (above >= 0.0) & ~ears & (weights[:n, 0] < 0.5)
     chin_line = np.interp(az, [0, 60, 95, 180], [-0.098, -0.078, -0.045, -0.045])
     face = ~scalp & ~ears & (az < 95) & (skin[:, 1] > chin_line)
     x, y = skin[:, 0], skin[:, 1]
