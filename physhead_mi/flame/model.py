@@ -297,28 +297,54 @@ def save_flame_npz(path, model: FlameModel) -> None:
 
 # ---------------------------------------------------------------------------- extras
 
-def read_template_uv(obj_path, model: FlameModel):
-    """UVs from a template OBJ (``v``/``vt``/``f v/vt``) whose vertices and faces are the model's.
+def _read_obj_v_vt_f(path):
+    """The ``v``, ``vt`` and triangle ``f v/vt`` records of an OBJ (1-based or negative indices).
 
-    trimesh splits vertices at UV seams; each split vertex is matched back to the model vertex at
-    the same position, and the faces must then be the model's faces. Returns ``(uv, f_uv)``.
+    A deliberately small reader: mesh libraries merge or split vertices at UV seams, while FLAME
+    needs the file's own vertex order and its separate UV indices.
     """
-    import trimesh
-    from scipy.spatial import cKDTree
+    v, vt, f, f_uv = [], [], [], []
+    with open(path) as fh:
+        for line_no, line in enumerate(fh, 1):
+            parts = line.split()
+            if not parts:
+                continue
+            try:
+                if parts[0] == "v":
+                    v.append([float(x) for x in parts[1:4]])
+                elif parts[0] == "vt":
+                    vt.append([float(x) for x in parts[1:3]])
+                elif parts[0] == "f":
+                    corners = [c.split("/") for c in parts[1:]]
+                    if len(corners) != 3:
+                        raise FlameModelError(f"{path}:{line_no}: only triangles are supported")
+                    f.append([int(c[0]) for c in corners])
+                    f_uv.append([int(c[1]) if len(c) > 1 and c[1] else 0 for c in corners])
+            except (ValueError, IndexError):
+                raise FlameModelError(f"{path}:{line_no}: cannot parse {line.strip()!r}") from None
 
-    mesh = trimesh.load(obj_path, process=False, maintain_order=True, force="mesh")
-    uv = getattr(mesh.visual, "uv", None)
-    if uv is None:
+    def to_index(a, n):
+        a = np.asarray(a, dtype=np.int64).reshape(-1, 3)
+        return np.where(a < 0, a + n, a - 1)
+
+    return (np.asarray(v, dtype=np.float64).reshape(-1, 3), np.asarray(vt, dtype=np.float64).reshape(-1, 2),
+            to_index(f, len(v)), to_index(f_uv, len(vt)))
+
+
+def read_template_uv(obj_path, model: FlameModel):
+    """UVs from a template OBJ (``v``/``vt``/``f v/vt``) whose vertices and faces are the model's
+    (FLAME's ``head_template.obj``). Returns ``(uv [V_uv,2], f_uv [F,3])``."""
+    v, vt, f, f_uv = _read_obj_v_vt_f(obj_path)
+    if len(vt) == 0:
         raise FlameModelError(f"{obj_path}: the OBJ has no texture coordinates (vt)")
-    dist, idx = cKDTree(model.v_template).query(np.asarray(mesh.vertices))
     scale = np.ptp(model.v_template, axis=0).max()
-    if dist.max() > 1e-4 * scale or len(mesh.faces) != len(model.f):
-        raise FlameModelError(f"{obj_path}: its vertices/faces are not the model's ({len(mesh.faces)} "
-                              f"faces vs {len(model.f)}, max vertex distance {dist.max():.3g})")
-    faces = idx[np.asarray(mesh.faces)]
-    if not np.array_equal(faces, model.f):
-        raise FlameModelError(f"{obj_path}: its faces are not in the model's order")
-    return _check_uv(np.asarray(uv, dtype=np.float64), np.asarray(mesh.faces), len(model.f), str(obj_path))
+    if (v.shape != model.v_template.shape or not np.array_equal(f, model.f)
+            or np.abs(v - model.v_template).max() > 1e-4 * scale):
+        dist = np.abs(v - model.v_template).max() if v.shape == model.v_template.shape else np.inf
+        raise FlameModelError(f"{obj_path}: its vertices/faces are not the model's ({len(v)} vertices, "
+                              f"{len(f)} faces vs {model.n_vertices}, {len(model.f)}; max vertex "
+                              f"distance {dist:.3g} m)")
+    return _check_uv(vt, f_uv, len(model.f), str(obj_path))
 
 
 def write_template_obj(path, model: FlameModel, vertices: np.ndarray | None = None) -> None:

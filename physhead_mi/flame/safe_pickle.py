@@ -62,6 +62,15 @@ def _safe_reconstructor(cls, base, state):
     raise UnsafePickleError(f"copy_reg._reconstructor called with {cls!r}; refused")
 
 
+def _codecs_encode(obj, encoding="utf-8", errors="strict"):
+    """``_codecs.encode`` as Python 3 pickles use it for bytes (protocol < 3): text codecs only."""
+    import codecs
+
+    if str(encoding).lower().replace("_", "-") not in ("latin1", "latin-1", "utf-8", "utf8", "ascii"):
+        raise UnsafePickleError(f"_codecs.encode with codec {encoding!r} refused")
+    return codecs.encode(obj, encoding, errors)
+
+
 def _numpy_reconstruct():
     try:
         from numpy._core.multiarray import _reconstruct, scalar  # NumPy 2
@@ -84,6 +93,7 @@ def _allowed_globals() -> dict[tuple[str, str], Any]:
     for mod in ("numpy", "numpy.core.numeric"):
         out[(mod, "ndarray")] = np.ndarray
         out[(mod, "dtype")] = np.dtype
+    out[("_codecs", "encode")] = _codecs_encode
     for mod in ("copy_reg", "copyreg"):
         out[(mod, "_reconstructor")] = _safe_reconstructor
     for mod in ("__builtin__", "builtins"):
@@ -185,7 +195,9 @@ def load_object_npy(path) -> Any:
     """
     with open(path, "rb") as fh:
         version = np.lib.format.read_magic(fh)
-        shape, fortran, dtype = np.lib.format._read_array_header(fh, version)
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, fortran, dtype = read_header(fh)
         if dtype != object:
             fh.seek(0)
             return np.load(fh, allow_pickle=False)
