@@ -1,0 +1,86 @@
+"""From a strand file to render-ready strands: read → clean → resample → choose/densify → transform.
+
+The one library call behind the ``strand_hair`` shape and the benchmark; each step is its own
+module (:mod:`.io`, :mod:`.clean`, :mod:`.resample`, :mod:`.roots`, :mod:`.neighbours`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .clean import CleanConfig, CleanReport, clean_strands
+from .io import read_strands
+from .neighbours import strand_knn
+from .roots import choose_strands, densify_strands
+from .strands import Strands
+
+
+@dataclass
+class StrandHairConfig:
+    """What :func:`prepare_strands` does (named like the ``strand_hair`` scene keys).
+
+    filename           strand file (.hair, .data, .npz, .npy, .ply)
+    up, units          the file's up axis ("y"/"z") and length unit ("m"/"cm"/"mm")
+    strand_count       strands to keep: 0 = all; fewer = chosen evenly over the root area;
+                       more = densified by interpolation in root space
+    points_per_strand  points per strand after arc-length resampling (the paper: 16)
+    min_length         cleaning: drop strands shorter than this (metres)
+    knn                neighbours per strand for the colour-consistency loss (0 = none)
+    seed               for choosing / densifying
+    """
+
+    filename: str
+    up: str = "y"
+    units: str = "m"
+    strand_count: int = 0
+    points_per_strand: int = 16
+    min_length: float = 1e-3
+    knn: int = 0
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.points_per_strand < 2:
+            raise ValueError(f"points_per_strand={self.points_per_strand} must be >= 2")
+        if self.strand_count < 0 or self.knn < 0:
+            raise ValueError("strand_count and knn must be >= 0")
+
+
+@dataclass
+class PreparedStrands:
+    """Output of :func:`prepare_strands`."""
+
+    strands: Strands                     # dense [m, n, 3] metres, world (after to_world)
+    report: CleanReport                  # what cleaning removed
+    source_strands: int                  # strands after cleaning, before choose/densify
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def dense(self) -> np.ndarray:
+        return self.strands.dense()
+
+
+def prepare_strands(config: StrandHairConfig, to_world: np.ndarray | None = None,
+                    nonfinite: str = "keep") -> PreparedStrands:
+    """Read and prepare strands (see :class:`StrandHairConfig`); ``to_world`` a 4×4 matrix."""
+    raw = read_strands(config.filename, up=config.up, units=config.units, nonfinite=nonfinite)
+    clean, report = clean_strands(raw, CleanConfig(min_length=config.min_length))
+    if len(clean) == 0:
+        raise ValueError(f"{config.filename}: no strands left after cleaning\n{report}")
+    dense = clean.resampled(config.points_per_strand).dense().astype(np.float64)
+    notes = []
+    m = config.strand_count or len(dense)
+    if m < len(dense):
+        dense = dense[choose_strands(dense[:, 0], m, seed=config.seed)]
+        notes.append(f"chose {m} of {len(clean)} strands evenly over the root area")
+    elif m > len(dense):
+        dense = densify_strands(dense, m, seed=config.seed)
+        notes.append(f"densified {len(clean)} → {m} strands in root space")
+    if to_world is not None:
+        t = np.asarray(to_world, np.float64).reshape(4, 4)
+        dense = dense @ t[:3, :3].T + t[:3, 3]
+    out = Strands.from_dense(dense.astype(np.float32), source=str(config.filename))
+    if config.knn:
+        out.neighbours = strand_knn(dense, min(config.knn, len(dense) - 1))[0]
+    return PreparedStrands(out, report, len(clean), notes)

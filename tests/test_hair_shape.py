@@ -1,0 +1,122 @@
+"""The strand_hair shape, the curve files for path-traced references, and both hair scenes."""
+
+import numpy as np
+import pytest
+
+from physhead_mi.gaussians.strands import SH_C0, quat_to_matrix_numpy, strand_geometry_numpy
+from physhead_mi.hair.curves import HairBSDF, curve_shape_dict, read_curve_file, write_curve_file
+from physhead_mi.hair.io import write_strands
+from physhead_mi.hair.resample import resample_arclength
+from physhead_mi.hair.strands import Strands
+
+
+def _curtain(m=30, n=12, wiggle=0.01):
+    """Strands hanging in the z = 0 plane in front of the scenes' camera (metres)."""
+    t = np.linspace(0, 1, n)
+    pts = np.zeros((m, n, 3))
+    pts[:, :, 0] = np.linspace(-0.08, 0.08, m)[:, None] + wiggle * np.sin(6 * t)[None]
+    pts[:, :, 1] = 0.08 - 0.16 * t[None]
+    return pts.astype(np.float32)
+
+
+@pytest.fixture
+def curtain_file(tmp_path):
+    path = tmp_path / "curtain.npz"
+    write_strands(path, Strands.from_dense(_curtain()))
+    return path
+
+
+def _load(path, **kw):
+    import mitsuba as mi
+
+    return mi.load_dict({"type": "strand_hair", "id": "hair", "filename": str(path), **kw})
+
+
+def test01_parameters_named_by_id_and_built_from_the_resampled_strands(curtain_file):
+    import mitsuba as mi
+
+    shape = _load(curtain_file, points_per_strand=8, thickness=3e-4, color=[0.2, 0.3, 0.4])
+    params = mi.traverse(mi.load_dict({"type": "scene", "hair": shape}))
+    for key in ("hair.data", "hair.opacities", "hair.sh_coeffs"):
+        assert key in params, key
+    data = np.asarray(params["hair.data"]).reshape(-1, 10)
+    assert data.shape == (30 * 7, 10)
+    ref_means, ref_scales, ref_quats = strand_geometry_numpy(resample_arclength(_curtain(), 8),
+                                                             thickness=3e-4)
+    np.testing.assert_allclose(data[:, :3], ref_means, atol=1e-6)        # strand-major
+    np.testing.assert_allclose(data[:, 3:6], ref_scales, rtol=1e-4)
+    q = np.concatenate([data[:, 9:10], data[:, 6:9]], axis=1)           # Mitsuba's x y z w
+    np.testing.assert_allclose(quat_to_matrix_numpy(q), quat_to_matrix_numpy(ref_quats), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(params["hair.opacities"]), 1.0)
+    dc = np.asarray(params["hair.sh_coeffs"]).reshape(-1, 3)
+    np.testing.assert_allclose(0.5 + SH_C0 * dc, np.tile([0.2, 0.3, 0.4], (210, 1)), atol=1e-6)
+
+
+def test02_transform_count_and_errors(curtain_file):
+    import mitsuba as mi
+    from physhead_mi.props import PluginParameterError
+
+    moved = _load(curtain_file, to_world=mi.ScalarTransform4f().translate([0.0, 0.0, 0.25]))
+    data = np.asarray(mi.traverse(moved)["data"]).reshape(-1, 10)
+    np.testing.assert_allclose(data[:, 2], 0.25, atol=1e-6)             # the curtain moved in z
+    few = np.asarray(mi.traverse(_load(curtain_file, strand_count=10))["data"]).reshape(-1, 10)
+    many = np.asarray(mi.traverse(_load(curtain_file, strand_count=50))["data"]).reshape(-1, 10)
+    assert len(few) == 10 * 15 and len(many) == 50 * 15
+    with pytest.raises(Exception, match="unknown parameter.*'colour'"):
+        _load(curtain_file, colour=[1, 0, 0])
+    with pytest.raises(Exception, match="frame='frenet' is not allowed"):
+        _load(curtain_file, frame="frenet")
+    with pytest.raises(Exception, match="'filename' is required"):
+        mi.load_dict({"type": "strand_hair"})
+    assert PluginParameterError  # the error type the messages above come from
+
+
+def test03_curve_file_round_trip_and_mitsuba_control_points(tmp_path):
+    import mitsuba as mi
+
+    pts = _curtain(m=4, n=5)
+    radius = np.linspace(1e-4, 2e-4, 20).reshape(4, 5)
+    path = write_curve_file(tmp_path / "c.txt", pts, radius)
+    text = path.read_text()
+    assert text.count("\n\n") == 3 and len(text.splitlines()) == 4 * 5 + 3   # blank line between
+    back, r = read_curve_file(path)
+    np.testing.assert_allclose(np.stack(back), pts, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(np.stack(r), radius, rtol=1e-7)
+    shape = mi.load_dict(curve_shape_dict(path, bsdf=HairBSDF(eumelanin=0.5)))
+    cp = np.asarray(mi.traverse(shape)["control_points"]).reshape(-1, 4)
+    np.testing.assert_allclose(cp[:, :3], pts.reshape(-1, 3), atol=1e-7)
+    np.testing.assert_allclose(cp[:, 3], radius.reshape(-1), rtol=1e-6)
+    assert shape.primitive_count() == 4 * 4                             # prim = strand·(n−1) + seg
+    with pytest.raises(ValueError, match="bsplinecurve needs >= 4 points"):
+        write_curve_file(tmp_path / "b.txt", pts[:, :3], 1e-4, kind="bsplinecurve")
+    with pytest.raises(ValueError, match="radius must be finite and > 0"):
+        write_curve_file(tmp_path / "z.txt", pts, 0.0)
+    with pytest.raises(ValueError, match=r"HairBSDF.azimuthal_roughness=0.0"):
+        HairBSDF(azimuthal_roughness=0.0).to_dict()
+
+
+def test04_scene_renders_with_gaussian_splat_and_as_curves_with_path(tmp_path, curtain_file, repo_root):
+    """The two hair scenes draw the same strands: the splat alpha matches the curves' silhouette."""
+    import mitsuba as mi
+    from physhead_mi.scene import load_scene
+
+    curves = write_curve_file(tmp_path / "curtain.txt", resample_arclength(_curtain(), 12), 5e-4)
+    # footprint filter off: the Gaussians are made thick (5e-4 m) so both renders resolve them
+    splat = load_scene(repo_root / "scenes/hair/strands_splat.xml", strands=curtain_file, res=48,
+                       thickness=5e-4, points=12, aovs="true", footprint="false")
+    assert "hair.sh_coeffs" in mi.traverse(splat)
+    img = np.asarray(mi.render(splat, spp=4))
+    alpha = img[..., 3]
+    path = load_scene(repo_root / "scenes/hair/strands_path.xml", curves=curves, res=48, spp=8)
+    ref = np.asarray(mi.render(path))
+    assert np.isfinite(img).all() and np.isfinite(ref).all()
+    hair = 1.0 - ref.mean(axis=-1) / ref.mean(axis=-1).max()            # dark strands, white sky
+    assert 0.05 < (alpha > 0.2).mean() < 0.6 and 0.05 < (hair > 0.15).mean() < 0.6
+    # strands are sub-pixel (1 mm at 7 mm per pixel): compare coverage over 4 × 4 pixel blocks
+    blocks = lambda a: a.reshape(12, 4, 12, 4).mean(axis=(1, 3))  # noqa: E731
+    a_b, h_b = blocks(alpha), blocks(hair)
+    corr = np.corrcoef(a_b.ravel(), h_b.ravel())[0, 1]
+    shifted = np.corrcoef(a_b.ravel(), np.roll(h_b, 3, axis=0).ravel())[0, 1]
+    assert corr > 0.85, corr                                            # measured 0.94–0.97
+    assert shifted < 0.6                                                # the match is not generic
+    assert img[..., :3][alpha > 0.5].mean() > 0.05                       # hair colour 0.35, 0.2, 0.1
