@@ -118,7 +118,8 @@ def _merge_close(points, strand_of, keep, tol) -> tuple[int, int]:
         if len(idx) < 2:
             break
         same = strand_of[idx[1:]] == strand_of[idx[:-1]]
-        d = np.linalg.norm(points[idx[1:]] - points[idx[:-1]], axis=1)
+        diff = points[idx[1:]] - points[idx[:-1]]
+        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         exact = same & (d == 0)
         close = same & (d <= tol) & ~exact
         if not (exact.any() or close.any()):
@@ -137,7 +138,8 @@ def _lengths(points, strand_of, keep, m) -> np.ndarray:
     if len(idx) < 2:
         return np.zeros(m)
     same = strand_of[idx[1:]] == strand_of[idx[:-1]]
-    d = np.linalg.norm(points[idx[1:]].astype(np.float64) - points[idx[:-1]], axis=1) * same
+    diff = points[idx[1:]].astype(np.float64) - points[idx[:-1]]
+    d = np.sqrt(np.einsum("ij,ij->i", diff, diff)) * same
     return np.bincount(strand_of[idx[1:]], weights=d, minlength=m)
 
 

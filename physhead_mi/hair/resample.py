@@ -49,7 +49,8 @@ def strand_lengths(points) -> np.ndarray:
 
 def _segment_lengths(flat: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lengths of the ``P−1`` consecutive-point segments; the ones that join two strands are 0."""
-    seglen = np.linalg.norm(np.diff(flat, axis=0), axis=1) if len(flat) > 1 else np.zeros(0)
+    d = np.diff(flat, axis=0)
+    seglen = np.sqrt(np.einsum("ij,ij->i", d, d)) if len(flat) > 1 else np.zeros(0)
     ends = np.cumsum(counts)
     joins = ends[:-1] - 1  # segment from the last point of strand i to the first of strand i+1
     joins = joins[(joins >= 0) & (joins < len(seglen))]
@@ -80,6 +81,16 @@ def resample_arclength(points, n: int, *, dtype=None) -> np.ndarray:
         raise ValueError(f"resample_arclength: n must be >= 2, got {n}")
     out_dtype = dtype or _input_dtype(points)
     flat, counts = flatten_strands(points)
+    return resample_flat(flat, counts, n, out_dtype)
+
+
+def resample_flat(flat: np.ndarray, counts: np.ndarray, n: int, out_dtype=np.float64) -> np.ndarray:
+    """:func:`resample_arclength` on concatenated points ``[P, 3]`` and ``counts [m]``."""
+    n = int(n)
+    if n < 2:
+        raise ValueError(f"resample_arclength: n must be >= 2, got {n}")
+    flat = np.asarray(flat, np.float64)
+    counts = np.asarray(counts, np.int64)
     m = len(counts)
     if m == 0:
         return np.zeros((0, n, 3), dtype=out_dtype)

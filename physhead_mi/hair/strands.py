@@ -126,9 +126,9 @@ class Strands:
 
     def resampled(self, n: int) -> "Strands":
         """Every strand resampled to ``n`` points uniformly in arc length (per-point extras dropped)."""
-        from .resample import resample_arclength
+        from .resample import resample_flat
 
-        dense = resample_arclength(self.as_list(), n, dtype=np.float32)
+        dense = resample_flat(self.points, self.counts, n, np.float32)
         return Strands.from_dense(dense, source=self.source)
 
 
