@@ -30,9 +30,10 @@ def _shape_dict(shape_id: str, gaussians: GaussianSet, proxy: str, footprint_fil
     return {
         "type": "gaussians",
         "id": shape_id,
-        "data": mi.TensorXf(to_ellipsoid_data(g)),
-        "opacities": mi.TensorXf(g.opacities.reshape(n)),
-        "sh_coeffs": mi.TensorXf(np.ascontiguousarray(g.sh.reshape(-1))),
+        # rows of one: Mitsuba's dict parser tries a tensor whose first axis is 3 as a colour
+        "data": mi.TensorXf(to_ellipsoid_data(g).reshape(1, -1)),
+        "opacities": mi.TensorXf(g.opacities.reshape(1, n)),
+        "sh_coeffs": mi.TensorXf(np.ascontiguousarray(g.sh.reshape(1, -1))),
         "footprint_filter": bool(footprint_filter),
         "srgb": bool(srgb),
         **kw,
