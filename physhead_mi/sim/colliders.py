@@ -161,7 +161,11 @@ def build_colliders(specs, head) -> Colliders:
             if head.faces is None:  # an analytic sphere head: its sphere is exact
                 col.spheres.append((np.asarray(head.center, float), float(head.radius)))
                 continue
-            key = (id(head.vertices), s.resolution, s.margin)
+            import hashlib
+
+            digest = hashlib.sha1(np.ascontiguousarray(head.vertices, np.float64).tobytes()
+                                  + np.ascontiguousarray(head.faces, np.int64).tobytes()).hexdigest()
+            key = (digest, s.resolution, s.margin)
             if key not in _SDF_CACHE:
                 _SDF_CACHE[key] = bake_sdf(head.vertices, head.faces, s.resolution, s.margin)
             grid = _SDF_CACHE[key]

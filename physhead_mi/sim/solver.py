@@ -119,6 +119,21 @@ def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) ->
                              max_speed=float(solver.max_speed), **kw)
 
 
+def _frozen_frame(B, cfg: _step.FrameConfig):
+    """The frame as a frozen Dr.Jit function of (arrays, x, v, rows, dt)."""
+    dr, mi = B.dr, B.mi
+
+    def frame(arrays, x, v, rows, dt):
+        parsed = []
+        for s in range(cfg.substeps + 1):
+            val = [dr.gather(mi.Float, rows, mi.UInt32(16 * s + k)) for k in range(16)]
+            R = [[val[3 * i + k] for k in range(3)] for i in range(3)]
+            parsed.append(((R, mi.Vector3f(val[9], val[10], val[11])), mi.Vector3f(val[12], val[13], val[14]), val[15]))
+        return _step.frame(B, cfg, arrays, list(x), list(v), parsed, dt)
+
+    return dr.freeze(frame)
+
+
 class SolverStrandXPBD:
     """XPBD strand solver (semi-implicit Euler + Gauss-Seidel constraint sweeps, per strand).
 
@@ -149,11 +164,10 @@ class SolverStrandXPBD:
         self.backend = backend
         self.B = _step.DrJitBackend() if backend == "drjit" else _step.NumpyBackend()
         self.arrays = self._arrays(colliders)
-        self._frozen = None
-        if backend == "drjit":
-            import drjit as dr
-
-            self._frozen = dr.freeze(self._frame_drjit)
+        # no reference to self inside the frozen function: a reference cycle would leave the
+        # solver to the cyclic GC, which may free its arrays while another frozen function is
+        # being recorded (Dr.Jit aborts: "enqueue_host_func(): this function cannot be recorded")
+        self._frozen = _frozen_frame(self.B, self.config) if backend == "drjit" else None
 
     # -- what the step contains
     @property
@@ -212,17 +226,6 @@ class SolverStrandXPBD:
         return s
 
     # -- the step
-    def _frame_drjit(self, arrays, x, v, rows, dt):
-        dr, mi = self.B.dr, self.B.mi
-        S = self.config.substeps
-        parsed = []
-        for s in range(S + 1):
-            val = [dr.gather(mi.Float, rows, mi.UInt32(16 * s + k)) for k in range(16)]
-            R = [[val[3 * i + k] for k in range(3)] for i in range(3)]
-            parsed.append(((R, mi.Vector3f(val[9], val[10], val[11])), mi.Vector3f(val[12], val[13], val[14]), val[15]))
-        xs, vs = _step.frame(self.B, self.config, arrays, list(x), list(v), parsed, dt)
-        return xs, vs
-
     def _rows_numpy(self, rows: np.ndarray) -> list:
         out = []
         for r in rows:

@@ -108,6 +108,30 @@ def _is_const(w, value) -> bool:
 # ---------------------------------------------------------------- static configuration
 
 
+class TraceLog:
+    """Names of the terms traced into a frame (shows the step holds only declared terms).
+
+    A plain class on purpose: ``dr.freeze`` traverses dataclasses and lists in the closure and
+    would re-record the frame every time this log grows; an opaque object is left alone.
+    """
+
+    def __init__(self):
+        self.names: list[str] = []
+
+    def append(self, name: str) -> None:
+        self.names.append(name)
+
+    def extend(self, names) -> None:
+        self.names.extend(names)
+
+    def __iter__(self):
+        return iter(self.names)
+
+    def __len__(self):
+        return len(self.names)
+
+
+
 @dataclass
 class FrameConfig:
     """Everything static about a frame (Python scalars: baked into the traced kernel)."""
@@ -133,7 +157,7 @@ class FrameConfig:
     grid: tuple | None = None     # (origin [3], spacing, shape [3])
     body: tuple | None = None     # (normal [3], offset, friction)
     max_speed: float = 0.0
-    trace_log: list = field(default_factory=list, compare=False)  # terms traced (test of assembly)
+    trace_log: "TraceLog" = field(default_factory=lambda: TraceLog(), compare=False)
 
 
 @dataclass
@@ -352,9 +376,10 @@ def _has_head_colliders(cfg) -> bool:
 def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
     """Final root → tip pass: each particle at exactly its rest distance from its parent.
 
-    Contacts are resolved per particle inside the pass and the particle is put back on the
-    sphere of radius L around its parent, so the segment length stays exact and the remaining
-    penetration is second order (Müller et al. 2012, without the velocity correction).
+    Contacts are resolved per particle inside the pass: push out, put back on the sphere of
+    radius L around the parent, push out again. Segment lengths are exact except where the last
+    push-out (a concave spot of the collider) moves a particle: contacts win over length
+    (Müller et al. 2012, without the velocity correction).
     """
     cfg.trace_log.append("ftl")
     contacts = _has_head_colliders(cfg) or "body" in cfg.terms
@@ -363,8 +388,9 @@ def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
             continue
         L = arr.seg[j - 1]
         new = _rescale(B, p[j - 1], p[j], L)
-        if contacts:
+        if contacts:  # contact, back onto the length sphere, contact again (concave spots)
             new = _rescale(B, p[j - 1], _contacts(B, cfg, arr, new, xs[j], Tp, Tc, True), L)
+            new = _contacts(B, cfg, arr, new, xs[j], Tp, Tc, False)
         p[j] = new if _is_const(arr.w[j], 1.0) else B.select(arr.w[j] == 0, p[j], new)
 
 

@@ -1,0 +1,169 @@
+"""Guide strands and the guide → dense propagation.
+
+Guides are chosen among the dense strands by farthest-point sampling of their roots and
+resampled by arc length. A dense strand follows its ``k`` nearest guides (rest root positions)
+with weights ``1 / (d + 1e-8)^power`` normalised to sum to 1 — the paper's released code uses
+k = 10, power = 1. The guides' displacements from their rest pose are taken in the **head
+frame**, blended, added to the dense strand's rest pose and carried back to the world by the
+head transform, so a rigid head motion moves the dense hair rigidly, exactly.
+
+The Dr.Jit propagation is one frozen kernel per frame, one thread per dense strand with the
+particles unrolled; :func:`propagate_numpy` is its float64 reference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import check_finite
+
+__all__ = ["farthest_point_sampling", "select_guides", "knn_weights", "Propagator", "propagate_numpy"]
+
+
+def farthest_point_sampling(points: np.ndarray, count: int, start: int | None = None) -> np.ndarray:
+    """Indices ``[count]`` of points ``[M, 3]`` chosen greedily farthest from those already chosen.
+
+    Deterministic: starts at ``start`` (default: the point nearest the centroid).
+    """
+    points = check_finite("points", points)
+    M = len(points)
+    if not 1 <= count <= M:
+        raise ValueError(f"farthest_point_sampling: count must be in [1, {M}], got {count}")
+    if start is None:
+        start = int(np.argmin(np.linalg.norm(points - points.mean(0), axis=1)))
+    idx = np.empty(count, np.int64)
+    idx[0] = start
+    dist = np.linalg.norm(points - points[start], axis=1)
+    for i in range(1, count):
+        idx[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.linalg.norm(points - points[idx[i]], axis=1))
+    return idx
+
+
+def select_guides(dense_rest: np.ndarray, count: int, points: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(indices [G], guides [G, points, 3])``: FPS on the roots, arc-length resampled."""
+    idx = farthest_point_sampling(dense_rest[:, 0], count)
+    guides = dense_rest[idx]
+    if points is not None and points != dense_rest.shape[1]:
+        from ..hair.resample import resample_arclength
+
+        guides = resample_arclength(guides, points)
+    return idx, np.asarray(guides, np.float64)
+
+
+def knn_weights(guide_roots: np.ndarray, dense_roots: np.ndarray, k: int = 10,
+                power: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(index [M, k] int, weight [M, k])``: k nearest guides by root, weights 1/(d+1e-8)^power, rows sum to 1."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(guide_roots))
+    d, idx = cKDTree(guide_roots).query(dense_roots, k=k)
+    d, idx = d.reshape(len(dense_roots), k), idx.reshape(len(dense_roots), k)
+    w = 1.0 / (d + 1e-8) ** power
+    return idx.astype(np.int64), w / w.sum(axis=1, keepdims=True)
+
+
+def _column_map(n_guide: int, n_dense: int):
+    """Dense column j reads guide columns (j0, j1) with fraction f (same normalised arc length)."""
+    u = np.linspace(0.0, n_guide - 1, n_dense)
+    j0 = np.minimum(np.floor(u).astype(int), n_guide - 2) if n_guide > 1 else np.zeros(n_dense, int)
+    return j0, np.minimum(j0 + 1, n_guide - 1), u - j0
+
+
+def propagate_numpy(guide_rest, guide_pos, dense_rest, index, weight, R=np.eye(3), t=np.zeros(3)) -> np.ndarray:
+    """Float64 reference: dense positions ``[M, n, 3]`` (world) from guides ``[G, n_g, 3]`` (world).
+
+    ``guide_rest``/``dense_rest`` are head-frame rest poses; ``world = R · head + t``.
+    """
+    R, t = np.asarray(R, float), np.asarray(t, float)
+    disp = (np.asarray(guide_pos, float) - t) @ R - guide_rest          # head frame, [G, n_g, 3]
+    j0, j1, f = _column_map(guide_rest.shape[1], dense_rest.shape[1])
+    dcol = disp[:, j0] * (1 - f)[None, :, None] + disp[:, j1] * f[None, :, None]
+    blended = np.einsum("mk,mknc->mnc", weight, dcol[index])
+    return (dense_rest + blended) @ R.T + t
+
+
+@dataclass
+class _PropArrays:
+    """PyTree of the propagation's static arrays (by column)."""
+    dense_rest: list   # [n] Vector3f (width M), head frame
+    guide_rest: list   # [n_g] Vector3f (width G)
+    index: list        # [k] UInt32 (width M)
+    weight: list       # [k] Float (width M)
+
+
+class Propagator:
+    """Guide → dense propagation in Dr.Jit (frozen), see the module docstring.
+
+    ``guide_rest [G, n_g, 3]`` and ``dense_rest [M, n, 3]`` are head-frame rest poses.
+    """
+
+    def __init__(self, guide_rest: np.ndarray, dense_rest: np.ndarray, k: int = 10, power: float = 1.0):
+        import drjit as dr
+        import mitsuba as mi
+
+        self.dr, self.mi = dr, mi
+        self.guide_rest = check_finite("guide_rest", guide_rest)
+        self.dense_rest = check_finite("dense_rest", dense_rest)
+        self.index, self.weight = knn_weights(self.guide_rest[:, 0], self.dense_rest[:, 0], k, power)
+        self.k = self.index.shape[1]
+        self.columns = _column_map(self.guide_rest.shape[1], self.dense_rest.shape[1])
+        V = lambda a: mi.Vector3f(np.ascontiguousarray(a.T, dtype=np.float32))  # noqa: E731
+        self.arrays = _PropArrays(
+            dense_rest=[V(self.dense_rest[:, j]) for j in range(self.dense_rest.shape[1])],
+            guide_rest=[V(self.guide_rest[:, j]) for j in range(self.guide_rest.shape[1])],
+            index=[mi.UInt32(self.index[:, c].astype(np.uint32)) for c in range(self.k)],
+            weight=[mi.Float(self.weight[:, c].astype(np.float32)) for c in range(self.k)])
+        dr.make_opaque(self.arrays)
+        # a module-level kernel: no reference cycle through self (see solver._frozen_frame)
+        self._frozen = dr.freeze(_propagation_kernel(self.k, self.columns, self.dense_rest.shape[:2]))
+
+    def __call__(self, guide_x: list, R=np.eye(3), t=np.zeros(3)):
+        """Dense positions, flat ``mi.Float`` of ``M·n·3`` (strand-major [M, n, 3]), world frame.
+
+        ``guide_x``: the guides' State.x (list of n_g Vector3f, world frame).
+        """
+        mi, dr = self.mi, self.dr
+        tr = np.concatenate([check_finite("R", R).reshape(-1), check_finite("t", t)]).astype(np.float32)
+        buf = mi.Float(tr)
+        dr.make_opaque(buf)
+        return self._frozen(self.arrays, list(guide_x), buf)
+
+    def numpy(self, flat) -> np.ndarray:
+        return np.asarray(flat, np.float64).reshape(self.dense_rest.shape)
+
+
+def _propagation_kernel(k: int, columns, shape):
+    import drjit as dr
+    import mitsuba as mi
+
+    j0, j1, f = columns
+    M, n = shape
+
+    def kernel(arrays, guide_x, transform):
+        val = [dr.gather(mi.Float, transform, mi.UInt32(i)) for i in range(12)]
+        R = [[val[3 * i + c] for c in range(3)] for i in range(3)]
+        t = mi.Vector3f(val[9], val[10], val[11])
+        # guide displacements in the head frame, one column at a time (evaluated: gathered below)
+        disp = []
+        for j, x in enumerate(guide_x):
+            d = x - t
+            h = mi.Vector3f(*(R[0][c] * d[0] + R[1][c] * d[1] + R[2][c] * d[2] for c in range(3)))
+            disp.append(h - arrays.guide_rest[j])
+        out = dr.empty(mi.Float, M * n * 3)
+        base = dr.arange(mi.UInt32, M) * (3 * n)
+        for j in range(n):
+            acc = mi.Vector3f(arrays.dense_rest[j])
+            for c in range(k):
+                g0 = dr.gather(mi.Vector3f, disp[j0[j]], arrays.index[c])
+                if f[j] > 0:
+                    g0 = g0 * float(1 - f[j]) + dr.gather(mi.Vector3f, disp[j1[j]], arrays.index[c]) * float(f[j])
+                acc = acc + g0 * arrays.weight[c]
+            world = mi.Vector3f(*(R[c][0] * acc[0] + R[c][1] * acc[1] + R[c][2] * acc[2] for c in range(3))) + t
+            for c in range(3):
+                dr.scatter(out, world[c], base + (3 * j + c))
+        return out
+
+    return kernel

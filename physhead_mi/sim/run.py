@@ -1,0 +1,182 @@
+"""From a scene to moving hair: head, groom, guides, solver, propagation, per-frame statistics.
+
+``Simulation(scene)`` builds everything a :class:`~physhead_mi.sim.scene.SimScene` declares;
+``Simulation.run(frames)`` yields ``(dense positions [M, n, 3], FrameStats)`` per frame;
+:func:`simulate` yields the positions only (the interface other parts use).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .colliders import Colliders, build_colliders, signed_distance
+from .guides import Propagator, select_guides
+from .head import HeadGeometry, head_motion, load_head
+from .model import Control, Model, build_model
+from .scene import SimScene, SolverConfig, WindConfig, load_sim_scene
+from .solver import SolverStrandXPBD
+
+__all__ = ["Simulation", "FrameStats", "simulate", "settle", "wind_velocity", "strand_stats"]
+
+
+@dataclass
+class FrameStats:
+    frame: int
+    time: float            # s, at the end of the frame
+    max_stretch: float     # max |segment / rest − 1| over the simulated strands
+    max_penetration: float  # m, deepest particle inside a head collider (0 if none)
+    kinetic_energy: float  # J, simulated strands
+    ms: float              # wall time of the frame (simulation + propagation), ms
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def wind_velocity(w: WindConfig, t: float) -> np.ndarray:
+    """Mean wind ``[3]`` m/s at time t: speed × direction × (1 + gust_amplitude · g(t)), |g| ≤ 1."""
+    d = np.asarray(w.direction, float)
+    nd = np.linalg.norm(d)
+    if nd == 0:
+        raise ValueError("wind: direction must not be zero")
+    ph = np.random.default_rng(w.seed + 1).uniform(0, 2 * np.pi, 3)
+    f = 2 * np.pi * w.gust_frequency * t
+    g = 0.6 * np.sin(f + ph[0]) + 0.3 * np.sin(2.3 * f + ph[1]) + 0.1 * np.sin(5.1 * f + ph[2])
+    return d / nd * w.speed * (1.0 + w.gust_amplitude * g)
+
+
+def strand_stats(model: Model, x: np.ndarray, v: np.ndarray, colliders: Colliders | None,
+                 R=np.eye(3), t=np.zeros(3)) -> tuple[float, float, float]:
+    """(max relative stretch, max penetration m, kinetic energy J) of positions/velocities [m, n, 3]."""
+    rest = model.seg_length
+    seg = np.linalg.norm(np.diff(x, axis=1), axis=2)
+    ok = rest > 1e-9
+    stretch = float(np.max(np.abs(seg[ok] / rest[ok] - 1.0))) if ok.any() else 0.0
+    pen = 0.0
+    if colliders is not None and (colliders.spheres or colliders.capsules or colliders.grid is not None):
+        free = ~model.pinned
+        head = (x[free] - t) @ np.asarray(R)
+        pen = float(max(0.0, -signed_distance(colliders, head).min())) if len(head) else 0.0
+    ke = float(0.5 * np.sum(model.particle_mass * np.sum(v * v, axis=2)))
+    return stretch, pen, ke
+
+
+class Simulation:
+    """Everything one scene declares, ready to run (see the module docstring)."""
+
+    def __init__(self, scene: SimScene, backend: str = "drjit", dense: np.ndarray | None = None):
+        self.scene = scene
+        self.head: HeadGeometry = load_head(scene.head)
+        self.dense_rest = self._groom() if dense is None else np.asarray(dense, np.float64)
+        g = scene.guides
+        if g.type == "all":
+            self.guide_index = np.arange(len(self.dense_rest))
+            guides = self.dense_rest
+            if g.points != guides.shape[1]:
+                from ..hair.resample import resample_arclength
+
+                guides = resample_arclength(guides, g.points)
+        else:
+            self.guide_index, guides = select_guides(self.dense_rest, min(g.count, len(self.dense_rest)), g.points)
+        self.model = build_model(guides)
+        coll = scene.effects.get("collision")
+        self.colliders = build_colliders(coll.colliders, self.head) if coll is not None else None
+        self.solver = SolverStrandXPBD(self.model, scene.effects, scene.solver, self.colliders, backend=backend)
+        self.propagator = None
+        if g.type != "all" and backend == "drjit":
+            self.propagator = Propagator(self.model.rest, self.dense_rest, g.k, g.power)
+        self.motion = head_motion(scene.motion)
+        self.dt = 1.0 / scene.solver.fps
+        if scene.groom.settle > 0:
+            self.model = settle(self.model, scene, self.colliders, scene.groom.settle)
+            self.solver = SolverStrandXPBD(self.model, scene.effects, scene.solver, self.colliders, backend=backend)
+            if self.propagator is not None:
+                self.propagator = Propagator(self.model.rest, self.dense_rest, g.k, g.power)
+
+    def _groom(self) -> np.ndarray:
+        spec = self.scene.groom
+        if spec.type == "file":
+            from ..hair.io import read_strands
+
+            s = read_strands(spec.filename)
+            dense = s.dense() if hasattr(s, "dense") else np.asarray(s)
+            return np.asarray(dense, np.float64)
+        from ..hair.groom import GroomConfig, generate_groom
+
+        return generate_groom(self.head, GroomConfig(**spec.params), spec.seed)
+
+    def control(self, frame: int) -> Control:
+        t0, t1 = frame * self.dt, (frame + 1) * self.dt
+        (R0, tr0), (R1, tr1) = self.motion(t0), self.motion(t1)
+        w = self.scene.effects.get("wind")
+        w0 = wind_velocity(w, t0) if w is not None else np.zeros(3)
+        w1 = wind_velocity(w, t1) if w is not None else np.zeros(3)
+        return Control(R0, tr0, R1, tr1, w0, w1, t0)
+
+    def run(self, frames: int, progress: bool = False):
+        """Yield ``(dense positions [M, n, 3], FrameStats)`` for ``frames`` frames."""
+        state = self.solver.state(self._posed_rest(0))
+        spare = self.solver.state(self._posed_rest(0))
+        it = range(frames)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="simulate", unit="frame")
+        for f in it:
+            c = self.control(f)
+            t_start = time.perf_counter()
+            state, spare = self.solver.step(state, spare, c, self.dt), state
+            dense = self._dense(state, c.rotation_end, c.translation_end)
+            ms = (time.perf_counter() - t_start) * 1e3
+            x, v = state.positions(), state.velocities()
+            if not (np.isfinite(x).all() and np.isfinite(v).all()):
+                raise FloatingPointError(f"simulation became non-finite at frame {f} (please report the scene)")
+            stretch, pen, ke = strand_stats(self.model, x, v, self.colliders, c.rotation_end, c.translation_end)
+            yield dense, FrameStats(f, (f + 1) * self.dt, stretch, pen, ke, ms)
+
+    def _posed_rest(self, frame: int) -> np.ndarray:
+        R, t = self.motion(frame * self.dt)
+        return self.model.rest @ R.T + t
+
+    def _dense(self, state, R, t) -> np.ndarray:
+        if self.scene.guides.type == "all":
+            return state.positions()
+        if self.propagator is not None:
+            return self.propagator.numpy(self.propagator(state.x, R, t))
+        from .guides import knn_weights, propagate_numpy
+
+        if not hasattr(self, "_knn"):
+            self._knn = knn_weights(self.model.rest[:, 0], self.dense_rest[:, 0], self.scene.guides.k,
+                                    self.scene.guides.power)
+        return propagate_numpy(self.model.rest, state.positions(), self.dense_rest, *self._knn, R, t)
+
+
+def settle(model: Model, scene: SimScene, colliders, seconds: float) -> Model:
+    """The model's rest pose after ``seconds`` under gravity on a still head (roots fixed).
+
+    Runs the scene's gravity, stretch, bending, collision and body effects with strong damping;
+    the settled positions become the new rest shape.
+    """
+    keep = {k: v for k, v in scene.effects.items() if k in ("gravity", "stretch", "bending", "collision", "body")}
+    from .scene import DampingConfig
+
+    keep["damping"] = DampingConfig(rate=10.0)
+    solver = SolverStrandXPBD(model, keep, SolverConfig(substeps=scene.solver.substeps,
+                                                        iterations=scene.solver.iterations), colliders,
+                              backend="numpy")
+    state, spare = solver.state(), solver.state()
+    dt = 1.0 / scene.solver.fps
+    for _ in range(max(1, int(math.ceil(seconds / dt)))):
+        state, spare = solver.step(state, spare, Control(), dt), state
+    return build_model(state.positions(), pinned=model.pinned, linear_density=model.linear_density)
+
+
+def simulate(config, frames: int | None = None, **defines):
+    """Yield dense positions ``[M, n, 3]`` per frame for a scene (a SimScene or a file path)."""
+    scene = config if isinstance(config, SimScene) else load_sim_scene(config, **defines)
+    sim = Simulation(scene)
+    for dense, _ in sim.run(frames or scene.solver.frames):
+        yield dense
