@@ -120,3 +120,21 @@ def test04_scene_renders_with_gaussian_splat_and_as_curves_with_path(tmp_path, c
     assert corr > 0.85, corr                                            # measured 0.94–0.97
     assert shifted < 0.6                                                # the match is not generic
     assert img[..., :3][alpha > 0.5].mean() > 0.05                       # hair colour 0.35, 0.2, 0.1
+
+
+def test05_prepare_repairs_and_reports(tmp_path):
+    """NaN points in a file are dropped and reported; strand_count densifies; k-NN is attached."""
+    from physhead_mi.hair.prepare import StrandHairConfig, prepare_strands
+
+    pts = _curtain(m=20, n=10)
+    pts[3, 4] = np.nan
+    write_strands(tmp_path / "nan.npz", Strands.from_dense(pts))
+    out = prepare_strands(StrandHairConfig(str(tmp_path / "nan.npz"), strand_count=40,
+                                           points_per_strand=6, knn=3))
+    assert out.report.nonfinite_points == 1 and out.report.strands_out == 20
+    assert out.dense.shape == (40, 6, 3) and np.isfinite(out.dense).all()
+    assert out.notes == ["densified 20 → 40 strands in root space"]
+    assert out.strands.neighbours.shape == (40, 3)
+    # strand 3 lost its 5th point: the polyline joins points 4 and 6 (arc length shrinks a little)
+    np.testing.assert_allclose(out.dense[3, 0], pts[3, 0], atol=1e-7)
+    np.testing.assert_allclose(out.dense[3, -1], pts[3, -1], atol=1e-7)

@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-EPS_LEN = 1e-12     # segment lengths below this (in the input's unit) have no direction
+EPS_LEN = 1e-12     # segment lengths below this (metres) have no direction
+EPS_ORTHO = 1e-6    # a transported normal this close to the tangent is replaced (never seen in practice)
 EPS_TURN = 1e-6     # |t_a × t_b| below this: no well-defined curvature (sin of the turn angle)
 MODES = ("rmf", "tnb")
 
@@ -35,7 +36,7 @@ def segment_tangents(strands: np.ndarray) -> np.ndarray:
         raise ValueError("segment frames: strands contain NaN/inf (clean them first)")
     d = np.diff(strands, axis=1)
     length = np.linalg.norm(d, axis=2)
-    valid = length > EPS_LEN * np.maximum(1.0, np.abs(strands).max())
+    valid = length > EPS_LEN
     t = np.where(valid[..., None], d / np.where(valid, length, 1.0)[..., None], 0.0)
     return _fill_invalid(t, valid)
 
@@ -67,7 +68,7 @@ def _orthonormal(t: np.ndarray, r: np.ndarray) -> np.ndarray:
     """``r`` made ⟂ unit ``t`` and unit; where that fails, :func:`initial_normal`."""
     r = r - np.sum(r * t, axis=-1, keepdims=True) * t
     norm = np.linalg.norm(r, axis=-1, keepdims=True)
-    bad = norm[..., 0] < 1e-8
+    bad = norm[..., 0] < EPS_ORTHO
     out = r / np.where(norm > 0, norm, 1.0)
     if bad.any():
         out[bad] = initial_normal(t[bad])
