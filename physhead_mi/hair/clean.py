@@ -90,14 +90,13 @@ def clean_strands(strands: Strands, config: CleanConfig | None = None) -> tuple[
     if cfg.nonfinite == "drop_strands":
         keep &= ~bad_strand[strand_of]
 
-    rep.repeated_points, rep.zero_length_segments = _merge_close(strands.points, strand_of, keep,
-                                                                 cfg.merge_distance)
+    rep.repeated_points, rep.zero_length_segments, length = _merge_close(
+        strands.points, strand_of, keep, cfg.merge_distance, m)
 
     counts = np.bincount(strand_of[keep], minlength=m)
     few = counts < cfg.min_points
     if cfg.nonfinite == "drop_strands":
         few &= ~bad_strand            # those are counted as NaN/inf strands
-    length = _lengths(strands.points, strand_of, keep, m)
     short = ~few & (counts >= cfg.min_points) & (length < cfg.min_length)
     rep.dropped_few_points = int(few.sum())
     rep.dropped_short = int(short.sum())
@@ -110,37 +109,44 @@ def clean_strands(strands: Strands, config: CleanConfig | None = None) -> tuple[
     return out, rep
 
 
-def _merge_close(points, strand_of, keep, tol) -> tuple[int, int]:
-    """Remove (in ``keep``) points within ``tol`` of the previous kept point of the same strand."""
+def _steps(points, strand_of, keep):
+    """Over the kept points: (flat index of each step's later point, same strand?, step length).
+
+    The common case (nothing removed yet) needs no gather: plain neighbouring differences.
+    """
+    if keep.all():
+        later = np.arange(1, len(points))
+        diff = np.diff(points, axis=0)
+        same = strand_of[1:] == strand_of[:-1]
+    else:
+        idx = np.flatnonzero(keep)
+        later = idx[1:]
+        diff = points[later] - points[idx[:-1]]
+        same = strand_of[later] == strand_of[idx[:-1]]
+    return later, same, np.sqrt(np.einsum("ij,ij->i", diff, diff))
+
+
+def _merge_close(points, strand_of, keep, tol, m) -> tuple[int, int, np.ndarray]:
+    """Remove (in ``keep``) points within ``tol`` of the previous kept point of the same strand.
+
+    Returns (exact repeats removed, near repeats merged, arc length per strand after merging).
+    """
     repeated = merged = 0
     while True:  # every pass removes at least one point of each run of near-repeats
-        idx = np.flatnonzero(keep)
-        if len(idx) < 2:
-            break
-        same = strand_of[idx[1:]] == strand_of[idx[:-1]]
-        diff = points[idx[1:]] - points[idx[:-1]]
-        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        if keep.sum() < 2:
+            return repeated, merged, np.zeros(m)
+        later, same, d = _steps(points, strand_of, keep)
         exact = same & (d == 0)
         close = same & (d <= tol) & ~exact
         if not (exact.any() or close.any()):
-            break
+            length = np.bincount(strand_of[later], weights=d * same, minlength=m)
+            return repeated, merged, length
         # in a run of close points drop only the first per pass, so that spacing is re-measured
         drop = exact | close
         drop[1:] &= ~drop[:-1] | exact[1:]
         repeated += int((drop & exact).sum())
         merged += int((drop & close).sum())
-        keep[idx[1:][drop]] = False
-    return repeated, merged
-
-
-def _lengths(points, strand_of, keep, m) -> np.ndarray:
-    idx = np.flatnonzero(keep)
-    if len(idx) < 2:
-        return np.zeros(m)
-    same = strand_of[idx[1:]] == strand_of[idx[:-1]]
-    diff = points[idx[1:]].astype(np.float64) - points[idx[:-1]]
-    d = np.sqrt(np.einsum("ij,ij->i", diff, diff)) * same
-    return np.bincount(strand_of[idx[1:]], weights=d, minlength=m)
+        keep[later[drop]] = False
 
 
 def _take_points(strands: Strands, keep: np.ndarray, counts: np.ndarray) -> Strands:

@@ -98,8 +98,8 @@ def resample_flat(flat: np.ndarray, counts: np.ndarray, n: int, out_dtype=np.flo
         bad = np.flatnonzero(counts == 0)
         raise ValueError(f"resample_arclength: strand(s) {bad[:10].tolist()} have no points "
                          f"({len(bad)} in all); clean the strands first")
-    finite = np.isfinite(flat).all(axis=1)
-    if not finite.all():
+    if not np.isfinite(flat).all():
+        finite = np.isfinite(flat).all(axis=1)
         strand_of = np.repeat(np.arange(m), counts)
         bad = np.unique(strand_of[~finite])
         raise ValueError(f"resample_arclength: NaN/inf points in strand(s) {bad[:10].tolist()} "
@@ -109,16 +109,19 @@ def resample_flat(flat: np.ndarray, counts: np.ndarray, n: int, out_dtype=np.flo
     ends = np.cumsum(counts)
     starts = ends - counts
     seglen, _ = _segment_lengths(flat, counts)
-    cum = np.concatenate([[0.0], np.cumsum(seglen)])
-    local = cum - np.repeat(cum[starts], counts)        # arc length from the root, per point
-    length = local[ends - 1]                               # [m]
-    strand_of = np.repeat(np.arange(m), counts)
-    j_in = np.arange(len(flat)) - np.repeat(starts, counts)
-    # normalized parameter per point; a zero-length strand falls back to its point index
-    by_index = j_in / np.repeat(counts - 1, counts)
-    safe_len = np.where(length > 0, length, 1.0)
-    t = np.where(np.repeat(length > 0, counts), local / np.repeat(safe_len, counts), by_index)
-    key = 2.0 * strand_of + t
+    cum = np.concatenate([[0.0], np.cumsum(seglen)])       # global running arc length
+    length = cum[ends - 1] - cum[starts]                   # [m]
+    has_length = length > 0
+    # key = 2i + (cum − cum[start_i]) / L_i = cum·a_i + b_i: two repeats instead of a dozen
+    # full-size temporaries (the loads of 60 000 × 100-point strands are memory bound)
+    inv = np.where(has_length, 1.0 / np.where(has_length, length, 1.0), 0.0)
+    key = cum * np.repeat(inv, counts) + np.repeat(2.0 * np.arange(m) - cum[starts] * inv, counts)
+    if not has_length.all():                               # zero-length strands: by point index
+        zero = np.flatnonzero(~has_length)
+        from .strands import point_index
+        idx = point_index(starts, counts, zero)
+        j_in = idx - np.repeat(starts[zero], counts[zero])
+        key[idx] = 2.0 * np.repeat(zero, counts[zero]) + j_in / np.repeat(counts[zero] - 1, counts[zero])
 
     u = np.linspace(0.0, 1.0, n)
     target = (2.0 * np.arange(m)[:, None] + u[None, :]).ravel()   # [m·n]
