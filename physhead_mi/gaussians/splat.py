@@ -49,7 +49,7 @@ def pixel_angle(sensor) -> float:
                               f"got {type(sensor).__name__}")
     fov = float(np.asarray(params["x_fov"]).reshape(-1)[0])
     width = sensor.film().crop_size()[0]
-    return 2.0 * np.tan(np.radians(fov) / 2.0) / width
+    return float(2.0 * np.tan(np.radians(fov) / 2.0) / width)  # a Python float keeps mi.Float
 
 
 def sensor_origin(sensor):

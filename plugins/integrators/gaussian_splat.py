@@ -347,12 +347,11 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         with dr.resume_grad():  # enable_grad is a no-op while gradients are suspended
             dr.enable_grad(leaf)
         if mode == dr.ADMode.Forward:
-            live = [i for i, a in enumerate(leaves) if dr.grad_enabled(a)]
-            if live:
-                with dr.resume_grad():
+            with dr.resume_grad():  # grad_enabled() reads False while suspended
+                live = [i for i, a in enumerate(leaves) if dr.grad_enabled(a)]
+                if live:
                     tang = dr.forward_to(*[leaves[i] for i in live])
-                tang = tang if isinstance(tang, (tuple, list)) else (tang,)
-                with dr.resume_grad():
+                    tang = tang if isinstance(tang, (tuple, list)) else (tang,)
                     for i, tg in zip(live, tang):
                         dr.set_grad(leaf[i], tg)
         lpack = pack.with_leaves(leaf)

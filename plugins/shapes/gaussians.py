@@ -155,7 +155,7 @@ class GaussianShape(mi.Mesh):
         Returns True when the hulls were rebuilt (the caller must then rebuild the scene's BVH).
         """
         needed = dr.detach(needed)
-        if self.proxy_footprint is not None and not dr.any(needed > self.proxy_footprint)[0]:
+        if self.proxy_footprint is not None and not bool(dr.any(needed > self.proxy_footprint)):
             return False
         current = dr.zeros(mi.Float, self.count) if self.proxy_footprint is None else \
             self.proxy_footprint

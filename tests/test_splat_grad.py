@@ -1,0 +1,131 @@
+"""gaussian_splat gradients: central finite differences, forward and reverse mode, per parameter kind."""
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from physhead_mi.gaussians.shape import make_gaussian_shape
+from test_splat import gset, perspective, random_colours, random_quats
+
+SPP, RES, PRIMAL_SEED = 4, 12, 7
+SEED = int(mi.sample_tea_32(PRIMAL_SEED, 1)[0])  # the seed mi.render's derivative pass uses
+
+# (key, index into the flat array, ε): centre x, scale y, quaternion z (x y z w layout),
+# opacity, an SH coefficient of degree 1
+CASES = [
+    ("g.data", 0 * 10 + 0, 2e-3, "centre"),
+    ("g.data", 1 * 10 + 4, 5e-4, "scale"),
+    ("g.data", 2 * 10 + 8, 5e-3, "rotation"),
+    ("g.opacities", 1, 5e-3, "opacity"),
+    ("g.sh_coeffs", 0 * 12 + 3 * 1 + 0, 2e-2, "sh"),
+]
+
+
+def small_scene(srgb=False, footprint_filter=False, overlap=True):
+    rng = np.random.default_rng(3)
+    n = 4
+    spread = 0.03 if overlap else 0.1
+    means = rng.uniform(-spread, spread, (n, 3))
+    g = gset(means, np.exp(rng.uniform(np.log(0.015), np.log(0.03), (n, 3))),
+             random_quats(rng, n), rng.uniform(0.3, 0.8, n), random_colours(rng, n, 4) * 0.5)
+    g.scales[3, 2] = 2e-4  # one thin Gaussian
+    return mi.load_dict({
+        "type": "scene",
+        "g": make_gaussian_shape("g", g, extent=5.0, srgb=srgb, footprint_filter=footprint_filter),
+        "sensor": perspective([0, 0, 0.5], [0, 0, 0], res=RES, fov=20, spp=SPP)})
+
+
+def weights():
+    return mi.TensorXf(np.random.default_rng(9).uniform(0.5, 1.5, (RES, RES, 3)).astype(np.float32))
+
+
+def loss_of(img, w):
+    return dr.sum(img * w, axis=None)
+
+
+def scalar(x) -> float:
+    return float(np.asarray(x).ravel()[0])
+
+
+def fd(scene, integrator, key, i, eps, w):
+    params = mi.traverse(scene)
+    base = dr.detach(mi.Float(params[key]))
+    out = []
+    for sgn in (+1, -1):
+        v = np.array(base)
+        v[i] += sgn * eps
+        params[key] = mi.Float(v)
+        params.update()
+        out.append(scalar(loss_of(mi.render(scene, params, integrator=integrator, seed=SEED), w)))
+    params[key] = base
+    params.update()
+    return (out[0] - out[1]) / (2 * eps)
+
+
+def reverse(scene, integrator, key, i, w):
+    """Reverse mode through mi.render (whose gradient pass uses the seed
+    ``sample_tea_32(seed, 1)``: the FD is taken with the same rays)."""
+    params = mi.traverse(scene)
+    dr.enable_grad(params[key])
+    params.update()
+    loss = loss_of(mi.render(scene, params, integrator=integrator, seed=PRIMAL_SEED), w)
+    dr.backward(loss)
+    g = np.array(dr.grad(params[key]))
+    dr.disable_grad(params[key])
+    params.update()
+    return float(g[i]), g
+
+
+def forward(scene, integrator, key, i, w):
+    params = mi.traverse(scene)
+    dr.enable_grad(params[key])
+    params.update()
+    img = mi.render(scene, params, integrator=integrator, seed=PRIMAL_SEED)
+    onehot = np.zeros(dr.width(params[key]), np.float32)
+    onehot[i] = 1
+    dr.set_grad(params[key], mi.Float(onehot))
+    dimg = dr.forward_to(img)
+    dr.disable_grad(params[key])
+    params.update()
+    return scalar(loss_of(dimg, w))
+
+
+def check(grad, ref, what):
+    assert abs(ref) > 2e-2, f"{what}: finite difference {ref:g} too small to test anything"
+    assert abs(grad - ref) <= 0.04 * abs(ref) + 2e-3, f"{what}: AD {grad:g} vs FD {ref:g}"
+
+
+@pytest.mark.parametrize("key, i, eps, kind", CASES, ids=[c[3] for c in CASES])
+def test01_reverse_and_forward_match_central_fd(key, i, eps, kind):
+    scene = small_scene()
+    integrator = mi.load_dict({"type": "gaussian_splat"})
+    w = weights()
+    ref = fd(scene, integrator, key, i, eps, w)
+    g_rev, all_rev = reverse(scene, integrator, key, i, w)
+    check(g_rev, ref, f"{kind} reverse")
+    check(forward(scene, integrator, key, i, w), ref, f"{kind} forward")
+    assert np.isfinite(all_rev).all()
+
+
+def test02_srgb_primitives_gradient_goes_through_the_conversion():
+    """volprim_rf_basic gets this wrong by 2.2x (the issue); ours matches the FD."""
+    scene = small_scene(srgb=True)
+    integrator = mi.load_dict({"type": "gaussian_splat"})
+    w = weights()
+    key, i = "g.sh_coeffs", 1 * 12 + 0
+    ref = fd(scene, integrator, key, i, 2e-2, w)
+    check(reverse(scene, integrator, key, i, w)[0], ref, "srgb sh reverse")
+    check(forward(scene, integrator, key, i, w), ref, "srgb sh forward")
+
+
+def test03_footprint_filter_gradients():
+    # Apart, so no two peaks swap order within ±ε (peak-ordered compositing jumps where they
+    # swap; that is the model, as in 3D Gaussian ray tracing, not a gradient error)
+    scene = small_scene(footprint_filter=True, overlap=False)
+    integrator = mi.load_dict({"type": "gaussian_splat"})
+    w = weights()
+    for key, i, eps in [("g.data", 3 * 10 + 1, 2e-3), ("g.data", 3 * 10 + 3, 5e-4),
+                        ("g.opacities", 3, 5e-3)]:
+        ref = fd(scene, integrator, key, i, eps, w)
+        check(reverse(scene, integrator, key, i, w)[0], ref, f"filtered {key}[{i}] reverse")
