@@ -118,7 +118,7 @@ PARAMS = (
 
 
 def _resolve(path: str) -> str:
-    return str(mi.Thread.thread().file_resolver().resolve(path))
+    return str(mi.file_resolver().resolve(path))
 
 
 def _render_topology(model):
