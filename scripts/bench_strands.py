@@ -50,10 +50,10 @@ def timed(f, *a, **kw):
 
 def run_size(m: int, points: int, frame: str, frames: int, folder: Path) -> dict:
     import drjit as dr
-    import mitsuba as mi
 
-    from physhead_mi.gaussians.strands import (quat_to_matrix_numpy, strand_gaussians,
-                                               strand_geometry, strand_geometry_numpy)
+    from physhead_mi.gaussians.strands import (owned_float, quat_to_matrix_numpy,
+                                               strand_gaussians, strand_geometry,
+                                               strand_geometry_numpy)
     from physhead_mi.hair.clean import clean_strands
     from physhead_mi.hair.io import read_strands
 
@@ -77,8 +77,7 @@ def run_size(m: int, points: int, frame: str, frames: int, folder: Path) -> dict
     for f in range(frames):
         moved = dense + (0.002 * np.sin(0.3 * f + np.arange(points))[None, :, None]
                          * rng.normal(size=(k, 1, 3))).astype(np.float32)
-        flat = mi.Float(moved.reshape(-1))
-        dr.eval(flat)
+        flat = owned_float(moved.reshape(-1))        # as the simulator hands them over
         dr.sync_thread()
         t0 = time.perf_counter()
         means, scales, quats = strand_geometry(flat, k, points, frame)

@@ -120,22 +120,35 @@ def test05_colors_and_sh(rng):
         strand_gaussians(np.zeros((4, 3), np.float32))
 
 
+def _aligned(shape, offset_floats):
+    """A float32 NumPy array whose data starts ``offset_floats`` floats past a 64-byte boundary."""
+    n = int(np.prod(shape))
+    raw = np.empty(n + 64, np.float32)
+    start = ((-raw.ctypes.data) % 64) // 4 + offset_floats
+    return raw[start:start + n].reshape(shape)
+
+
 def test06_frozen_rebuild_follows_moved_strands(rng):
-    """The frozen kernel replays with new strand positions (no stale output, no re-tracing)."""
-    import drjit as dr
+    """The frozen kernel replays with new strand positions: no stale output, no re-tracing, also
+    when NumPy hands out 64-byte aligned (zero-copy mapped) and unaligned buffers in turn."""
     import mitsuba as mi
+
+    from physhead_mi.gaussians.strands import owned_float
 
     m, n = 300, 16
     base = np.cumsum(rng.normal(size=(m, n, 3)) * 0.01, axis=1).astype(np.float32)
     frozen = _frozen_geometry()
-    strand_geometry(mi.Float(base.reshape(-1)), m, n)
+    strand_geometry(base, m, n)
     before = frozen.n_recordings
-    for step in range(3):
-        moved = base + np.float32(0.002 * (step + 1)) * rng.normal(size=base.shape).astype(np.float32)
-        flat = mi.Float(moved.reshape(-1))
-        dr.eval(flat)
-        means, scales, quats = strand_geometry(flat, m, n)
-        ref_m, ref_s, ref_q = strand_geometry_numpy(moved)
-        np.testing.assert_allclose(means.numpy(), ref_m, atol=1e-7)
-        np.testing.assert_allclose(quat_to_matrix_numpy(quats.numpy()), quat_to_matrix_numpy(ref_q), atol=2e-4)
+    for step, offset in enumerate([0, 0, 1, 1, 0, 3]):   # both paths see both alignments
+        moved = _aligned(base.shape, offset)
+        moved[:] = base + np.float32(0.002 * (step + 1)) * rng.normal(size=base.shape)
+        source = moved if step % 2 else owned_float(moved.reshape(-1))   # NumPy or mi.Float
+        means, scales, quats = strand_geometry(source, m, n)
+        if step < 3:
+            ref_m, ref_s, ref_q = strand_geometry_numpy(moved)
+            np.testing.assert_allclose(means.numpy(), ref_m, atol=1e-7)
+            np.testing.assert_allclose(quat_to_matrix_numpy(quats.numpy()),
+                                       quat_to_matrix_numpy(ref_q), atol=2e-4)
     assert frozen.n_recordings == before                         # replayed, not re-traced
+    assert isinstance(means, mi.TensorXf)

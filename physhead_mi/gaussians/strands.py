@@ -98,7 +98,9 @@ def strand_geometry(points, m: int, n: int, frame: str = "rmf",
     """(means ``[N, 3]``, scales ``[N, 3]``, quats ``[N, 4]`` w first) as ``mi.TensorXf``, N = m·(n−1).
 
     ``points``: ``mi.Float`` (or NumPy) of ``m·n·3`` values, strand-major. One frozen Dr.Jit call;
-    a new (m, n, frame, factor, thickness) combination traces once.
+    a new (m, n, frame, factor, thickness) combination traces once. A ``mi.Float`` made directly
+    from NumPy may be mapped memory: pass it through :func:`owned_float` (NumPy input here is) or
+    expect one more trace the first time its alignment differs (Dr.Jit's documented behaviour).
     """
     import drjit as dr
     import mitsuba as mi
@@ -108,7 +110,7 @@ def strand_geometry(points, m: int, n: int, frame: str = "rmf",
     if n < 2 or m < 1:
         raise ValueError(f"strand_geometry: need m >= 1 strands of n >= 2 points (m={m}, n={n})")
     if not isinstance(points, mi.Float):
-        points = mi.Float(np.ascontiguousarray(points, np.float32).reshape(-1))
+        points = owned_float(np.ascontiguousarray(points, np.float32).reshape(-1))
     if dr.width(points) != m * n * 3:
         raise ValueError(f"strand_geometry: {dr.width(points)} values for m={m}, n={n} (need m·n·3)")
     means, scales, quats = _frozen_geometry()(points, m, n, frame, float(long_axis_factor),
@@ -159,7 +161,23 @@ def _flat_points(strands):
         raise ValueError(f"strands has shape {a.shape}, expected [m, n >= 2, 3]")
     if not np.isfinite(a).all():
         raise ValueError("strands contain NaN/inf (clean them first: physhead_mi.hair.clean)")
-    return mi.Float(a.reshape(-1)), a.shape[0], a.shape[1]
+    return owned_float(a.reshape(-1)), a.shape[0], a.shape[1]
+
+
+def owned_float(a: np.ndarray):
+    """``mi.Float`` holding a copy of ``a`` in Dr.Jit-owned memory (evaluated).
+
+    ``mi.Float(numpy_array)`` maps suitably aligned NumPy memory without copying; a frozen
+    function records mapped-aligned and unaligned inputs separately, so the per-frame rebuild
+    would trace a second time whenever NumPy's allocator happens to return a 64-byte aligned
+    buffer (measured). Adding an opaque zero forces one copy kernel into Dr.Jit's own memory.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    out = mi.Float(a) + dr.opaque(mi.Float, 0.0)
+    dr.eval(out)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
