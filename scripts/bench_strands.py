@@ -8,6 +8,7 @@ its peer, the float64 NumPy rebuild (:func:`strand_geometry_numpy`). The error c
 the Dr.Jit float32 result with the NumPy one (means in metres, rotations as max |ΔR| entry).
 
     python scripts/bench_strands.py [--quick] [--sizes 10000 60000] [--frame rmf] [--plot out.png]
+                                    [--cold-cache]
 """
 
 from __future__ import annotations
@@ -139,7 +140,14 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="small sizes, a few seconds")
     p.add_argument("--variant", default=None, help="llvm_ad_rgb (default) or cuda_ad_rgb")
     p.add_argument("--plot", default=None, help="save a plot (PNG)")
+    p.add_argument("--cold-cache", action="store_true",
+                   help="use an empty Dr.Jit kernel cache, so 'first' includes compiling")
     args = p.parse_args(argv)
+    if args.cold_cache:
+        import os
+        if "drjit" in sys.modules:
+            raise SystemExit("--cold-cache must be given before Dr.Jit is imported")
+        os.environ["HOME"] = tempfile.mkdtemp(prefix="bench_strands_home_")  # Dr.Jit's cache dir
     import physhead_mi
 
     physhead_mi.set_variant(args.variant)
