@@ -281,3 +281,52 @@ def test12_termination_threshold_and_max_hits(rng):
     # max_hits counts hull crossings, entries and exits: 5 = in, out, in, out, in -> 3 Gaussians
     _, state = trace(scene_of(g), integ(max_hits=5, min_transmittance=0.0), o, d)
     assert np.isclose(state[3][0], 1 - 0.1 ** 3, atol=1e-5)
+
+
+def test13_footprint_filter_keeps_projected_coverage():
+    """A needle 1e-4 m thin seen from the side, 1 m away: with the filter every axis widens to
+    σ′ = sqrt(σ² + s²) and the peak alpha becomes o·Π(σ/σ′) over the axes across the ray
+    (= o·σ/σ′ of the thin axis for a long needle), so its coverage ∫∫α (what a converged render
+    integrates) is unchanged; a disc seen face-on keeps its coverage too."""
+    from physhead_mi.gaussians.splat import pixel_angle
+
+    k, long, opacity, dist = 1e-4, 0.02, 0.5, 1.0
+    sensor = perspective([0, 0, 0], [0, 0, 1], res=64, fov=30)
+    g = gset([[0, 0, dist]], [[long, k, k]], opacities=[opacity])
+    sc_off, sc_on = scene_of(g, sensor), scene_of(g, sensor, footprint_filter=True,
+                                                   footprint_scale=1.0)
+    s = 1.0 * pixel_angle(sc_on.sensors()[0]) * dist
+    k_f, long_f = np.sqrt(k * k + s * s), np.sqrt(long * long + s * s)
+    assert s > 5 * k  # the filter really widens this needle
+    cov = {}
+    for name, sc, hy, hx in (("off", sc_off, 6 * k, 6 * long), ("on", sc_on, 6 * k_f, 6 * long_f)):
+        y, x = np.linspace(-hy, hy, 601), np.linspace(-hx, hx, 61)
+        xx, yy = np.meshgrid(x, y)
+        o = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], 1)
+        _, state = trace(sc, integ(), o, np.tile([0, 0, 1.0], (len(o), 1)))
+        cov[name] = state[3].sum() * (y[1] - y[0]) * (x[1] - x[0])
+        if name == "on":
+            assert np.isclose(state[3].max(), opacity * (k / k_f) * (long / long_f), rtol=1e-3)
+    analytic = opacity * 2 * np.pi * k * long * (1 - np.exp(-9 / 2))  # truncated at 3σ
+    assert np.isclose(cov["off"], analytic, rtol=3e-3) and np.isclose(cov["on"], analytic, rtol=3e-3)
+    # face-on disc: centre alpha o·(σ/σ′)² (its area grew by (σ′/σ)²)
+    sd = 0.002
+    disc = gset([[0, 0, dist]], [[sd, sd, 1e-5]], opacities=[opacity])
+    _, state = trace(scene_of(disc, sensor, footprint_filter=True, footprint_scale=1.0), integ(),
+                     [[0, 0, 0]], [[0, 0, 1]])
+    assert np.isclose(state[3][0], opacity * sd ** 2 / (sd ** 2 + s ** 2), rtol=1e-3)
+
+
+def test14_proxy_grows_for_a_closer_sensor_footprint():
+    """Hulls cover the footprint of the sensor being rendered (grown on demand, BVH rebuilt)."""
+    g = gset([[0, 0, 1.0]], [[0.02, 1e-4, 1e-4]], opacities=[0.5])
+    sc = scene_of(g, perspective([0, 0, 0], [0, 0, 1], res=8, fov=30), footprint_filter=True)
+    shape = sc.shapes()[0]
+    i = integ()
+    mi.render(sc, integrator=i)
+    first = float(np.array(shape.proxy_footprint)[0])
+    coarse = mi.load_dict(perspective([0, 0, 0], [0, 0, 1], res=2, fov=30))  # 4x the footprint
+    img = np.array(mi.render(sc, sensor=coarse, integrator=i, spp=64))
+    assert float(np.array(shape.proxy_footprint)[0]) > 3.5 * first
+    # with the grown hull the needle's (now wider) filtered image is found by the rays
+    assert img.mean() > 0
