@@ -153,3 +153,20 @@ def test08_edges_symmetric_union_and_mutual(rng):
     assert 0 < len(mutual) < len(union)                           # both differ on random data
     with pytest.raises(ValueError, match="k=300 must be in"):
         strand_knn(s, k=300)
+
+
+def test09_scalp_sampling_is_uniform_per_area():
+    """A 2 × 1 m rectangle split into a large and a small triangle fan: samples follow area."""
+    from physhead_mi.hair.roots import sample_scalp
+
+    v = np.array([[0, 0, 0], [2, 0, 0], [2, 0, 1], [0, 0, 1], [0.2, 0, 0]], float)
+    f = np.array([[0, 4, 3], [4, 1, 2], [4, 2, 3]])         # areas 0.1, 0.9, 1.0
+    p = sample_scalp(v, f, 40000, seed=2)
+    assert np.allclose(p[:, 1], 0) and p[:, 0].min() >= 0 and p[:, 0].max() <= 2
+    # uniform over the rectangle: x uniform on [0, 2], z uniform on [0, 1]
+    hist_x = np.histogram(p[:, 0], bins=10, range=(0, 2))[0] / len(p)
+    hist_z = np.histogram(p[:, 2], bins=10, range=(0, 1))[0] / len(p)
+    np.testing.assert_allclose(hist_x, 0.1, atol=0.01)
+    np.testing.assert_allclose(hist_z, 0.1, atol=0.01)
+    with pytest.raises(ValueError, match="faces must index the 5 vertices"):
+        sample_scalp(v, f + 3, 10)

@@ -45,6 +45,28 @@ def choose_strands(roots: np.ndarray, m: int, *, seed: int = 0, k: int = 8) -> n
     return np.sort(rng.choice(n, size=m, replace=False, p=w / w.sum()))
 
 
+def sample_scalp(vertices: np.ndarray, faces: np.ndarray, count: int, *, seed: int = 0) -> np.ndarray:
+    """``count`` points uniform per area on a scalp mesh (``vertices [V, 3]`` m, ``faces [F, 3]``).
+
+    Triangles are drawn ∝ area, points uniformly inside them (the square-root warp). Use the
+    result as ``densify_strands(..., new_roots=...)`` or to pick the strands nearest to it.
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"sample_scalp: vertices [V, 3] and faces [F, 3], got {v.shape}, {f.shape}")
+    if len(f) == 0 or f.min() < 0 or f.max() >= len(v):
+        raise ValueError(f"sample_scalp: faces must index the {len(v)} vertices")
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    if area.sum() <= 0:
+        raise ValueError("sample_scalp: the mesh has no area")
+    rng = np.random.default_rng(seed)
+    tri = rng.choice(len(f), size=count, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.random(count))[:, None], rng.random(count)[:, None]
+    return (1 - r1) * a[tri] + r1 * (1 - r2) * b[tri] + r1 * r2 * c[tri]
+
+
 def densify_strands(strands: np.ndarray, m: int, *, seed: int = 0, k: int = 4,
                     new_roots: np.ndarray | None = None) -> np.ndarray:
     """``strands [N, n, 3]`` → ``[m, n, 3]``: the N input strands first, then m − N interpolated.
