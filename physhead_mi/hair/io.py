@@ -196,7 +196,8 @@ def read_hair(path) -> Strands:
             continue
         nbytes = 4 * width * n_points
         _need(path, data, offset, nbytes, f"{name} array of {n_points} points")
-        arrays[name] = np.frombuffer(data, "<f4", width * n_points, offset).reshape(n_points, width)
+        raw = np.frombuffer(data, "<f4", width * n_points, offset)
+        arrays[name] = raw.reshape(n_points, width).copy()     # writeable, not a view of `data`
         offset += nbytes
     if offset != len(data):
         raise StrandFileError(f"{path}: {len(data) - offset} unexpected bytes after the arrays "
