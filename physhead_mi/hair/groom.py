@@ -90,6 +90,7 @@ def _sdf(model):
     from ..sim.colliders import bake_sdf
 
     v, f, _ = _scalp_triangles(model)
+    f = getattr(model, "faces", None) if getattr(model, "faces", None) is not None else f  # skin only
     grid = bake_sdf(v, f, resolution=48, margin=0.05)
 
     def sample(p):

@@ -60,6 +60,41 @@ class SDFGrid:
         return d, np.stack([gx, gy, gz], axis=1) / self.spacing
 
 
+def close_holes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Close every boundary loop with a fan around its centroid (consistent winding).
+
+    An open mesh (FLAME's neck, a mouth slit) has no inside near its holes; closed, the sign
+    of the distance is that of a solid head.
+    """
+    f = np.asarray(faces, np.int64)
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = {tuple(e) for e in directed.tolist()}
+    # a boundary edge a→b has no twin b→a; the fan triangle runs b→a→centre
+    nxt = {}
+    for a, b in directed.tolist():
+        if (b, a) not in key:
+            nxt[b] = a
+    v = [np.asarray(vertices, np.float64)]
+    new_f = [f]
+    count = len(vertices)
+    seen = set()
+    for start in list(nxt):
+        if start in seen:
+            continue
+        loop, cur = [], start
+        while cur not in seen and cur in nxt:
+            seen.add(cur)
+            loop.append(cur)
+            cur = nxt[cur]
+        if len(loop) < 3:
+            continue
+        v.append(v[0][loop].mean(0, keepdims=True))
+        loop = np.array(loop)
+        new_f.append(np.stack([loop, np.roll(loop, -1), np.full(len(loop), count)], axis=1))
+        count += 1
+    return np.concatenate(v), np.concatenate(new_f)
+
+
 def bake_sdf(vertices: np.ndarray, faces: np.ndarray, resolution: int = 64, margin: float = 0.03,
              candidates: int = 12) -> SDFGrid:
     """Signed distance grid of the mesh ``vertices [V, 3]``, ``faces [F, 3]`` (head frame, metres)."""
@@ -76,6 +111,7 @@ def bake_sdf(vertices: np.ndarray, faces: np.ndarray, resolution: int = 64, marg
     axes = [lo[i] + spacing * np.arange(shape[i]) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
+    vertices, faces = close_holes(vertices, faces)
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     tris = mesh.triangles
     k = min(candidates, len(faces))

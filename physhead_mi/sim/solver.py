@@ -119,17 +119,35 @@ def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) ->
                              max_speed=float(solver.max_speed), **kw)
 
 
+#: frames with more substeps run them in a symbolic Dr.Jit loop (smaller kernel, faster compile)
+UNROLL_SUBSTEPS = 4
+
+
 def _frozen_frame(B, cfg: _step.FrameConfig):
     """The frame as a frozen Dr.Jit function of (arrays, x, v, rows, dt)."""
     dr, mi = B.dr, B.mi
+    S = cfg.substeps
+
+    def row(rows, s):
+        val = [dr.gather(mi.Float, rows, s * 16 + k) for k in range(16)]
+        R = [[val[3 * i + k] for k in range(3)] for i in range(3)]
+        return (R, mi.Vector3f(val[9], val[10], val[11])), mi.Vector3f(val[12], val[13], val[14]), val[15]
 
     def frame(arrays, x, v, rows, dt):
-        parsed = []
-        for s in range(cfg.substeps + 1):
-            val = [dr.gather(mi.Float, rows, mi.UInt32(16 * s + k)) for k in range(16)]
-            R = [[val[3 * i + k] for k in range(3)] for i in range(3)]
-            parsed.append(((R, mi.Vector3f(val[9], val[10], val[11])), mi.Vector3f(val[12], val[13], val[14]), val[15]))
-        return _step.frame(B, cfg, arrays, list(x), list(v), parsed, dt)
+        if S <= UNROLL_SUBSTEPS:
+            parsed = [row(rows, mi.UInt32(s)) for s in range(S + 1)]
+            return _step.frame(B, cfg, arrays, list(x), list(v), parsed, dt)
+        h = dt / S
+
+        def body(i, xs, vs):
+            Tp = row(rows, i)[0]
+            Tc, wind, time = row(rows, i + 1)
+            xs, vs = _step.substep(B, cfg, arrays, list(xs), list(vs), Tp, Tc, wind, time, h)
+            return i + 1, xs, vs
+
+        _, xs, vs = dr.while_loop(state=(mi.UInt32(0), list(x), list(v)),
+                                  cond=lambda i, xs, vs: i < S, body=body)
+        return xs, vs
 
     return dr.freeze(frame)
 

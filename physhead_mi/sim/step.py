@@ -143,6 +143,8 @@ class FrameConfig:
     stretch_compliance: float = 0.0
     lra: bool = True
     ftl: bool = True
+    ftl_damping: float = 1.0
+    ftl_contact_rounds: int = 3
     bend_compliance: float = 1e-3
     shape_compliance: tuple = ()  # per column (inf = no attraction)
     damping_rate: float = 0.0
@@ -377,9 +379,9 @@ def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
     """Final root → tip pass: each particle at exactly its rest distance from its parent.
 
     Contacts are resolved per particle inside the pass: push out, put back on the sphere of
-    radius L around the parent, push out again. Segment lengths are exact except where the last
-    push-out (a concave spot of the collider) moves a particle: contacts win over length
-    (Müller et al. 2012, without the velocity correction).
+    radius L around the parent, ``ftl_contact_rounds`` times, so that segment lengths stay exact
+    and the penetration left shrinks with every round (Müller et al. 2012; the DFTL velocity
+    correction is applied in :func:`substep`).
     """
     cfg.trace_log.append("ftl")
     contacts = _has_head_colliders(cfg) or "body" in cfg.terms
@@ -388,9 +390,9 @@ def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
             continue
         L = arr.seg[j - 1]
         new = _rescale(B, p[j - 1], p[j], L)
-        if contacts:  # contact, back onto the length sphere, contact again (concave spots)
-            new = _rescale(B, p[j - 1], _contacts(B, cfg, arr, new, xs[j], Tp, Tc, True), L)
-            new = _contacts(B, cfg, arr, new, xs[j], Tp, Tc, False)
+        for r in range(cfg.ftl_contact_rounds if contacts else 0):
+            # contact, back onto the length sphere: penetration shrinks each round, length exact
+            new = _rescale(B, p[j - 1], _contacts(B, cfg, arr, new, xs[j], Tp, Tc, r == 0), L)
         p[j] = new if _is_const(arr.w[j], 1.0) else B.select(arr.w[j] == 0, p[j], new)
 
 
@@ -441,12 +443,18 @@ def substep(B, cfg: FrameConfig, arr: Arrays, xs: list, vs: list, Tp, Tc, wind, 
             for j in range(n):
                 if not _is_const(arr.w[j], 0.0):
                     p[j] = _contacts(B, cfg, arr, p[j], xs[j], Tp, Tc, last and not ftl)
-    if ftl:
-        _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc)
-
     inv_h = 1.0 / h
+    corr = [None] * (n + 1)
+    if ftl:  # DFTL velocity correction: v_j -= d_{j+1} / h, d = this pass's displacement
+        p_solved = list(p)
+        _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc)
+        for j in range(1, n):
+            if not _is_const(arr.w[j], 0.0):
+                corr[j] = p[j] - p_solved[j]
     for j in range(n):
         v = (p[j] - xs[j]) * inv_h
+        if corr[j + 1] is not None and not _is_const(arr.w[j], 0.0):
+            v = v - corr[j + 1] * (cfg.ftl_damping * inv_h)
         if cfg.max_speed > 0.0:
             speed = _norm(B, v)
             v = B.select(speed > cfg.max_speed, v * (cfg.max_speed / B.maximum(speed, 1e-12)), v)
