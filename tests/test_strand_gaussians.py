@@ -152,3 +152,55 @@ def test06_frozen_rebuild_follows_moved_strands(rng):
                                        quat_to_matrix_numpy(ref_q), atol=2e-4)
     assert frozen.n_recordings == before                         # replayed, not re-traced
     assert isinstance(means, mi.TensorXf)
+
+
+def _fd_check(f, x0: np.ndarray, rng, eps=1e-3):
+    """Central FD of scalar f at x0 along a random direction vs Dr.Jit forward and reverse mode."""
+    import drjit as dr
+    import mitsuba as mi
+
+    v = rng.normal(size=x0.shape)
+    fp = float(f(mi.Float((x0 + eps * v).astype(np.float32)))[0])
+    fm = float(f(mi.Float((x0 - eps * v).astype(np.float32)))[0])
+    fd = (fp - fm) / (2 * eps)
+    x = mi.Float(x0.astype(np.float32))
+    dr.enable_grad(x)
+    y = f(x)
+    dr.backward(y)
+    rev = float(np.dot(dr.grad(x).numpy(), v))
+    x = mi.Float(x0.astype(np.float32))
+    dr.enable_grad(x)
+    dr.set_grad(x, mi.Float(v.astype(np.float32)))
+    y = f(x)
+    dr.forward_to(y)
+    fwd = float(dr.grad(y)[0])
+    return fd, fwd, rev
+
+
+def test07_per_strand_colours_and_consistency_loss_gradients(rng):
+    """Per-strand expansion and the neighbour colour loss: values vs NumPy, gradients vs FD."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from physhead_mi.gaussians.strands import expand_per_strand, neighbour_colour_loss
+
+    m, s, w = 6, 4, 3
+    per = rng.uniform(size=m * w)
+    out = expand_per_strand(mi.Float(per.astype(np.float32)), m, s, w).numpy()
+    np.testing.assert_allclose(out, np.repeat(per.reshape(m, w), s, axis=0).ravel(), rtol=1e-6)
+    edges = np.array([[0, 1], [1, 2], [0, 5], [3, 4]])
+    c = per.reshape(m, w)
+    ref = sum(np.sum((c[a] - c[b]) ** 2) for a, b in edges)
+    np.testing.assert_allclose(neighbour_colour_loss(mi.Float(per.astype(np.float32)), edges)[0],
+                               ref, rtol=1e-5)
+    weights = rng.normal(size=m * s * w).astype(np.float32)
+
+    def f_expand(x):
+        return dr.sum(expand_per_strand(x, m, s, w) * mi.Float(weights))
+
+    for f in (f_expand, lambda x: neighbour_colour_loss(x, edges)):
+        fd, fwd, rev = _fd_check(f, per, rng)
+        assert abs(fd) > 0.5                           # a real signal (measured 3.9, 7.7), FD noise ~1e-4
+        np.testing.assert_allclose([fwd, rev], [fd, fd], rtol=2e-3)
+    with pytest.raises(ValueError, match="edges index strands outside"):
+        neighbour_colour_loss(mi.Float(per.astype(np.float32)), np.array([[0, 6]]))

@@ -148,6 +148,45 @@ def per_strand_to_segments(values: np.ndarray, s: int) -> np.ndarray:
     return np.repeat(np.asarray(values), s, axis=0)
 
 
+def expand_per_strand(values, m: int, s: int, width: int):
+    """Per-strand values ``mi.Float [m·width]`` → per-segment ``mi.Float [m·s·width]`` (a gather).
+
+    Differentiable: optimizing one colour / SH vector per strand means optimizing ``values`` and
+    writing ``expand_per_strand(values, m, s, K·3)`` into ``<id>.sh_coeffs``; the gradient of
+    each strand value is the sum over its s segments.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    if dr.width(values) != m * width:
+        raise ValueError(f"expand_per_strand: {dr.width(values)} values for m={m}, width={width}")
+    k = dr.arange(mi.UInt32, m * s * width)
+    strand = k // (s * width)
+    return dr.gather(mi.Float, values, strand * width + k % width)
+
+
+def neighbour_colour_loss(values, edges: np.ndarray, width: int = 3):
+    """Colour consistency ``Σ_(i,j)∈edges ‖v_i − v_j‖²`` (``mi.Float`` scalar), differentiable.
+
+    ``values``: ``mi.Float [m·width]`` per-strand colours (or DC terms); ``edges [E, 2]`` from
+    :func:`physhead_mi.hair.neighbours.knn_edges` (``"union"`` counts each pair once,
+    ``"directed"`` as the paper's Σ_i Σ_{j∈N(i)} writes it).
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    e = np.asarray(edges, np.int64)
+    if e.ndim != 2 or e.shape[1] != 2:
+        raise ValueError(f"neighbour_colour_loss: edges must be [E, 2], got {e.shape}")
+    m = dr.width(values) // width
+    if len(e) and (e.min() < 0 or e.max() >= m):
+        raise ValueError(f"neighbour_colour_loss: edges index strands outside [0, {m})")
+    i = mi.UInt32(np.repeat(e[:, 0] * width, width) + np.tile(np.arange(width), len(e)))
+    j = mi.UInt32(np.repeat(e[:, 1] * width, width) + np.tile(np.arange(width), len(e)))
+    d = dr.gather(mi.Float, values, i) - dr.gather(mi.Float, values, j)
+    return dr.sum(d * d)
+
+
 def _flat_points(strands):
     import mitsuba as mi
 
