@@ -121,6 +121,20 @@ def test04_scene_renders_with_gaussian_splat_and_as_curves_with_path(tmp_path, c
     assert shifted < 0.6                                                # the match is not generic
     assert img[..., :3][alpha > 0.5].mean() > 0.05                       # hair colour 0.35, 0.2, 0.1
 
+    # the scene's defaults: thickness 1e-4 m (sub-pixel) with the pixel-footprint filter on,
+    # against curves of the equal-coverage radius √(2π)/2 · σ (docs/hair.md)
+    thin = load_scene(repo_root / "scenes/hair/strands_splat.xml", strands=curtain_file, res=48,
+                      points=12, aovs="true")
+    alpha = np.asarray(mi.render(thin, spp=8))[..., 3]
+    r_eq = np.sqrt(2 * np.pi) / 2 * 1e-4
+    curves = write_curve_file(tmp_path / "thin.txt", resample_arclength(_curtain(), 12), r_eq)
+    ref = np.asarray(mi.render(load_scene(repo_root / "scenes/hair/strands_path.xml",
+                                          curves=curves, res=48, spp=16)))
+    hair = 1.0 - ref.mean(axis=-1) / ref.mean(axis=-1).max()
+    corr = np.corrcoef(blocks(alpha).ravel(), blocks(hair).ravel())[0, 1]
+    assert corr > 0.85, corr                                            # measured 0.97
+    assert 0.005 < alpha.mean() < 0.05
+
 
 def test05_prepare_repairs_and_reports(tmp_path):
     """NaN points in a file are dropped and reported; strand_count densifies; k-NN is attached."""
