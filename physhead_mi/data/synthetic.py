@@ -1,0 +1,472 @@
+"""The synthetic multi-view capture: path-traced ground truth with known geometry, bald
+appearance and hair motion, written in the GaussianAvatars / NeRSemble layout.
+
+:func:`generate_capture` is the one call: subject (head + texture + hair) -> motion (FLAME
+parameters per timestep, hair moved per frame) -> for every timestep and camera an RGB image
+(Mitsuba ``path``), the bald image (the same scene without hair), and fg / hair / face coverage
+masks from the first surface each camera ray hits (the same pixel footprint as the image's box
+filter) -> ``transforms_*.json``, FLAME ``.npz`` per timestep, strands per timestep, manifest.
+A 360 degree static capture of the rest pose goes to ``static/`` in the same layout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .cameras import Camera, RigConfig, camera_to_sensor, ring_rig, sphere_cap_rig
+from .dataset import FrameRecord, write_capture_index, write_flame_npz
+from .lighting import EnvLightConfig, area_light, envmap_emitter, sky_envmap
+from .subject import (HeadAsset, head_mesh, hair_curves, load_head, update_hair_curves,
+                      update_head_mesh)
+from .texture import SkinTextureConfig, paint_skin_albedo
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class RenderConfig:
+    width: int = 256
+    height: int = 256
+    spp: int = 32
+    max_depth: int = 6
+    mask_samples: int = 4          # per axis: mask_samples² stratified rays per pixel
+    exr: bool = False              # also write linear EXR images
+    background: str = "envmap"     # what the camera sees behind the head: "envmap" | "black"
+
+
+@dataclass
+class HeadSpec:
+    filename: str = ""             # FLAME .pkl/.npz; "" = the bundled head
+    texture_resolution: int = 512
+    roughness: float = 0.5
+    specular: float = 0.4
+
+
+@dataclass
+class HairSpec:
+    source: str = "auto"           # "auto" (simulation if the scene has one, else groom) |
+    #                                "simulation" | "groom" | "file" | "none"
+    filename: str = ""             # strand file for source="file"
+    count: int = 1500
+    points: int = 16
+    length: float = 0.12           # m
+    radius: float = 2.5e-4         # m (thicker than real hair: visible at capture resolution)
+    eumelanin: float = 1.3
+    pheomelanin: float = 0.2
+    waviness: float = 0.0
+    clumping: float = 0.3
+
+
+@dataclass
+class MotionConfig:
+    frames: int = 4
+    fps: float = 12.0
+    turn_deg: float = 25.0         # head turn (yaw) amplitude
+    nod_deg: float = 10.0          # nod (pitch) amplitude
+    jaw: float = 0.15              # rad, jaw opening amplitude
+    expression: str = "smile"      # expression component name (or its index as a string)
+    expression_amount: float = 1.0
+    sim_backend: str = "numpy"     # simulator backend for the hair ("numpy" | "drjit")
+
+
+@dataclass
+class SplitConfig:
+    test_frames: int = -1          # last timesteps held out for "test"; -1: auto (T // 4, >= 1)
+    val_camera: int = -1           # camera held out for "val"; -1: auto (middle camera if >= 4)
+
+
+@dataclass
+class CaptureConfig:
+    seed: int = 0
+    rig: RigConfig = field(default_factory=RigConfig)
+    static_rig: RigConfig = field(default_factory=lambda: RigConfig(n_views=8))
+    static_elevations_deg: tuple = (5.0,)
+    static: bool = True
+    render: RenderConfig = field(default_factory=RenderConfig)
+    head: HeadSpec = field(default_factory=HeadSpec)
+    hair: HairSpec = field(default_factory=HairSpec)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    envmap: EnvLightConfig = field(default_factory=EnvLightConfig)
+    skin: SkinTextureConfig = field(default_factory=SkinTextureConfig)
+    area_lights: list = field(default_factory=list)    # dicts: position, target, size, radiance
+    split: SplitConfig = field(default_factory=SplitConfig)
+    scene_file: str = ""           # the scene file (its <simulation> element moves the hair)
+    defines: dict = field(default_factory=dict)
+    has_simulation: bool = False
+
+
+# ---- motion ----------------------------------------------------------------------------------
+
+def _expression_index(head: HeadAsset, name: str) -> int | None:
+    names = list(getattr(head.model, "expr_names", None) or [])
+    if not names and head.model is None:
+        from ..flame.procedural import bundled_arrays
+
+        names = list(bundled_arrays().get("expr_names", []))
+    if name.isdigit():
+        return int(name)
+    return names.index(name) if name in names else None
+
+
+def motion_params(cfg: MotionConfig, head: HeadAsset) -> list[dict]:
+    """FLAME parameters per timestep: a head turn, a nod, the jaw and one expression."""
+    n_expr = max(head.n_expr, 0)
+    k = _expression_index(head, cfg.expression) if n_expr else None
+    out = []
+    for t in range(cfg.frames):
+        ph = t / max(cfg.frames - 1, 1)
+        p = {"translation": np.zeros(3), "rotation": np.zeros(3), "neck_pose": np.zeros(3),
+             "jaw_pose": np.zeros(3), "eyes_pose": np.zeros(6), "shape": np.zeros(head.n_shape),
+             "expr": np.zeros(n_expr), "static_offset": np.zeros((len(head.v_rest), 3))}
+        p["rotation"][1] = math.radians(cfg.turn_deg) * math.sin(2 * math.pi * ph)
+        p["neck_pose"][0] = math.radians(cfg.nod_deg) * math.sin(math.pi * ph)
+        p["jaw_pose"][0] = cfg.jaw * 0.5 * (1 - math.cos(2 * math.pi * ph))
+        if k is not None and k < n_expr:
+            p["expr"][k] = cfg.expression_amount * math.sin(math.pi * ph)
+        out.append(p)
+    return out
+
+
+def head_transform(head: HeadAsset, params: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid skull motion (R [3,3], t [3]) the hair roots follow."""
+    try:
+        from ..flame import FlameParams
+        from ..flame import head_transform as _ht
+        from .subject import _flame_params
+    except ImportError:
+        from .subject import _axis_angle
+
+        R = _axis_angle(params["rotation"]) @ _axis_angle(params["neck_pose"])
+        return R, np.asarray(params["translation"], dtype=np.float64)
+    R, t = _ht(head.model, _flame_params(FlameParams, params, head))
+    return np.asarray(R, np.float64), np.asarray(t, np.float64)
+
+
+# ---- hair ------------------------------------------------------------------------------------
+
+def _hair_source(cfg: CaptureConfig) -> str:
+    src = cfg.hair.source
+    if src == "auto":
+        src = "simulation" if cfg.has_simulation else "groom"
+    if src not in ("simulation", "groom", "file", "none"):
+        raise ValueError(f"hair source {cfg.hair.source!r}: choose 'auto', 'simulation', 'groom', "
+                         f"'file' or 'none'")
+    if src == "simulation" and not (cfg.has_simulation and cfg.scene_file):
+        raise ValueError("hair source 'simulation' needs a <simulation> element in the scene file")
+    return src
+
+
+def _file_strands(spec: HairSpec) -> np.ndarray:
+    from ..hair.io import read_strands
+    from ..hair.resample import resample_arclength
+
+    s = read_strands(spec.filename)
+    pts = s.dense() if s.is_dense else s.to_list()
+    return resample_arclength(pts, spec.points).astype(np.float64)
+
+
+def _groom_strands(cfg: CaptureConfig, head: HeadAsset, notes: list) -> np.ndarray:
+    spec = cfg.hair
+    try:
+        from ..hair.groom import GroomConfig, generate_groom
+    except ImportError:
+        generate_groom = None
+    if generate_groom is not None and head.model is not None:
+        names = {f.name for f in dataclasses.fields(GroomConfig)}
+        wanted = dict(count=spec.count, points=spec.points, length=spec.length,
+                      waviness=spec.waviness, clumping=spec.clumping,
+                      clumps=max(1, spec.count // 25) if spec.clumping > 0 else 0)
+        gcfg = GroomConfig(**{k: v for k, v in wanted.items() if k in names})
+        return np.asarray(generate_groom(head.model, gcfg, cfg.seed), np.float64)
+    from .hair_fallback import simple_groom
+
+    notes.append("groom generator not available: hair from data.hair_fallback.simple_groom")
+    return simple_groom(head.v_rest, head.faces, head.regions["scalp"], spec.count, spec.points,
+                        spec.length, cfg.seed)
+
+
+def _interpolated_motion(transforms: list, dt: float):
+    """``time -> (R, t)`` through the per-timestep skull transforms (slerp, linear)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    if len(transforms) == 1:
+        return lambda time: transforms[0]
+    times = np.arange(len(transforms)) * dt
+    slerp = Slerp(times, Rotation.from_matrix(np.stack([R for R, _ in transforms])))
+    ts = np.stack([t for _, t in transforms])
+
+    def motion(time: float):
+        u = float(np.clip(time, times[0], times[-1]))
+        t = np.array([np.interp(u, times, ts[:, k]) for k in range(3)])
+        return slerp([u]).as_matrix()[0], t
+    return motion
+
+
+def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: list):
+    """``(rest strands [m, n, 3] head frame, strands per timestep)``; ``(None, [None]*T)`` bald.
+
+    With a ``<simulation>`` in the scene, the simulator grooms (or takes the file's strands),
+    settles and moves the hair, driven by the FLAME skull motion of ``params``; else the hair
+    moves rigidly with the skull.
+    """
+    src = _hair_source(cfg)
+    transforms = [head_transform(head, p) for p in params]
+    if src == "none":
+        return None, [None] * len(params)
+    if src == "simulation":
+        from ..sim.run import Simulation
+        from ..sim.scene import load_sim_scene
+
+        scene = load_sim_scene(cfg.scene_file, **cfg.defines)
+        dense = _file_strands(cfg.hair) if cfg.hair.filename else None
+        sim = Simulation(scene, backend=cfg.motion.sim_backend, dense=dense)
+        sim.dt = 1.0 / cfg.motion.fps       # one simulator frame per capture timestep
+        sim.motion = _interpolated_motion(transforms, sim.dt)
+        rest = sim.model.rest if scene.guides.type == "all" else sim.dense_rest
+        out = [rest @ transforms[0][0].T + transforms[0][1]]
+        for dense_t, _ in sim.run(len(params) - 1):
+            out.append(np.asarray(dense_t, np.float64))
+        return np.asarray(rest, np.float64), out
+    rest = _file_strands(cfg.hair) if src == "file" else _groom_strands(cfg, head, notes)
+    notes.append(f"hair source {src!r}: the hair moves rigidly with the skull (no simulation)")
+    return rest, [rest @ R.T + t for R, t in transforms]
+
+
+# ---- scene -----------------------------------------------------------------------------------
+
+def _bsdfs(cfg: CaptureConfig, texture: np.ndarray) -> tuple[dict, dict]:
+    import mitsuba as mi
+
+    skin = {"type": "principled", "roughness": cfg.head.roughness, "specular": cfg.head.specular,
+            "base_color": {"type": "bitmap", "bitmap": mi.Bitmap(texture), "raw": True}}
+    hair = {"type": "hair", "eumelanin": cfg.hair.eumelanin, "pheomelanin": cfg.hair.pheomelanin}
+    return skin, hair
+
+
+def build_scenes(cfg: CaptureConfig, head: HeadAsset, verts: np.ndarray, strands, texture,
+                 env: np.ndarray, work: Path):
+    """The full scene (head + hair) and the bald scene (head only), and their parameters."""
+    import mitsuba as mi
+
+    skin, hair_bsdf = _bsdfs(cfg, texture)
+    base = {"type": "scene",
+            "integrator": {"type": "path", "max_depth": cfg.render.max_depth,
+                           "hide_emitters": cfg.render.background == "black"},
+            "env": envmap_emitter(env)}
+    for i, light in enumerate(cfg.area_lights):
+        base[f"area_{i}"] = area_light(**light)
+    full = dict(base, head=head_mesh(head, verts, skin, "head"))
+    bald = dict(base, head=head_mesh(head, verts, skin, "head"))
+    if strands is not None:
+        full["hair"] = hair_curves(strands, cfg.hair.radius, hair_bsdf, str(work / "hair_rest.txt"))
+    scenes = mi.load_dict(full), mi.load_dict(bald)
+    return scenes, tuple(mi.traverse(s) for s in scenes)
+
+
+def _shape(scene, shape_id: str):
+    for s in scene.shapes():
+        if s.id() == shape_id:
+            return s
+    return None
+
+
+def render_masks(scene, sensor, face_triangles: np.ndarray, k: int = 4) -> dict[str, np.ndarray]:
+    """Coverage masks ``[H, W]`` in [0, 1]: fraction of k x k stratified pixel rays whose first
+    hit is anything (``fg``), the hair (``hair``), or a face-region triangle of the head (``face``)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    W, H = sensor.film().size()
+    n = W * H * k * k
+    idx = dr.arange(mi.UInt32, n)
+    pix, sub = idx // (k * k), idx % (k * k)
+    pos = mi.Point2f((mi.Float(pix % W) + (mi.Float(sub % k) + 0.5) / k) / W,
+                     (mi.Float(pix // W) + (mi.Float(sub // k) + 0.5) / k) / H)
+    ray, _ = sensor.sample_ray(mi.Float(0.0), mi.Float(0.5), pos, mi.Point2f(0.5, 0.5))
+    pi = scene.ray_intersect_preliminary(ray)
+    hit = pi.is_valid()
+    head, hair = _shape(scene, "head"), _shape(scene, "hair")
+    on_head = hit & (pi.shape == mi.ShapePtr(head))
+    face = on_head & dr.gather(mi.Bool, mi.Bool(face_triangles.astype(bool)), pi.prim_index, on_head)
+    on_hair = hit & (pi.shape == mi.ShapePtr(hair)) if hair is not None else dr.zeros(mi.Bool, n)
+    res = {}
+    for key, m in (("fg", hit), ("face", face), ("hair", on_hair)):
+        a = np.array(dr.select(m, mi.Float(1.0), mi.Float(0.0)), dtype=np.float32)
+        res[key] = a.reshape(H, W, k * k).mean(-1)
+    return res
+
+
+# ---- writing ---------------------------------------------------------------------------------
+
+def _write_mask(path: Path, m: np.ndarray) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.round(np.clip(m, 0, 1) * 255).astype(np.uint8))
+
+
+def _png(path: Path, img: np.ndarray) -> None:
+    from ..io.images import write_image
+
+    write_image(path, np.clip(img, 0, None))
+
+
+def _render_seed(seed: int, *keys) -> int:
+    h = hashlib.sha256(repr((seed,) + keys).encode()).digest()
+    return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
+
+
+@dataclass
+class _Sequence:
+    """What one capture folder shows: cameras, timesteps with parameters, vertices, strands."""
+
+    cameras: list
+    params: list
+    verts: list
+    strands: list
+    timestep_offset: int = 0
+    tag: str = "main"              # enters the render seeds (not the folder name: same seed, same files)
+
+
+def _render_view(cfg, scenes, sensor, face_tri, keys):
+    import mitsuba as mi
+
+    spp = cfg.render.spp
+    rgb = np.array(mi.render(scenes[0], sensor=sensor, spp=spp, seed=_render_seed(cfg.seed, "rgb", *keys)))
+    bald = np.array(mi.render(scenes[1], sensor=sensor, spp=spp, seed=_render_seed(cfg.seed, "rgb", *keys)))
+    masks = render_masks(scenes[0], sensor, face_tri, cfg.render.mask_samples)
+    return rgb[..., :3], bald[..., :3], masks
+
+
+def write_sequence(cfg, root: Path, seq: _Sequence, head, scenes, params_, splits_of, bar=None):
+    """Render and write every (timestep, camera) of ``seq`` under ``root``; returns the records."""
+    from .subject import split_corners
+
+    face_tri = head.face_triangles()
+    corners = split_corners(head.faces, head.f_uv)
+    records = []
+    sensors = [camera_to_sensor(c, spp=cfg.render.spp) for c in seq.cameras]
+    for t, (p, v, s) in enumerate(zip(seq.params, seq.verts, seq.strands)):
+        ti = t + seq.timestep_offset
+        for prm in params_:
+            update_head_mesh(prm, "head", corners, v)
+        if s is not None:
+            update_hair_curves(params_[0], "hair", s, cfg.hair.radius)
+        for prm in params_:
+            prm.update()
+        fp = Path(write_flame_npz(root / "flame_param" / f"{ti:05d}.npz", p))
+        sp = None
+        if s is not None:
+            sp = root / "strands" / f"{ti:05d}.npz"
+            sp.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(sp, strands=np.asarray(s, np.float32))
+        for c, (cam, sensor) in enumerate(zip(seq.cameras, sensors)):
+            rgb, bald, masks = _render_view(cfg, scenes, sensor, face_tri, (seq.tag, ti, c))
+            name = f"{ti:05d}_{c:02d}"
+            paths = dict(image_path=root / "images" / f"{name}.png",
+                         fg_mask_path=root / "fg_masks" / f"{name}.png",
+                         hair_mask_path=root / "hair_masks" / f"{name}.png",
+                         face_mask_path=root / "face_masks" / f"{name}.png",
+                         bald_file_path=root / "bald" / f"{name}.png")
+            _png(paths["image_path"], rgb)
+            _png(paths["bald_file_path"], bald)
+            if cfg.render.exr:
+                from ..io.images import write_image
+
+                write_image(root / "images_exr" / f"{name}.exr", rgb)
+                write_image(root / "bald_exr" / f"{name}.exr", bald)
+            for key in ("fg", "hair", "face"):
+                _write_mask(paths[f"{key}_mask_path"], masks[key])
+            rec = FrameRecord(splits_of(ti, c), 0, cam, ti, c, flame_param_path=fp, strands_path=sp,
+                              timestep_id=f"frame_{ti:05d}", **paths)
+            records.append(rec)
+            if bar is not None:
+                bar.update(1)
+    return records
+
+
+def default_splits(cfg: CaptureConfig, n_frames: int, n_views: int):
+    """``(timestep, camera) -> split``: last timesteps = test, one held-out camera = val."""
+    test = cfg.split.test_frames
+    if test < 0:
+        test = max(1, n_frames // 4) if n_frames >= 2 else 0
+    val = cfg.split.val_camera
+    if val < 0:
+        val = n_views // 2 if n_views >= 4 else None
+    first_test = n_frames - test
+
+    def split_of(t, c):
+        if t >= first_test:
+            return "test"
+        return "val" if c == val else "train"
+    return split_of
+
+
+def _manifest(cfg: CaptureConfig, head: HeadAsset, notes: list, n_strands: int) -> dict:
+    import drjit as dr
+    import mitsuba as mi
+
+    from .. import __version__
+
+    return {"format": "physhead-mi synthetic capture", "format_version": FORMAT_VERSION,
+            "seed": cfg.seed, "config": dataclasses.asdict(cfg), "head": head.name,
+            "n_strands": n_strands, "fallbacks": list(notes), "variant": mi.variant(),
+            "versions": {"physhead_mi": __version__, "mitsuba": mi.__version__, "drjit": dr.__version__},
+            "conventions": {"transform_matrix": "camera-to-world, OpenGL axes (x right, y up, z back)",
+                            "intrinsics": "pixels; image spans [0, w] x [0, h]; pixel centres at +0.5",
+                            "world": "FLAME frame, metres, y up, face along +z",
+                            "images": "8-bit sRGB PNG of linear radiance (clipped at 1)",
+                            "masks": "8-bit coverage: fraction of the pixel's area whose first hit is it"}}
+
+
+def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict:
+    """Render and write the whole capture to ``out_dir``; returns the manifest."""
+    from tqdm import tqdm
+
+    root = Path(out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    notes: list = []
+    head = load_head(cfg.head.filename or None)
+    notes += head.notes
+    skin = dataclasses.replace(cfg.skin, resolution=cfg.head.texture_resolution, seed=cfg.seed)
+    texture = paint_skin_albedo(head.tex_uv, head.f_uv, head.faces, head.texture_regions(), skin)
+    env = sky_envmap(cfg.envmap)
+    (root / "assets").mkdir(exist_ok=True)
+    _png(root / "assets" / "skin_albedo.png", texture)
+    from ..io.images import write_image
+
+    write_image(root / "assets" / "envmap.exr", env)
+    params = motion_params(cfg.motion, head)
+    verts = [head.posed_vertices(p) for p in params]
+    rest_params = {k: np.zeros_like(v) for k, v in params[0].items()}
+    rest_verts = head.posed_vertices(rest_params)
+    rest, strands = hair_motion(cfg, head, params, notes)
+    scenes, sparams = build_scenes(cfg, head, rest_verts, rest, texture, env, root / "assets")
+    cams = sphere_cap_rig(cfg.rig)
+    static_cams = ring_rig(cfg.static_rig, cfg.static_elevations_deg) if cfg.static else []
+    total = len(cams) * len(params) + len(static_cams)
+    bar = tqdm(total=total, desc="capture views", unit="view", disable=not progress)
+    split_of = default_splits(cfg, len(params), len(cams))
+    recs = write_sequence(cfg, root, _Sequence(cams, params, verts, strands), head, scenes,
+                          sparams, split_of, bar)
+    splits = {s: [r for r in recs if r.split == s] for s in ("train", "val", "test")}
+    for s in splits.values():
+        for i, r in enumerate(s):
+            r.index = i
+    write_flame_npz(root / "canonical_flame_param.npz", rest_params)
+    manifest = _manifest(cfg, head, notes, 0 if rest is None else len(rest))
+    if static_cams:
+        srecs = write_sequence(cfg, root / "static", _Sequence(static_cams, [rest_params], [rest_verts], [rest], tag="static"),
+                               head, scenes, sparams, lambda t, c: "train", bar)
+        write_capture_index(root / "static", {"train": srecs}, dict(manifest, static=True))
+    bar.close()
+    write_capture_index(root, splits, manifest)
+    return manifest
