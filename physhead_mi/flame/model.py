@@ -411,3 +411,34 @@ def geometric_regions(v: np.ndarray) -> dict[str, np.ndarray]:
     scalp = (el > hairline) & (height > 0.3)
     face = ~scalp & (az < 80) & (height > 0.25)
     return dict(scalp=scalp, face=face, neck=~scalp & ~face)
+
+
+def subdivide_model(model: FlameModel) -> FlameModel:
+    """A 4× denser model: every triangle split in four at its edge midpoints (trimesh).
+
+    New vertices average their edge's endpoints in every per-vertex array (template, blend
+    shapes, pose correctives, skinning weights, regions: True only if both ends are). The
+    original vertices keep their indices and pose exactly as before; new ones follow their
+    edge (up to the product of averaged weights and positions, second order in the edge
+    length). Joints are unchanged (the regressor is zero on new vertices). UVs are subdivided
+    alike.
+    """
+    import trimesh.remesh
+
+    V, K = model.n_vertices, model.shapedirs.shape[2]
+    attrs = {"sd": model.shapedirs.reshape(V, -1), "pd": model.posedirs.T.reshape(V, -1),
+             "w": model.weights, **{f"r_{k}": m.astype(np.float64) for k, m in model.regions.items()}}
+    v, f, a = trimesh.remesh.subdivide(model.v_template, model.f, vertex_attributes=attrs)
+    V2 = len(v)
+    jr = np.zeros((model.n_joints, V2))
+    jr[:, :V] = model.J_regressor
+    sub = FlameModel(v_template=v, shapedirs=a["sd"].reshape(V2, 3, K), n_shape=model.n_shape,
+                     n_expr=model.n_expr, posedirs=np.ascontiguousarray(a["pd"].reshape(V2 * 3, -1).T),
+                     J_regressor=jr, weights=a["w"], kintree_table=model.kintree_table.copy(),
+                     f=np.asarray(f, dtype=np.int64), name=f"{model.name} (subdivided)",
+                     shape_names=list(model.shape_names), expr_names=list(model.expr_names))
+    sub.regions = {k[2:]: a[k] > 0.999 for k in a if k.startswith("r_")}
+    if model.uv is not None:
+        uv, f_uv = trimesh.remesh.subdivide(np.c_[model.uv, np.zeros(len(model.uv))], model.f_uv)[:2]
+        sub.uv, sub.f_uv = uv[:, :2], np.asarray(f_uv, dtype=np.int64)
+    return sub
