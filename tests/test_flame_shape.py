@@ -37,8 +37,9 @@ def test01_scene_values_pose_the_mesh():
         assert key in params and not params.flags(key) & mi.ParamFlags.NonDifferentiable.value, key
     # UVs: every render vertex carries the UV of the model corner it came from
     uv = np.array(params["vertex_texcoords"]).reshape(-1, 2)
+    uv[:, 1] = 1.0 - uv[:, 1]                                # Mitsuba's v points down
     faces = np.array(params["faces"]).reshape(-1, 3)
-    np.testing.assert_allclose(uv[faces], model.uv[model.f_uv], atol=1e-7)
+    np.testing.assert_allclose(uv[faces], model.uv[model.f_uv], atol=1e-6)
     assert np.array_equal(shape.render_to_model[faces], model.f)
 
 
@@ -135,3 +136,24 @@ def test04_render_gradient_matches_finite_differences():
     assert abs(fd) > 1e-3 and abs(fd) > 50 * abs(fd - fd_half)
     assert rev == pytest.approx(fd, rel=0.02)
     assert fwd == pytest.approx(fd, rel=0.02)
+
+
+def test05_texture_orientation(tmp_path):
+    """An image red in its top half (v > 0.5, where the UV layout puts the scalp) paints the
+    crown red and the neck (v < 0.5) blue."""
+    img = np.zeros((64, 64, 3), np.float32)
+    img[:32, :, 0] = 1.0
+    img[32:, :, 2] = 1.0
+    mi.Bitmap(img).write(str(tmp_path / "halves.exr"))
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "path", "max_depth": 2},
+        "sensor": {"type": "perspective", "fov": 30,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0.03, 0.6], target=[0, 0, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 32, "height": 32},
+                   "sampler": {"type": "independent", "sample_count": 4}},
+        "head": _flame_dict(bsdf={"type": "diffuse", "reflectance": {
+            "type": "bitmap", "filename": str(tmp_path / "halves.exr"), "filter_type": "nearest"}}),
+        "env": {"type": "constant"}})
+    im = np.array(mi.render(scene))
+    crown, neck = im[4, 16], im[30, 16]
+    assert crown[0] > 0.5 and crown[2] < 0.05 and neck[2] > 0.5 and neck[0] < 0.05

@@ -45,8 +45,9 @@ FLAME head (:monosp:`flame`)
    - Flat shading; otherwise smooth vertex normals recomputed after every pose. (Default: false)
  * - (nested bsdf)
    - |bsdf|
-   - The material (as for any Mitsuba shape). UVs of the model are the mesh's texture
-     coordinates, so textures work (layout: docs/flame.md).
+   - The material (as for any Mitsuba shape). The model's UVs are the mesh's texture
+     coordinates (v flipped like Mitsuba's OBJ loader does: image row 0 is v = 1), so
+     textures painted for the UV layout work (layout: docs/flame.md).
 
 ``mi.traverse`` exposes ``<id>.shape``, ``<id>.expression``, ``<id>.rotation``,
 ``<id>.neck_pose``, ``<id>.jaw_pose``, ``<id>.eyes_pose`` and ``<id>.translation`` as
@@ -149,7 +150,10 @@ class FlameShape(mi.Mesh):
         mesh = mi.traverse(self)
         mesh["faces"] = mi.UInt32(faces.ravel().astype(np.uint32))
         if uv is not None:
-            mesh["vertex_texcoords"] = mi.Float(uv.astype(np.float32).ravel())
+            # model UVs are OBJ-style (v up); Mitsuba's bitmap has v down, as its OBJ loader
+            # flips too: so an image drawn for the OBJ layout (row 0 at v = 1) maps correctly
+            tex = np.stack([uv[:, 0], 1.0 - uv[:, 1]], axis=1)
+            mesh["vertex_texcoords"] = mi.Float(tex.astype(np.float32).ravel())
         mesh.update()
         self._pose()
 
