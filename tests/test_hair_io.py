@@ -98,6 +98,9 @@ def test06_hair_writer_layout(tmp_path):
     b = (tmp_path / "w.hair").read_bytes()
     assert b[:4] == b"HAIR" and len(b) == 128 + 2 * 2 + 6 * 12
     assert struct.unpack_from("<4I", b, 4) == (2, 6, 0x3, 0)
+    assert struct.unpack_from("<2f", b, 20) == pytest.approx((1e-4, 0.0))   # 0.1 mm default
+    write_strands(tmp_path / "cm.hair", s, units="cm")
+    assert struct.unpack_from("<f", (tmp_path / "cm.hair").read_bytes(), 20)[0] == pytest.approx(1e-2)
     assert struct.unpack_from("<2H", b, 128) == (1, 3)
     np.testing.assert_array_equal(np.frombuffer(b, "<f4", 18, 132).reshape(6, 3), s.points)
 

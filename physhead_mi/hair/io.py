@@ -52,6 +52,7 @@ HAIR_MAGIC = b"HAIR"
 HAIR_HEADER = 128
 HAIR_SEGMENTS, HAIR_POINTS, HAIR_THICKNESS, HAIR_TRANSPARENCY, HAIR_COLORS = 0x1, 0x2, 0x4, 0x8, 0x10
 DEFAULT_PLY_RUN = 100  # NeuralHaircut / GaussianHaircut strand length
+DEFAULT_HAIR_THICKNESS = 1e-4  # metres: the .hair header default our writer puts
 
 
 class StrandFileError(ValueError):
@@ -109,8 +110,10 @@ def write_strands(path, strands: Strands, *, up: str = "y", units: str = "m") ->
                   thickness=None if strands.thickness is None else strands.thickness / np.float32(scale),
                   transparency=strands.transparency, colors=strands.colors,
                   neighbours=strands.neighbours, source=str(path))
-    {".hair": write_hair, ".data": write_usc_data, ".npz": write_npz, ".npy": write_npy,
-     ".ply": write_ply}[ext](path, out)
+    if ext == ".hair":   # the header's default thickness (used when no array): 0.1 mm
+        write_hair(path, out, default_thickness=DEFAULT_HAIR_THICKNESS / scale)
+        return
+    {".data": write_usc_data, ".npz": write_npz, ".npy": write_npy, ".ply": write_ply}[ext](path, out)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -211,7 +214,8 @@ def read_hair(path) -> Strands:
                    extras={"info": info, "flags": flags})
 
 
-def write_hair(path, strands: Strands, info: str = "physhead-mi") -> None:
+def write_hair(path, strands: Strands, info: str = "physhead-mi",
+               default_thickness: float = 1e-4) -> None:
     """Write ``.hair`` (arrays as given: no axis/unit change; see :func:`write_strands`)."""
     counts = strands.counts
     if len(counts) and counts.min() < 1:
@@ -234,7 +238,7 @@ def write_hair(path, strands: Strands, info: str = "physhead-mi") -> None:
     d_segments = int(counts[0] - 1) if uniform else 0
     info_b = info.encode("ascii", "replace")[:87].ljust(88, b"\0")
     header = HAIR_MAGIC + struct.pack("<4I", len(counts), int(counts.sum()), flags, d_segments) + \
-        struct.pack("<2f", 1.0, 0.0) + struct.pack("<3f", 1.0, 1.0, 1.0) + info_b
+        struct.pack("<2f", default_thickness, 0.0) + struct.pack("<3f", 1.0, 1.0, 1.0) + info_b
     assert len(header) == HAIR_HEADER
     Path(path).write_bytes(header + b"".join(body))
 
