@@ -69,9 +69,3 @@ def knn_edges(neighbours: np.ndarray, mode: str = "union") -> np.ndarray:
     if mode == "mutual":
         uniq = uniq[count == 2]           # listed from both ends (each end lists a strand once)
     return np.stack([uniq // m, uniq % m], axis=1)
-
-
-def attach_neighbours(strands, k: int = 8, **kw):
-    """``Strands`` (dense) with ``.neighbours`` set by :func:`strand_knn`; returns it."""
-    strands.neighbours = strand_knn(strands.dense(), k, **kw)[0]
-    return strands
