@@ -204,3 +204,31 @@ def test07_per_strand_colours_and_consistency_loss_gradients(rng):
         np.testing.assert_allclose([fwd, rev], [fd, fd], rtol=2e-3)
     with pytest.raises(ValueError, match="edges index strands outside"):
         neighbour_colour_loss(mi.Float(per.astype(np.float32)), np.array([[0, 6]]))
+
+
+@pytest.mark.parametrize("frame", ["rmf", "tnb"])
+def test08_fuzz_near_degenerate_strands_stay_finite(rng, frame):
+    """Float32 strands full of near-repeats (1e-9 m), exact repeats and fold-backs: every frame
+    finite, orthonormal, right-handed, its long axis along every segment longer than 1e-6 m."""
+    m, n = 400, 16
+    step = rng.normal(size=(m, n - 1, 3)) * 0.005
+    kind = rng.integers(0, 4, size=(m, n - 1))
+    step[kind == 1] *= 1e-7                                         # ~1e-9 m
+    step[kind == 2] = 0.0                                           # exact repeat
+    fold = np.flatnonzero((kind == 3).ravel())
+    flat = step.reshape(-1, 3)
+    flat[fold[1:]] = -flat[fold[1:] - 1]                            # 180° back over the last step
+    s = (0.3 + np.concatenate([np.zeros((m, 1, 3)), np.cumsum(step, axis=1)], axis=1)).astype(np.float32)
+    g = strand_gaussians(s, frame=frame)
+    q = g.quats.numpy()
+    assert np.isfinite(q).all() and np.isfinite(g.means.numpy()).all()
+    r = quat_to_matrix_numpy(q)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-4)
+    d = np.diff(s.astype(np.float64), axis=1).reshape(-1, 3)
+    length = np.linalg.norm(d, axis=1)
+    ok = length > 1e-6
+    assert ok.sum() > 1000 and (~ok).sum() > 1000                   # both kinds well represented
+    cos = np.einsum("ij,ij->i", r[ok, :, 0], d[ok] / length[ok, None])
+    np.testing.assert_allclose(cos, 1.0, atol=1e-4)
+    assert (g.scales.numpy() > 0).all()
