@@ -257,3 +257,39 @@ def test14_gradient_at_zero_pose_is_finite_and_right(model):
     assert abs(fd) > 1e-2
     assert np.isfinite(fwd) and np.isfinite(rev)
     assert fwd == pytest.approx(fd, rel=2e-4) and rev == pytest.approx(fd, rel=2e-4)
+
+
+# ------------------------------------------------------------------ helpers for other parts
+
+def test15_region_uv_masks_follow_the_layout(model):
+    from physhead_mi.flame.model import region_uv_masks
+
+    size = 128
+    masks = region_uv_masks(model, size)
+    assert set(masks) == set(model.regions)
+    rows, cols = np.nonzero(masks["eye_left"])
+    assert rows.min() >= 0.75 * size - 1 and cols.max() <= 0.25 * size   # bottom-left square
+    rows, cols = np.nonzero(masks["scalp"])
+    assert rows.max() < 0.45 * size                                       # top of the texture
+    rows, cols = np.nonzero(masks["nose"])
+    assert abs(cols.mean() / size - 0.5) < 0.02                           # centred in u
+    assert not np.any(masks["scalp"] & masks["face"])
+
+
+def test16_subdivided_model(model):
+    from physhead_mi.flame.model import subdivide_model
+
+    small = load_flame(n_shape=5, n_expr=5)
+    sub = subdivide_model(small)
+    V = small.n_vertices
+    assert 3.5 * V < sub.n_vertices < 4.5 * V and len(sub.f) == 4 * len(small.f)
+    p = FlameParams(shape=np.ones(5), expr=np.ones(5), jaw_pose=[0.3, 0, 0], rotation=[0.1, 0.2, 0])
+    vs = flame_vertices_numpy(sub, p)
+    np.testing.assert_allclose(vs[:V], flame_vertices_numpy(small, p), atol=1e-15)
+    # a new vertex is the midpoint of an edge at rest, and stays near it when posed
+    e = small.f[0, :2]
+    mid = np.nonzero(np.all(np.isclose(sub.v_template, small.v_template[e].mean(0), atol=1e-12), axis=1))[0]
+    assert len(mid) == 1 and mid[0] >= V
+    v = flame_vertices_numpy(small, p)
+    assert np.linalg.norm(vs[mid[0]] - v[e].mean(0)) < 1e-4
+    assert sub.uv is not None and sub.f_uv.shape == sub.f.shape

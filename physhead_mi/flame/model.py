@@ -442,3 +442,25 @@ def subdivide_model(model: FlameModel) -> FlameModel:
         uv, f_uv = trimesh.remesh.subdivide(np.c_[model.uv, np.zeros(len(model.uv))], model.f_uv)[:2]
         sub.uv, sub.f_uv = uv[:, :2], np.asarray(f_uv, dtype=np.int64)
     return sub
+
+
+def region_uv_masks(model: FlameModel, size: int = 512, regions=None) -> dict[str, np.ndarray]:
+    """Texture-space masks of the semantic regions: name → bool ``[size, size]`` image.
+
+    Row 0 is the top of the texture (v = 1), as in image files painted for the UV layout; a
+    triangle belongs to a region when all three of its vertices do. For texture painting and
+    for masking a fitted texture (e.g. only the face region of a bald texture).
+    """
+    import cv2
+
+    if model.uv is None:
+        raise FlameModelError(f"{model.name}: the model has no UVs (load it with uv_obj=...)")
+    px = np.stack([model.uv[:, 0] * size, (1.0 - model.uv[:, 1]) * size], -1)
+    out = {}
+    for name in regions or sorted(model.regions):
+        inside = model.regions[name][model.f].all(axis=1)
+        img = np.zeros((size, size), np.uint8)
+        tris = np.round(px[model.f_uv[inside]] * 16).astype(np.int32)   # 4 fractional bits
+        cv2.fillPoly(img, list(tris), 1, lineType=cv2.LINE_8, shift=4)
+        out[name] = img.astype(bool)
+    return out
