@@ -282,3 +282,16 @@ def test16_nonfinite_keep_then_clean(tmp_path, rng):
         read_strands(tmp_path / "n.npz")
     t = read_strands(tmp_path / "n.npz", nonfinite="keep")
     assert np.isinf(t.points[5]).all()
+
+
+def test17_usc_fast_path_and_its_fallback(tmp_path, rng):
+    """Counts (2, 1, 3) have the size of a uniform (2, 2, 2) file: the fast path must not take it."""
+    parts = [rng.normal(size=(c, 3)).astype(np.float32) for c in (2, 1, 3)]
+    write_strands(tmp_path / "r.data", Strands.from_list(parts))
+    assert (tmp_path / "r.data").stat().st_size == 4 + 3 * (4 + 12 * 2)
+    t = read_strands(tmp_path / "r.data")
+    assert list(t.counts) == [2, 1, 3]
+    np.testing.assert_array_equal(t.points, np.concatenate(parts))
+    u = _dense(rng, 50, 7)                                       # uniform: the vectorized path
+    write_strands(tmp_path / "u.data", u)
+    _same(read_strands(tmp_path / "u.data"), u)

@@ -254,6 +254,9 @@ def read_usc_data(path) -> Strands:
     if n_strands < 0 or 4 + 4 * n_strands > len(data):
         raise StrandFileError(f"{path}: strand count {n_strands} is impossible for a file of "
                               f"{len(data)} bytes")
+    uniform = _usc_uniform(data, n_strands)
+    if uniform is not None:
+        return Strands(uniform[0], uniform[1], source=str(path))
     counts = np.empty(n_strands, np.int64)
     starts = np.empty(n_strands, np.int64)
     offset = 4
@@ -273,6 +276,23 @@ def read_usc_data(path) -> Strands:
     word = np.repeat(first, counts) + 3 * j                     # word of every point's x
     points = words[word[:, None] + np.arange(3)]
     return Strands(points, counts, source=str(path))
+
+
+def _usc_uniform(data: bytes, n_strands: int):
+    """Fast path: every strand has the first strand's point count (the common USC layout).
+
+    Returns (points, counts) or None when the file is not laid out that way (then the general,
+    sequential reader checks it strand by strand).
+    """
+    if n_strands == 0 or len(data) < 8:
+        return None
+    c0 = struct.unpack_from("<i", data, 4)[0]
+    if c0 <= 0 or len(data) != 4 + n_strands * (4 + 12 * c0):
+        return None
+    rec = np.frombuffer(data, np.dtype([("n", "<i4"), ("p", "<f4", (c0, 3))]), n_strands, 4)
+    if not (rec["n"] == c0).all():
+        return None
+    return rec["p"].reshape(-1, 3).copy(), np.full(n_strands, c0, np.int64)
 
 
 def write_usc_data(path, strands: Strands) -> None:
