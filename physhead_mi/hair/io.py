@@ -260,12 +260,16 @@ def read_usc_data(path) -> Strands:
     counts = np.empty(n_strands, np.int64)
     starts = np.empty(n_strands, np.int64)
     offset = 4
+    size = len(data)
+    unpack = struct.Struct("<i").unpack_from
     for i in range(n_strands):  # each count sits after the previous strand: sequential by nature
-        _need(path, data, offset, 4, f"the point count of strand {i}")
-        c = struct.unpack_from("<i", data, offset)[0]
+        if offset + 4 > size:
+            _need(path, data, offset, 4, f"the point count of strand {i}")
+        c = unpack(data, offset)[0]
         if c < 0:
             raise StrandFileError(f"{path}: strand {i} has a negative point count ({c}) at offset {offset}")
-        _need(path, data, offset + 4, 12 * c, f"strand {i} ({c} points)")
+        if offset + 4 + 12 * c > size:
+            _need(path, data, offset + 4, 12 * c, f"strand {i} ({c} points)")
         counts[i], starts[i] = c, offset + 4
         offset += 4 + 12 * c
     if offset != len(data):
