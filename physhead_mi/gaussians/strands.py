@@ -20,8 +20,8 @@ doubled against c = ½) at c = 1 (the full segment length). c = ½ is the smalle
 that is flat to within ±1.5 %; ``tests/test_strand_gaussians.py`` checks these numbers on the
 Gaussians this module builds.
 
-:func:`strand_geometry` is one Dr.Jit kernel (one thread per strand, the segments unrolled),
-wrapped in ``dr.freeze`` so an animation frame costs no Python tracing.
+:func:`strand_geometry` is one Dr.Jit kernel (one thread per strand, a symbolic loop over its
+segments), wrapped in ``dr.freeze`` so an animation frame costs no Python tracing.
 :func:`strand_geometry_numpy` is the float64 NumPy reference (and the benchmark's peer).
 """
 
@@ -34,11 +34,13 @@ import numpy as np
 from .core import GaussianSet
 
 
+
 def dr_syntax(f):
     """``dr.syntax`` applied at import (Dr.Jit itself is variant-free; Mitsuba is not touched)."""
     import drjit as dr
 
     return dr.syntax(f)
+
 
 SH_C0 = 0.28209479177387814            # Y_0^0: colour = 0.5 + SH_C0 · dc (3DGS convention)
 DEFAULT_THICKNESS = 1e-4               # metres (the paper's k)
@@ -46,7 +48,7 @@ DEFAULT_LONG_AXIS_FACTOR = 0.5         # s = ½ · segment length (see the modul
 DEFAULT_HAIR_COLOR = (0.08, 0.05, 0.03)  # linear RGB, dark brown
 EPS_LEN = 1e-12                        # metres: shorter segments have no direction
 EPS_TURN = 1e-6                        # |turn binormal| below this: Frenet frame undefined
-EPS_ORTHO = 1e-6
+EPS_ORTHO = 1e-6                       # a transported normal this close to T is replaced
 FRAMES = ("rmf", "tnb")
 
 
@@ -143,11 +145,6 @@ def sh_from_colors(colors: np.ndarray, sh_degree: int = 0) -> np.ndarray:
     return sh
 
 
-def per_strand_to_segments(values: np.ndarray, s: int) -> np.ndarray:
-    """Repeat per-strand values ``[m, …]`` for the ``s`` segments of each strand → ``[m·s, …]``."""
-    return np.repeat(np.asarray(values), s, axis=0)
-
-
 def expand_per_strand(values, m: int, s: int, width: int):
     """Per-strand values ``mi.Float [m·width]`` → per-segment ``mi.Float [m·s·width]`` (a gather).
 
@@ -220,7 +217,7 @@ def owned_float(a: np.ndarray):
 
 
 # ---------------------------------------------------------------------------------------------
-# the Dr.Jit kernel (one thread per strand; Python loops below unroll over the segments)
+# the Dr.Jit kernel (one thread per strand, a symbolic loop over its segments)
 
 _FROZEN = {}
 
