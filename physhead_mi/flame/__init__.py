@@ -8,10 +8,12 @@ procedural head, parameters, and linear blend skinning (Dr.Jit, with a NumPy ref
 
 from .lbs_reference import flame_vertices_numpy, head_transform, posed_joints, rodrigues
 from .model import (JOINT_NAMES, FlameModel, FlameModelError, LandmarkEmbedding, load_flame,
-                    save_flame_npz, write_template_obj)
+                    load_landmark_embedding, region_uv_masks, save_flame_npz, subdivide_model,
+                    write_template_obj)
 from .params import FlameParams, FlameParamsError
 from .safe_pickle import UnsafePickleError
 
 __all__ = ["FlameModel", "FlameModelError", "FlameParams", "FlameParamsError", "JOINT_NAMES",
            "LandmarkEmbedding", "UnsafePickleError", "flame_vertices_numpy", "head_transform",
-           "load_flame", "posed_joints", "rodrigues", "save_flame_npz", "write_template_obj"]
+           "load_flame", "load_landmark_embedding", "posed_joints", "region_uv_masks", "rodrigues",
+           "save_flame_npz", "subdivide_model", "write_template_obj"]
