@@ -344,6 +344,8 @@ class _Reader:
                 if tag != "string":
                     raise TypeError
                 out = raw
+        except SimSceneError:
+            raise
         except TypeError:
             want = {"vec": "<vector>/<point>", "float": "<float>", "int": "<integer>",
                     "bool": "<boolean> (true/false)", "str": "<string>"}[kind]
@@ -482,8 +484,8 @@ def parse_sim_string(text: str, path: str = "<string>", **defines) -> SimScene:
     _read_defaults(reader, root, defines)
     sim = _find_simulation(reader, root)
     _typed(reader, sim, ["xpbd"])
-    solver = SolverConfig(**reader.fill(sim, SolverConfig, skip_children=(
-        "head", "motion", "groom", "guides", "effect")))
+    values_only = _Node(sim.tag, sim.attrs, sim.line, [c for c in sim.children if c.tag in _VALUE_TAGS])
+    solver = SolverConfig(**reader.fill(values_only, SolverConfig))
     head, motion, groom, guides, effects = HeadConfig(), MotionConfig(), GroomSpec(), GuidesConfig(), {}
     seen = set()
     for c in sim.children:

@@ -330,8 +330,9 @@ def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass):
         dist = _norm(B, d)
         q, normal, depth, hit = _push_out(B, q, normal, depth, hit, r + th - dist, d * (1.0 / B.maximum(dist, 1e-12)))
     for a, b, r in cfg.capsules:
-        ab = np.subtract(b, a)
-        t = B.minimum(B.maximum(B.dot(q - B.vec(*a), B.vec(*ab)) * (1.0 / max(float(ab @ ab), 1e-30)), 0.0), 1.0)
+        ab = tuple(float(bi - ai) for ai, bi in zip(a, b))  # Python floats: literals in the kernel
+        ab2 = max(sum(c * c for c in ab), 1e-30)
+        t = B.minimum(B.maximum(B.dot(q - B.vec(*a), B.vec(*ab)) * (1.0 / ab2), 0.0), 1.0)
         d = q - (B.vec(*a) + B.vec(*ab) * t)
         dist = _norm(B, d)
         q, normal, depth, hit = _push_out(B, q, normal, depth, hit, r + th - dist, d * (1.0 / B.maximum(dist, 1e-12)))

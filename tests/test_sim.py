@@ -1,0 +1,399 @@
+"""Strand simulator: analytic physics, the hard cases, the assembled step, propagation.
+
+Physics runs on the product (the frozen Dr.Jit frame, llvm_ad_rgb); the NumPy float64 backend
+runs the same step code and is compared against it. Analytic references are computed here, not
+by the simulator.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from physhead_mi.sim.colliders import Colliders, bake_sdf, signed_distance
+from physhead_mi.sim.guides import Propagator, farthest_point_sampling, knn_weights, propagate_numpy
+from physhead_mi.sim.head import head_motion, sphere_head
+from physhead_mi.sim.model import Control, build_model
+from physhead_mi.sim.run import strand_stats
+from physhead_mi.sim.scene import (BendingConfig, CollisionConfig, DampingConfig, DragConfig, GravityConfig,
+                                   MotionConfig, ShapeConfig, SolverConfig, StretchConfig, WindConfig)
+from physhead_mi.sim.solver import SolverStrandXPBD
+
+G = 9.81
+
+
+def _run(solver, frames, dt, control=lambda f: Control(time=f / 24), every=False):
+    st, spare = solver.state(), solver.state()
+    out = []
+    for f in range(frames):
+        st, spare = solver.step(st, spare, control(f), dt), st
+        if every:
+            out.append((st.positions(), st.velocities()))
+    return (st, out) if every else st
+
+
+def _radial_strands(m=64, n=16, radius=0.1, length=0.2, seed=0):
+    """Straight strands growing radially from the upper half of a sphere (head frame)."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(m, 3))
+    d[:, 1] = np.abs(d[:, 1])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    s = np.linspace(0, length, n)
+    return d[:, None, :] * (radius + s[None, :, None])
+
+
+def _distance_from_root_ok(x, model, tol=1e-4):
+    """No particle farther from its root than its rest arc length (+ tol, m)."""
+    return bool((np.linalg.norm(x - x[:, :1], axis=2) <= model.arc_length + tol).all())
+
+
+# ---------------------------------------------------------------- analytic physics
+
+
+def test01_pendulum_period_within_one_percent():
+    L, theta0, dt = 0.5, 0.05, 1 / 120
+    model = build_model(np.array([[[0, 0, 0], [L * math.sin(theta0), -L * math.cos(theta0), 0]]]))
+    solver = SolverStrandXPBD(model, {"gravity": GravityConfig(), "stretch": StretchConfig()},
+                              SolverConfig(substeps=4, iterations=1))
+    _, hist = _run(solver, 400, dt, every=True)
+    x = np.array([model.rest[0, 1, 0]] + [p[0, 1, 0] for p, _ in hist])
+    t = np.arange(len(x)) * dt
+    c = np.where(np.sign(x[:-1]) != np.sign(x[1:]))[0]
+    crossings = t[c] + dt * x[c] / (x[c] - x[c + 1])
+    assert len(crossings) >= 4  # it really oscillates (not a vacuous period)
+    period = 2 * np.mean(np.diff(crossings))
+    expected = 2 * math.pi * math.sqrt(L / G)
+    assert abs(period / expected - 1) < 0.01
+    assert x.max() > 0.9 * L * math.sin(theta0)  # amplitude kept (no numerical over-damping)
+
+
+def _discrete_chain(n, length, span):
+    """Equilibrium of n equal point masses on n-1 equal links, ends pinned at ±span/2 (exact)."""
+    seg = length / (n - 1)
+    k = np.arange(n - 1)
+
+    def links(H):  # horizontal tension H (in units of one particle's weight)
+        ang = np.arctan((k - (n - 2) / 2) / H)
+        return seg * np.cos(ang), seg * np.sin(ang)
+
+    H = brentq(lambda H: links(H)[0].sum() - span, 1e-4, 1e4)
+    dx, dy = links(H)
+    return -span / 2 + np.concatenate([[0], np.cumsum(dx)]), np.concatenate([[0], np.cumsum(dy)])
+
+
+def test02_chain_pinned_at_both_ends_settles_to_the_catenary():
+    """Tolerance: 1 mm (0.4 % of the 235 mm sag) to the continuous catenary y = a·cosh(x/a).
+
+    Why: 21 point masses are not a continuous chain — the exact discrete equilibrium (computed
+    here) is 0.33 mm from the catenary — and the solver leaves ≈0.15 % residual stretch with
+    compliance 0 after 16 substeps × 10 iterations; against the discrete equilibrium it must
+    be within 0.5 mm.
+    """
+    from physhead_mi.hair.resample import resample_arclength
+
+    n, span, length = 21, 0.6, 0.8
+    u = np.linspace(-1, 1, n)
+    depth = brentq(lambda d: np.linalg.norm(np.diff(np.stack([u * span / 2, -d * (1 - u * u), 0 * u], 1), axis=0),
+                                            axis=1).sum() - length, 0.01, 1.0)
+    start = resample_arclength(np.stack([u * span / 2, -depth * (1 - u * u), 0 * u], 1)[None], n)
+    pinned = np.zeros((1, n), bool)
+    pinned[0, [0, -1]] = True
+    model = build_model(start, pinned=pinned)
+    solver = SolverStrandXPBD(model, {"gravity": GravityConfig(), "stretch": StretchConfig(lra=False, ftl=False),
+                                      "damping": DampingConfig(rate=5.0)}, SolverConfig(substeps=16, iterations=10))
+    x = _run(solver, 96, 1 / 24).positions()[0]
+    a = brentq(lambda a: 2 * a * math.sinh(span / (2 * a)) - length, 0.01, 10.0)
+    catenary = a * np.cosh(x[:, 0] / a) - a * math.cosh(span / (2 * a))
+    xd, yd = _discrete_chain(n, length, span)
+    assert -catenary.min() > 0.2  # a real sag
+    assert np.abs(x[:, 1] - catenary).max() < 1e-3
+    assert np.abs(x[:, 1] - yd).max() < 5e-4 and np.abs(x[:, 0] - xd).max() < 5e-4
+
+
+def test03_hanging_chain_at_rest_stays_at_rest():
+    n = 16
+    rest = np.stack([np.zeros(n), -np.linspace(0, 0.3, n), np.zeros(n)], 1)[None].repeat(3, 0)
+    rest[:, :, 0] += np.arange(3)[:, None] * 0.05
+    model = build_model(rest)
+    effects = {"gravity": GravityConfig(), "stretch": StretchConfig(), "bending": BendingConfig(),
+               "damping": DampingConfig()}
+    x = _run(SolverStrandXPBD(model, effects), 48, 1 / 24).positions()
+    assert np.abs(x - rest).max() < 2e-5  # float32 round-off only
+    # guard: the same solver does move a strand that is not at rest
+    flat = build_model(np.stack([np.linspace(0, 0.3, n), np.zeros(n), np.zeros(n)], 1)[None])
+    moved = _run(SolverStrandXPBD(flat, effects), 12, 1 / 24).positions()
+    assert np.abs(moved - flat.rest).max() > 0.05
+
+
+def test04_inextensibility_with_default_settings():
+    head = Colliders(spheres=[(np.zeros(3), 0.1)])
+    model = build_model(_radial_strands())
+    effects = {"gravity": GravityConfig(), "stretch": StretchConfig(), "bending": BendingConfig(),
+               "damping": DampingConfig(), "collision": CollisionConfig()}
+    solver = SolverStrandXPBD(model, effects, SolverConfig(), head)
+    motion = head_motion(MotionConfig(type="shake", amplitude=40, frequency=2.0, pivot=(0, 0, 0)))
+
+    def control(f):
+        (R0, t0), (R1, t1) = motion(f / 24), motion((f + 1) / 24)
+        return Control(R0, t0, R1, t1, time=f / 24)
+
+    _, hist = _run(solver, 24, 1 / 24, control, every=True)
+    worst = max(strand_stats(model, x, v, None)[0] for x, v in hist)
+    assert worst <= 0.01
+    moved = np.abs(hist[-1][0] - model.rest).max()
+    assert moved > 0.02  # the strands did swing
+
+
+@pytest.mark.parametrize("ftl, bound", [(True, 1e-3), (False, 1e-4)])
+def test05_with_damping_energy_never_grows(ftl, bound):
+    """E = kinetic + gravitational, per frame. Symplectic Euler's energy error oscillates with
+    O(h), so 'never grows' is checked to a bound relative to the energy released (measured:
+    2.7e-4 with the follow-the-leader pass, 8e-6 without)."""
+    n = 8
+    model = build_model(np.stack([np.linspace(0, 0.2, n), np.zeros(n), np.zeros(n)], 1)[None])
+    effects = {"gravity": GravityConfig(), "stretch": StretchConfig(ftl=ftl), "bending": BendingConfig(),
+               "damping": DampingConfig(rate=2.0)}
+    _, hist = _run(SolverStrandXPBD(model, effects), 96, 1 / 24, every=True)
+    m = model.particle_mass
+    E = np.array([0.5 * np.sum(m * np.sum(v * v, axis=2)) + np.sum(m * G * x[..., 1]) for x, v in hist])
+    released = E[0] - E.min()
+    assert released > 5e-7  # the strand fell and swung: a real signal
+    assert np.diff(E).max() <= bound * released
+    assert E[-1] < E[0] - 0.9 * released  # and damping took most of it away
+
+
+@pytest.fixture(scope="module")
+def bundled_sdf():
+    """SDF of a closed sphere-like mesh (icosphere), baked like the FLAME head's."""
+    head = sphere_head(radius=0.09, subdivisions=3)
+    return bake_sdf(head.v_template, head.f, resolution=48, margin=0.05)
+
+
+def test06_thrown_strand_does_not_penetrate_the_head(bundled_sdf):
+    n = 8
+    start = np.stack([np.linspace(-0.03, 0.03, n), np.full(n, 0.01), np.full(n, 0.25)], 1)[None]
+    pinned = np.zeros((1, n), bool)  # a free strand, thrown at the head
+    model = build_model(start, pinned=pinned)
+    col = Colliders(grid=bundled_sdf)
+    solver = SolverStrandXPBD(model, {"stretch": StretchConfig(), "bending": BendingConfig(),
+                                      "collision": CollisionConfig(thickness=1e-3, friction=0.3)},
+                              SolverConfig(), col)
+    st = solver.state(velocities=np.tile([0.0, 0.0, -4.0], (1, n, 1)))
+    spare = solver.state()
+    closest, worst = np.inf, 0.0
+    for f in range(24):
+        st, spare = solver.step(st, spare, Control(time=f / 24), 1 / 24), st
+        d = signed_distance(col, st.positions()[0])
+        closest, worst = min(closest, d.min()), max(worst, -d.min())
+    assert closest < 2e-3  # it did reach the head
+    assert worst <= 5e-4
+
+
+# ---------------------------------------------------------------- hard cases
+
+
+def _hard(effects, solver_cfg=SolverConfig(), colliders=None, strands=None, control=None, frames=24,
+          velocities=None, stretch_bound=0.05):
+    model = build_model(_radial_strands() if strands is None else strands)
+    solver = SolverStrandXPBD(model, effects, solver_cfg, colliders)
+    st, spare = solver.state(velocities=velocities), solver.state()
+    for f in range(frames):
+        st, spare = solver.step(st, spare, control(f) if control else Control(time=f / 24), 1 / 24), st
+        x, v = st.positions(), st.velocities()
+        assert np.isfinite(x).all() and np.isfinite(v).all()
+        assert _distance_from_root_ok(x, model)
+        assert strand_stats(model, x, v, None)[0] <= stretch_bound
+    return model, x
+
+
+BASE = {"gravity": GravityConfig(), "stretch": StretchConfig(), "bending": BendingConfig(),
+        "damping": DampingConfig()}
+
+
+def test07_hard_single_iteration_large_step():
+    _hard(BASE, SolverConfig(substeps=1, iterations=1))
+
+
+def test08_hard_bending_a_million_times_stiffer():
+    model, x = _hard({**BASE, "bending": BendingConfig(compliance=1e-9)})
+    # nearly rigid strands: the tip stays close to the straight line through the root
+    assert np.abs(x - x[:, :1]).max() > 0.1
+
+
+def test09_hard_head_turning_then_stopping_dead():
+    motion = head_motion(MotionConfig(type="turn", angular_speed=360.0, stop=0.5, pivot=(0, 0, 0)))
+
+    def control(f):
+        (R0, t0), (R1, t1) = motion(f / 24), motion((f + 1) / 24)
+        return Control(R0, t0, R1, t1, time=f / 24)
+
+    _hard({**BASE, "collision": CollisionConfig()}, colliders=Colliders(spheres=[(np.zeros(3), 0.1)]),
+          control=control, frames=30)
+
+
+def test10_hard_strands_start_inside_the_head():
+    strands = _radial_strands(radius=0.06)  # whole strands inside the r = 0.1 sphere
+    col = Colliders(spheres=[(np.zeros(3), 0.1)])
+    model, x = _hard({**BASE, "collision": CollisionConfig()}, colliders=col, strands=strands)
+    free = x[:, 1:].reshape(-1, 3)
+    assert np.mean(np.linalg.norm(free, axis=1) > 0.1) > 0.5  # most particles got out
+
+
+def test11_hard_zero_length_segments():
+    strands = _radial_strands()
+    strands[:, 5] = strands[:, 4]  # duplicated points: zero-length segments
+    strands[:, 6] = strands[:, 4]
+    _hard(BASE, strands=strands)
+
+
+def test12_hard_wind_of_50_metres_per_second():
+    from physhead_mi.sim.run import wind_velocity
+
+    wind = WindConfig(speed=50.0, direction=(1, 0, 0), turbulence=0.5)
+
+    def control(f):  # the mean wind (with gusts) reaches the solver through the control
+        return Control(wind_start=wind_velocity(wind, f / 24), wind_end=wind_velocity(wind, (f + 1) / 24), time=f / 24)
+
+    model, x = _hard({**BASE, "wind": wind}, control=control)
+    assert (x[:, -1, 0] - x[:, 0, 0]).mean() > 0.1  # blown downwind
+
+
+def test13_one_point_strand_is_dropped_and_reported():
+    strands = [np.zeros((1, 3)), np.stack([np.zeros(4), -np.linspace(0, 0.1, 4), np.zeros(4)], 1),
+               np.stack([np.ones(4) * 0.1, -np.linspace(0, 0.1, 4), np.zeros(4)], 1)]
+    model = build_model(strands)
+    assert model.dropped.tolist() == [0] and model.kept.tolist() == [1, 2]
+    assert model.rest.shape == (2, 4, 3)
+
+
+def test14_nan_and_inf_are_rejected():
+    strands = _radial_strands()
+    strands[3, 7, 1] = np.nan
+    with pytest.raises(ValueError, match=r"non-finite value nan at index \(3, 7, 1\)"):
+        build_model(strands)
+    model = build_model(_radial_strands())
+    solver = SolverStrandXPBD(model, BASE, backend="numpy")
+    with pytest.raises(ValueError, match="control.translation_end"):
+        solver.step(solver.state(), solver.state(), Control(translation_end=np.array([0, np.inf, 0])), 1 / 24)
+    with pytest.raises(ValueError, match="dt must be"):
+        solver.step(solver.state(), solver.state(), Control(), float("nan"))
+
+
+# ---------------------------------------------------------------- the assembled step
+
+
+def test15_step_contains_only_the_declared_terms():
+    model = build_model(_radial_strands(m=8))
+    solver = SolverStrandXPBD(model, {"gravity": GravityConfig(), "stretch": StretchConfig()})
+    _run(solver, 2, 1 / 24)
+    assert solver.terms == ("gravity", "stretch")
+    traced = set(solver.config.trace_log)
+    assert traced == {"gravity", "stretch", "lra", "ftl"}
+    full = SolverStrandXPBD(model, {**BASE, "wind": WindConfig(), "drag": DragConfig(), "shape": ShapeConfig(),
+                                    "collision": CollisionConfig()}, colliders=Colliders(spheres=[(np.zeros(3), 0.1)]))
+    _run(full, 1, 1 / 24)
+    assert {"wind", "drag", "shape", "collision", "damping", "bending"} <= set(full.config.trace_log)
+    with pytest.raises(ValueError, match="allowed: gravity, damping"):
+        SolverStrandXPBD(model, {"magnetism": GravityConfig()})
+
+
+@pytest.mark.parametrize("contacts", [False, True])
+def test16_drjit_matches_the_numpy_float64_step(contacts):
+    model = build_model(_radial_strands(m=32))
+    effects = {**BASE, "wind": WindConfig(speed=3.0), "drag": DragConfig(), "shape": ShapeConfig()}
+    if contacts:
+        effects["collision"] = CollisionConfig()
+    col = Colliders(spheres=[(np.zeros(3), 0.1)], capsules=[(np.array([0, -0.1, 0.0]), np.array([0, -0.3, 0.0]), 0.05)])
+    motion = head_motion(MotionConfig(type="nod", amplitude=20, frequency=1.0, pivot=(0, 0, 0)))
+
+    def control(f):
+        (R0, t0), (R1, t1) = motion(f / 24), motion((f + 1) / 24)
+        return Control(R0, t0, R1, t1, np.array([3.0, 0, 0]), np.array([3.0, 0, 0]), f / 24)
+
+    xj = _run(SolverStrandXPBD(model, effects, colliders=col), 6, 1 / 24, control).positions()
+    xn = _run(SolverStrandXPBD(model, effects, colliders=col, backend="numpy"), 6, 1 / 24, control).positions()
+    assert np.abs(xn - model.rest).max() > 0.01  # moved
+    diff = np.linalg.norm(xj - xn, axis=2)
+    if not contacts:  # float32 vs float64 round-off (measured 7.5e-7)
+        assert diff.max() < 5e-6
+    else:  # a few particles at a contact's edge flip inside/outside (measured max 4.7e-4)
+        assert np.median(diff) < 2e-6 and diff.max() < 2e-3
+
+
+def test17_symbolic_substep_loop_matches_numpy():
+    model = build_model(_radial_strands(m=16))
+    cfg = SolverConfig(substeps=8, iterations=2)  # > UNROLL_SUBSTEPS: a symbolic loop
+    xj = _run(SolverStrandXPBD(model, BASE, cfg), 4, 1 / 24).positions()
+    xn = _run(SolverStrandXPBD(model, BASE, cfg, backend="numpy"), 4, 1 / 24).positions()
+    assert np.abs(xn - model.rest).max() > 0.01
+    assert np.abs(xj - xn).max() < 1e-4
+
+
+def test18_deterministic():
+    model = build_model(_radial_strands(m=16))
+    a = _run(SolverStrandXPBD(model, {**BASE, "wind": WindConfig()}), 4, 1 / 24).positions()
+    b = _run(SolverStrandXPBD(model, {**BASE, "wind": WindConfig()}), 4, 1 / 24).positions()
+    assert np.array_equal(a, b)
+
+
+# ---------------------------------------------------------------- propagation
+
+
+def _dense_and_guides(rng, M=400, G=40, n=12):
+    dense = _radial_strands(m=M, n=n, seed=1)
+    idx = farthest_point_sampling(dense[:, 0], G)
+    return dense, idx
+
+
+def test19_one_guide_per_strand_reproduces_the_guides(rng):
+    dense, _ = _dense_and_guides(rng, M=100)
+    moved = dense + rng.normal(scale=0.01, size=dense.shape)  # arbitrary guide motion
+    from physhead_mi.variant import current_variant  # noqa: F401  (variant set by conftest)
+    import mitsuba as mi
+
+    for k in (1, 10):
+        prop = Propagator(dense, dense, k=k)
+        out = prop.numpy(prop([mi.Vector3f(moved[:, j].T.astype(np.float32)) for j in range(dense.shape[1])]))
+        assert np.abs(out - moved).max() < 1e-6
+        idx, w = knn_weights(dense[:, 0], dense[:, 0], k)
+        assert np.abs(propagate_numpy(dense, moved, dense, idx, w) - moved).max() < 1e-6
+
+
+def test20_rigid_head_motion_moves_dense_strands_rigidly(rng):
+    from scipy.spatial.transform import Rotation
+    import mitsuba as mi
+
+    dense, gidx = _dense_and_guides(rng)
+    guides = dense[gidx]
+    R = Rotation.from_rotvec([0.3, -0.8, 0.2]).as_matrix()
+    t = np.array([0.05, -0.02, 0.1])
+    posed = guides @ R.T + t  # the guides moved rigidly with the head
+    prop = Propagator(guides, dense, k=10)
+    out = prop.numpy(prop([mi.Vector3f(posed[:, j].T.astype(np.float32)) for j in range(guides.shape[1])], R, t))
+    assert np.abs(out - (dense @ R.T + t)).max() <= 1e-6
+    # non-rigid guide motion is carried (not vacuous) and agrees with the float64 reference
+    bent = posed + np.linspace(0, 0.02, guides.shape[1])[None, :, None] * np.array([1.0, 0, 0])
+    out = prop.numpy(prop([mi.Vector3f(bent[:, j].T.astype(np.float32)) for j in range(guides.shape[1])], R, t))
+    ref = propagate_numpy(guides, bent, dense, prop.index, prop.weight, R, t)
+    assert np.abs(ref - (dense @ R.T + t)).max() > 0.01
+    assert np.abs(out - ref).max() < 1e-6
+
+
+def test21_knn_weights_are_inverse_distance():
+    guides = np.array([[0.0, 0, 0], [1.0, 0, 0], [0, 2.0, 0]])
+    idx, w = knn_weights(guides, np.array([[0.25, 0, 0]]), k=2)
+    assert idx[0].tolist() == [0, 1]
+    expected = np.array([1 / 0.25, 1 / 0.75])
+    assert np.allclose(w[0], expected / expected.sum(), rtol=1e-6)
+
+
+def test22_farthest_point_sampling_spreads_the_guides(rng):
+    pts = rng.random((2000, 3))
+    idx = farthest_point_sampling(pts, 50)
+    assert len(set(idx.tolist())) == 50
+    from scipy.spatial import cKDTree
+
+    spacing_fps = cKDTree(pts[idx]).query(pts[idx], k=2)[0][:, 1].min()
+    spacing_rand = cKDTree(pts[:50]).query(pts[:50], k=2)[0][:, 1].min()
+    assert spacing_fps > 2 * spacing_rand

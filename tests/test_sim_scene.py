@@ -1,0 +1,135 @@
+"""Simulation scene files: parsing, errors that name file/line/element/allowed, CLI output."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from physhead_mi.sim.scene import (EFFECTS, SimSceneError, load_sim_scene, parse_sim_string,
+                                   strip_simulation)
+
+REPO = Path(__file__).resolve().parents[1]
+
+SMALL = """<scene version="3.0.0">
+    <default name="strands" value="40"/>
+    <simulation type="xpbd">
+        <float name="fps" value="24"/>
+        <integer name="substeps" value="2"/>
+        <integer name="iterations" value="2"/>
+        <head type="sphere"><float name="radius" value="0.09"/></head>
+        <motion type="shake"><float name="amplitude" value="20"/></motion>
+        <groom type="procedural">
+            <integer name="count" value="$strands"/>
+            <integer name="points" value="8"/>
+            <float name="length" value="0.1"/>
+        </groom>
+        <guides type="fps"><integer name="count" value="10"/><integer name="points" value="8"/></guides>
+        <effect type="gravity"/>
+        <effect type="stretch"/>
+        <effect type="wind">
+            <vector name="direction" value="1, 0, 0"/>
+            <float name="speed" value="3"/>
+        </effect>
+        <effect type="collision"><collider type="sdf"/></effect>
+    </simulation>
+    <shape type="sphere"><float name="radius" value="0.09"/></shape>
+</scene>
+"""
+
+
+def test01_shipped_scenes_parse():
+    for name in ("headshake", "nod", "wind"):
+        sc = load_sim_scene(REPO / "scenes" / "sim" / f"{name}.xml")
+        assert sc.head.type == "flame" and sc.groom.type == "procedural"
+        assert {"gravity", "stretch", "collision"} <= set(sc.effects)
+    wind = load_sim_scene(REPO / "scenes" / "sim" / "wind.xml", speed=7.5)
+    assert wind.effects["wind"].speed == 7.5 and wind.effects["wind"].direction == (1.0, 0.0, 0.3)
+    shake = load_sim_scene(REPO / "scenes" / "sim" / "headshake.xml")
+    assert shake.motion.type == "shake" and shake.motion.amplitude == 30.0
+    assert shake.effects["collision"].colliders[0].type == "sdf"
+
+
+def test02_values_defaults_and_substitution():
+    sc = parse_sim_string(SMALL, "small.xml")
+    assert sc.solver.substeps == 2 and sc.groom.params["count"] == 40 and sc.groom.params["points"] == 8
+    assert list(sc.effects) == ["gravity", "stretch", "wind", "collision"]
+    assert parse_sim_string(SMALL, "small.xml", strands=12).groom.params["count"] == 12
+    with pytest.raises(SimSceneError, match=r"\$nope is not defined"):
+        parse_sim_string(SMALL.replace("$strands", "$nope"), "small.xml")
+
+
+@pytest.mark.parametrize("edit, pattern", [
+    ('<effect type="gravity"/>', r'small.xml, line 15, <effect type=\'magnet\'>: unknown effect type \'magnet\'; allowed: .*\'gravity\''),
+    ('<effect type="stretch"/>', r"line 16.*unknown parameter 'stiffnes' of <effect type='stretch'>; allowed: compliance, ftl, lra"),
+    ('<float name="speed" value="3"/>', r"line 19.*speed=500.0 is out of range \[0.0, 200.0\]"),
+    ('<integer name="substeps" value="2"/>', r"line 5.*parameter 'substeps' must be given as <integer>, not <float>"),
+    ('<head type="sphere">', r"unknown head type 'cube'; allowed: 'flame', 'sphere'"),
+])
+def test03_errors_name_file_line_element_and_allowed(edit, pattern):
+    bad = {
+        '<effect type="gravity"/>': '<effect type="magnet"/>',
+        '<effect type="stretch"/>': '<effect type="stretch"><float name="stiffnes" value="1"/></effect>',
+        '<float name="speed" value="3"/>': '<float name="speed" value="500"/>',
+        '<integer name="substeps" value="2"/>': '<float name="substeps" value="2"/>',
+        '<head type="sphere">': '<head type="cube">',
+    }[edit]
+    with pytest.raises(SimSceneError, match=pattern):
+        parse_sim_string(SMALL.replace(edit, bad), "small.xml")
+
+
+def test04_non_finite_and_malformed_are_rejected():
+    with pytest.raises(SimSceneError, match="not a finite number"):
+        parse_sim_string(SMALL.replace('value="3"/>', 'value="nan"/>'), "small.xml")
+    with pytest.raises(SimSceneError, match="malformed XML"):
+        parse_sim_string(SMALL.replace("</simulation>", ""), "small.xml")
+    with pytest.raises(SimSceneError, match="unknown element <gravity>"):
+        parse_sim_string(SMALL.replace('<effect type="gravity"/>', "<gravity/>"), "small.xml")
+    with pytest.raises(SimSceneError, match="not found"):
+        load_sim_scene("/nonexistent/scene.xml")
+
+
+def test05_every_effect_has_documented_parameters():
+    import dataclasses
+
+    for name, cls in EFFECTS.items():
+        for f in dataclasses.fields(cls):
+            if f.name != "colliders":
+                assert f.metadata.get("doc"), f"{name}.{f.name} has no doc"
+
+
+def test06_strip_simulation_gives_a_renderable_scene():
+    import mitsuba as mi
+
+    text = strip_simulation(SMALL.replace("$strands", "40"))
+    assert "<simulation" not in text
+    scene = mi.load_string(text)
+    assert len(scene.shapes()) == 1
+
+
+def test07_cli_writes_frames_and_stats(tmp_path):
+    from physhead_mi.cli import main
+
+    path = tmp_path / "small.xml"
+    path.write_text(SMALL)
+    out = tmp_path / "out"
+    assert main(["simulate", str(path), "--frames", "3", "--out", str(out), "--no-progress"]) == 0
+    frames = sorted((out / "frames").glob("*.npz"))
+    assert [f.name for f in frames] == ["0000.npz", "0001.npz", "0002.npz"]
+    x = np.load(frames[-1])["positions"]
+    assert x.shape == (40, 8, 3) and np.isfinite(x).all()
+    stats = json.loads((out / "stats.json").read_text())
+    assert len(stats["frames"]) == 3 and stats["guides"] == 10
+    for key in ("max_stretch", "max_penetration", "kinetic_energy", "ms"):
+        assert all(np.isfinite(s[key]) for s in stats["frames"])
+    assert stats["frames"][-1]["kinetic_energy"] > 0  # the hair moved
+    assert stats["terms"] == ["gravity", "wind", "stretch", "collision"]
+
+
+def test08_cli_reports_scene_errors(tmp_path, capsys):
+    from physhead_mi.cli import main
+
+    path = tmp_path / "bad.xml"
+    path.write_text(SMALL.replace('<effect type="gravity"/>', '<effect type="magnet"/>'))
+    assert main(["simulate", str(path), "--frames", "1", "--out", str(tmp_path / "o")]) == 2
+    assert "unknown effect type 'magnet'" in capsys.readouterr().err
