@@ -232,3 +232,19 @@ def test08_fuzz_near_degenerate_strands_stay_finite(rng, frame):
     cos = np.einsum("ij,ij->i", r[ok, :, 0], d[ok] / length[ok, None])
     np.testing.assert_allclose(cos, 1.0, atol=1e-4)
     assert (g.scales.numpy() > 0).all()
+
+
+def test09_frame_choice_only_rolls_the_symmetric_gaussian(rng):
+    """Equal thin axes: RMF and TNB Gaussians have the same covariance R S² Rᵀ (the frames differ)."""
+    s = np.cumsum(rng.normal(size=(30, 16, 3)) * 0.01, axis=1).astype(np.float32)
+    cov = {}
+    for frame in ("rmf", "tnb"):
+        g = strand_gaussians(s, thickness=2e-4, frame=frame)
+        r = quat_to_matrix_numpy(g.quats.numpy())
+        sc = g.scales.numpy().astype(np.float64)
+        cov[frame] = np.einsum("nij,nj,nkj->nik", r, sc ** 2, r)
+        cov[frame + "_n"] = r[:, :, 1]
+    scale = np.abs(cov["rmf"]).max()
+    np.testing.assert_allclose(cov["tnb"], cov["rmf"], atol=1e-5 * scale)
+    # ... while the normals themselves do differ (so the check above is not vacuous)
+    assert np.mean(np.abs(np.einsum("ij,ij->i", cov["rmf_n"], cov["tnb_n"])) < 0.9) > 0.3
