@@ -103,3 +103,25 @@ def test07_upsampling_a_polyline_stays_on_it(rng):
     # the corner is cut by at most one chord: length within (1 - 1/49) of the polyline's
     total = strand_lengths(p[None])[0]
     assert total * (1 - 1 / 49) <= strand_lengths(out[None])[0] <= total * (1 + 1e-12)
+
+
+def test08_per_point_attributes_follow_the_points(rng):
+    """An attribute linear in arc length (here: the normalized arc length itself) resamples exactly."""
+    from physhead_mi.hair.strands import Strands
+
+    parts = [np.cumsum(rng.normal(size=(k, 3)), axis=0) for k in (5, 9, 1, 3)]
+    t = []
+    for p in parts:
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        t.append(s / s[-1] if s[-1] > 0 else np.zeros(len(p)))
+    flat_t = np.concatenate(t)
+    strands = Strands(np.concatenate(parts), [5, 9, 1, 3], thickness=1e-4 * (1 + flat_t),
+                      colors=np.stack([flat_t, 1 - flat_t, 0 * flat_t], 1))
+    out = strands.resampled(6)
+    u = np.linspace(0, 1, 6)
+    expect = np.tile(u, 4)
+    expect[12:18] = 0.0                                   # the one-point strand: constant
+    np.testing.assert_allclose(out.colors[:, 0], expect, atol=1e-6)
+    np.testing.assert_allclose(out.colors[:, 1], 1 - expect, atol=1e-6)
+    np.testing.assert_allclose(out.thickness, 1e-4 * (1 + expect), rtol=1e-6)
+    np.testing.assert_allclose(out.dense(), resample_arclength(parts, 6), atol=1e-6)

@@ -152,3 +152,34 @@ def test05_prepare_repairs_and_reports(tmp_path):
     # strand 3 lost its 5th point: the polyline joins points 4 and 6 (arc length shrinks a little)
     np.testing.assert_allclose(out.dense[3, 0], pts[3, 0], atol=1e-7)
     np.testing.assert_allclose(out.dense[3, -1], pts[3, -1], atol=1e-7)
+
+
+def test06_file_colours_reach_the_gaussians(tmp_path):
+    """Per-point colours in the file → per-segment SH DC (mean of the two resampled end points)."""
+    import mitsuba as mi
+
+    pts = _curtain(m=8, n=10)
+    t = np.linspace(0, 1, 10)
+    colors = np.zeros((8, 10, 3), np.float32)
+    colors[..., 0] = np.linspace(0.1, 0.8, 8)[:, None]                # red varies per strand
+    colors[..., 1] = 0.2
+    colors[..., 2] = 0.6 * t[None]                                     # blue along each strand
+    write_strands(tmp_path / "col.npz", Strands(pts.reshape(-1, 3), np.full(8, 10),
+                                                 colors=colors.reshape(-1, 3)))
+    shape = _load(tmp_path / "col.npz", points_per_strand=10, file_colors=True)
+    rgb = 0.5 + SH_C0 * np.asarray(mi.traverse(shape)["sh_coeffs"]).reshape(8, 9, 3)
+    np.testing.assert_allclose(rgb[..., 0], np.repeat(np.linspace(0.1, 0.8, 8)[:, None], 9, 1), atol=1e-5)
+    np.testing.assert_allclose(rgb[..., 1], 0.2, atol=1e-5)
+    # blue is linear in the point index, the strands are not uniform in arc length: compare with
+    # the colours resampled at the same arc lengths, averaged per segment
+    s = Strands(pts.reshape(-1, 3), np.full(8, 10), colors=colors.reshape(-1, 3)).resampled(10)
+    c = s.colors.reshape(8, 10, 3)
+    np.testing.assert_allclose(rgb[..., 2], 0.5 * (c[:, 1:, 2] + c[:, :-1, 2]), atol=1e-5)
+    assert np.ptp(rgb[..., 2]) > 0.4                                   # the gradient survived
+    plain = _load(tmp_path / "col.npz", points_per_strand=10)          # default: the base colour
+    rgb = 0.5 + SH_C0 * np.asarray(mi.traverse(plain)["sh_coeffs"]).reshape(-1, 3)
+    np.testing.assert_allclose(rgb, np.tile([0.08, 0.05, 0.03], (72, 1)), atol=1e-6)
+    dense = _load(tmp_path / "col.npz", points_per_strand=10, file_colors=True, strand_count=20)
+    red = (0.5 + SH_C0 * np.asarray(mi.traverse(dense)["sh_coeffs"]).reshape(20, 9, 3))[..., 0]
+    # new strands take the colours of the input strand nearest their root
+    assert np.all(np.min(np.abs(red[:, :1] - np.linspace(0.1, 0.8, 8)[None]), axis=1) < 1e-5)

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .clean import CleanConfig, CleanReport, clean_strands
 from .io import read_strands
@@ -51,7 +52,8 @@ class StrandHairConfig:
 class PreparedStrands:
     """Output of :func:`prepare_strands`."""
 
-    strands: Strands                     # dense [m, n, 3] metres, world (after to_world)
+    strands: Strands                     # dense [m, n, 3] metres, world (after to_world);
+                                         # .colors [m·n, 3] when the file had per-point colours
     report: CleanReport                  # what cleaning removed
     source_strands: int                  # strands after cleaning, before choose/densify
     notes: list[str] = field(default_factory=list)
@@ -59,6 +61,14 @@ class PreparedStrands:
     @property
     def dense(self) -> np.ndarray:
         return self.strands.dense()
+
+    def segment_colors(self) -> np.ndarray | None:
+        """``[m, n−1, 3]`` per-segment colours (mean of the two end points) or None."""
+        if self.strands.colors is None:
+            return None
+        m, n = len(self.strands), int(self.strands.counts[0])
+        c = self.strands.colors.reshape(m, n, 3)
+        return 0.5 * (c[:, 1:] + c[:, :-1])
 
 
 def prepare_strands(config: StrandHairConfig, to_world: np.ndarray | None = None,
@@ -68,19 +78,29 @@ def prepare_strands(config: StrandHairConfig, to_world: np.ndarray | None = None
     clean, report = clean_strands(raw, CleanConfig(min_length=config.min_length))
     if len(clean) == 0:
         raise ValueError(f"{config.filename}: no strands left after cleaning\n{report}")
-    dense = clean.resampled(config.points_per_strand).dense().astype(np.float64)
+    resampled = clean.resampled(config.points_per_strand)
+    n = config.points_per_strand
+    dense = resampled.dense().astype(np.float64)
+    colors = None if resampled.colors is None else resampled.colors.reshape(-1, n, 3)
     notes = []
     m = config.strand_count or len(dense)
     if m < len(dense):
-        dense = dense[choose_strands(dense[:, 0], m, seed=config.seed)]
+        pick = choose_strands(dense[:, 0], m, seed=config.seed)
+        dense = dense[pick]
+        colors = None if colors is None else colors[pick]
         notes.append(f"chose {m} of {len(clean)} strands evenly over the root area")
     elif m > len(dense):
+        n_in = len(dense)
         dense = densify_strands(dense, m, seed=config.seed)
+        if colors is not None:   # a new strand takes the colours of the input strand nearest its root
+            _, near = cKDTree(dense[:n_in, 0]).query(dense[n_in:, 0])
+            colors = np.concatenate([colors, colors[near]])
         notes.append(f"densified {len(clean)} → {m} strands in root space")
     if to_world is not None:
         t = np.asarray(to_world, np.float64).reshape(4, 4)
         dense = dense @ t[:3, :3].T + t[:3, 3]
-    out = Strands.from_dense(dense.astype(np.float32), source=str(config.filename))
+    out = Strands.from_dense(dense.astype(np.float32), source=str(config.filename),
+                             colors=None if colors is None else colors.reshape(-1, 3))
     if config.knn:
         out.neighbours = strand_knn(dense, min(config.knn, len(dense) - 1))[0]
     return PreparedStrands(out, report, len(clean), notes)

@@ -84,8 +84,13 @@ def resample_arclength(points, n: int, *, dtype=None) -> np.ndarray:
     return resample_flat(flat, counts, n, out_dtype)
 
 
-def resample_flat(flat: np.ndarray, counts: np.ndarray, n: int, out_dtype=np.float64) -> np.ndarray:
-    """:func:`resample_arclength` on concatenated points ``[P, 3]`` and ``counts [m]``."""
+def resample_flat(flat: np.ndarray, counts: np.ndarray, n: int, out_dtype=np.float64,
+                  attributes=()):
+    """:func:`resample_arclength` on concatenated points ``[P, 3]`` and ``counts [m]``.
+
+    ``attributes``: per-point arrays ``[P, …]`` (thickness, colours) interpolated with the same
+    weights; when given, returns ``(points [m, n, 3], [each attribute [m, n, …]])``.
+    """
     n = int(n)
     if n < 2:
         raise ValueError(f"resample_arclength: n must be >= 2, got {n}")
@@ -104,7 +109,11 @@ def resample_flat(flat: np.ndarray, counts: np.ndarray, n: int, out_dtype=np.flo
         bad = np.unique(strand_of[~finite])
         raise ValueError(f"resample_arclength: NaN/inf points in strand(s) {bad[:10].tolist()} "
                          f"({len(bad)} in all); clean the strands first")
-    flat, counts = _pad_single_points(flat, counts)
+    reps = _single_point_repeats(counts)
+    if reps is not None:
+        flat = np.repeat(flat, reps, axis=0)
+        attributes = [np.repeat(np.asarray(a), reps, axis=0) for a in attributes]
+        counts = np.where(counts == 1, 2, counts)
 
     ends = np.cumsum(counts)
     starts = ends - counts
@@ -131,22 +140,30 @@ def resample_flat(flat: np.ndarray, counts: np.ndarray, n: int, out_dtype=np.flo
     k0, k1 = key[k], key[k + 1]
     dk = k1 - k0
     w = np.where(dk > 0, (target - k0) / np.where(dk > 0, dk, 1.0), 0.0)
-    w = np.clip(w, 0.0, 1.0)[:, None]
-    out = flat[k] * (1.0 - w) + flat[k + 1] * w
-    out = out.reshape(m, n, 3)
+    w = np.clip(w, 0.0, 1.0)
+
+    def lerp(a):
+        a = np.asarray(a, np.float64)
+        ww = w.reshape((-1,) + (1,) * (a.ndim - 1))
+        return (a[k] * (1.0 - ww) + a[k + 1] * ww).reshape((m, n) + a.shape[1:])
+
+    out = lerp(flat)
     out[:, 0] = flat[starts]       # keep roots and tips bit-exact
     out[:, -1] = flat[ends - 1]
-    return out.astype(out_dtype, copy=False)
+    out = out.astype(out_dtype, copy=False)
+    if attributes:
+        return out, [lerp(a).astype(np.asarray(a).dtype, copy=False) for a in attributes]
+    return out
 
 
-def _pad_single_points(flat: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Duplicate the point of every one-point strand so that every strand has a segment."""
+def _single_point_repeats(counts: np.ndarray):
+    """Per-point repeat counts that duplicate the point of every one-point strand (or None)."""
     single = counts == 1
     if not single.any():
-        return flat, counts
-    reps = np.ones(len(flat), dtype=np.int64)
+        return None
+    reps = np.ones(int(counts.sum()), dtype=np.int64)
     reps[(np.cumsum(counts) - 1)[single]] = 2
-    return np.repeat(flat, reps, axis=0), np.where(single, 2, counts)
+    return reps
 
 
 def _input_dtype(points):

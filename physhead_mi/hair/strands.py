@@ -125,12 +125,17 @@ class Strands:
                        neighbours=None, extras=dict(self.extras))
 
     def resampled(self, n: int) -> "Strands":
-        """Every strand resampled to ``n`` points uniformly in arc length (per-point extras dropped)."""
+        """Every strand resampled to ``n`` points uniformly in arc length; per-point thickness,
+        transparency and colours are interpolated with the points (neighbours are kept)."""
         from .resample import resample_flat
 
-        dense = resample_flat(self.points, self.counts, n, np.float32)
-        return Strands.from_dense(dense, source=self.source)
-
+        names = [k for k in ("thickness", "transparency", "colors") if getattr(self, k) is not None]
+        res = resample_flat(self.points, self.counts, n, np.float32,
+                            attributes=[getattr(self, k) for k in names])
+        dense, extra = (res[0], res[1]) if names else (res, [])
+        kw = {k: a.reshape(-1, 3) if k == "colors" else a.reshape(-1) for k, a in zip(names, extra)}
+        return Strands.from_dense(dense, source=self.source, neighbours=self.neighbours,
+                                  extras=dict(self.extras), **kw)
 
 def point_index(offsets: np.ndarray, counts: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """Flat point indices of strands ``idx`` (in that order), without a Python loop."""

@@ -39,6 +39,11 @@ Strand hair (:monosp:`strand_hair`)
    - |color|
    - Base linear RGB of every strand (the starting point of the colour optimization).
      (Default: 0.08, 0.05, 0.03)
+ * - file_colors
+   - |bool|
+   - Start from the file's per-point colours (``.hair`` colour array, ``.ply`` red/green/blue,
+     ``.npz`` ``colors``) as per-segment colours instead of ``color``; files without colours
+     fall back to ``color``. (Default: false)
  * - sh_degree
    - |int|
    - SH degree of the colour (0–3). (Default: 0)
@@ -103,6 +108,7 @@ PARAMS = (
     Param("long_axis_factor", DEFAULT_LONG_AXIS_FACTOR, "long std / segment length", low=0.05,
           high=4.0, convert=float),
     Param("color", DEFAULT_HAIR_COLOR, "base linear RGB", convert=_rgb),
+    Param("file_colors", False, "use the file's per-point colours", convert=bool),
     Param("sh_degree", 0, "SH degree", choices=(0, 1, 2, 3), convert=int),
     Param("min_length", 1e-3, "drop shorter strands (m)", low=0.0, convert=float),
     Param("seed", 0, "seed", low=0, convert=int),
@@ -132,7 +138,14 @@ def make_strand_hair(props) -> mi.Shape:
     if prepared.report.changed:
         mi.Log(mi.LogLevel.Info, f"{where}: cleaned {cfg['filename']}:\n{prepared.report}")
     dense = prepared.dense
-    gaussians = strand_gaussians(dense, cfg["thickness"], cfg["frame"], colors=cfg["color"],
+    colors = cfg["color"]
+    if cfg["file_colors"]:
+        from_file = prepared.segment_colors()
+        if from_file is None:
+            mi.Log(mi.LogLevel.Warn, f"{where}: {cfg['filename']} has no colours; using 'color'")
+        else:
+            colors = from_file
+    gaussians = strand_gaussians(dense, cfg["thickness"], cfg["frame"], colors=colors,
                                  sh_degree=cfg["sh_degree"],
                                  long_axis_factor=cfg["long_axis_factor"])
     return make_strand_gaussian_shape(props.id() or PLUGIN_NAME, dense, gaussians,
