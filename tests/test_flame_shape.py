@@ -157,3 +157,45 @@ def test05_texture_orientation(tmp_path):
     im = np.array(mi.render(scene))
     crown, neck = im[4, 16], im[30, 16]
     assert crown[0] > 0.5 and crown[2] < 0.05 and neck[2] > 0.5 and neck[0] < 0.05
+
+
+@pytest.mark.slow
+def test06_silhouette_gradient_needs_prb_projective():
+    """d(image sum)/d(head_width) moves the silhouette: prb_projective matches a seed-averaged
+    FD; prb (interior only) is far off — why the interior test above uses a forehead window."""
+    res, key = 48, "head.shape"
+
+    def setup(integrator):
+        scene = load_scene(SCENE, res=str(res), spp="64", integrator=integrator, ambient="0.35",
+                           max_depth="2")
+        params = mi.traverse(scene)
+        return scene, params, scene.shapes()[0].model.shape_names.index("head_width")
+
+    scene, params, idx = setup("prb_projective")
+    base = np.array(params[key])
+
+    def loss_at(delta, seed):
+        e = base.copy()
+        e[idx] += delta
+        params[key] = mi.Float(e)
+        params.update()
+        return float(dr.sum(mi.render(scene, params, seed=seed), axis=None).numpy())
+
+    fd = np.mean([(loss_at(0.2, s) - loss_at(-0.2, s)) / 0.4 for s in range(10, 26)])
+
+    def ad(scene, params, seeds):
+        out = []
+        for s in seeds:
+            params[key] = mi.Float(base)
+            dr.enable_grad(params[key])
+            params.update()
+            dr.backward(dr.sum(mi.render(scene, params, seed=1, seed_grad=s), axis=None))
+            out.append(float(dr.grad(params[key]).numpy()[idx]))
+        return np.mean(out)
+
+    projective = ad(scene, params, (5, 6))
+    prb = ad(*setup("prb")[:2], (5,))
+    print(f"FD {fd:.4g}, prb_projective {projective:.4g}, prb {prb:.4g}")
+    assert abs(fd) > 1.0
+    assert projective == pytest.approx(fd, rel=0.15)
+    assert abs(prb - fd) > 0.3 * abs(fd)
