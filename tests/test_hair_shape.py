@@ -183,3 +183,13 @@ def test06_file_colours_reach_the_gaussians(tmp_path):
     red = (0.5 + SH_C0 * np.asarray(mi.traverse(dense)["sh_coeffs"]).reshape(20, 9, 3))[..., 0]
     # new strands take the colours of the input strand nearest their root
     assert np.all(np.min(np.abs(red[:, :1] - np.linspace(0.1, 0.8, 8)[None]), axis=1) < 1e-5)
+
+
+def test07_curve_radius_per_strand_and_ragged(tmp_path):
+    parts = [np.zeros((2, 3)), np.ones((3, 3)), np.full((4, 3), 2.0)]
+    path = write_curve_file(tmp_path / "r.txt", Strands.from_list(parts), [1e-4, 2e-4, 3e-4])
+    _, r = read_curve_file(path)
+    assert [list(x) for x in r] == [[1e-4] * 2, [2e-4] * 3, [3e-4] * 4]
+    with pytest.raises(ValueError, match="radius has 2 values; give one, one per strand"):
+        write_curve_file(tmp_path / "x.txt", Strands.from_list(parts), [1e-4, 2e-4])
+    assert Strands.from_list(parts).to_list()[2].shape == (4, 3)

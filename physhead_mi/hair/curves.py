@@ -55,7 +55,7 @@ def write_curve_file(path, strands, radius=5e-5, *, kind: str = "linearcurve") -
     """Write ``x y z r`` lines, a blank line between strands; returns the path.
 
     ``strands``: ``[m, n, 3]`` array, a list of ``(n_i, 3)`` or a :class:`Strands` (metres).
-    ``radius``: a float, or per point (``[m, n]`` / flat ``[P]``), metres. Mitsuba does not apply
+    ``radius``: a float, per strand ``[m]`` or per point (``[m, n]`` / flat ``[P]``), metres. Mitsuba does not apply
     ``to_world`` to radii, so they are written as world sizes.
     """
     from .strands import Strands
@@ -73,8 +73,13 @@ def write_curve_file(path, strands, radius=5e-5, *, kind: str = "linearcurve") -
                          f"the shortest has {strands.counts.min()} (clean or resample first)")
     if not np.isfinite(pts).all():
         raise ValueError("write_curve_file: strands contain NaN/inf (clean them first)")
-    r = np.broadcast_to(np.asarray(radius, np.float64).reshape(-1) if np.ndim(radius) else
-                        np.float64(radius), (len(pts),))
+    r = np.asarray(radius, np.float64).reshape(-1)
+    if r.size == len(strands) and r.size != len(pts):
+        r = np.repeat(r, strands.counts)                # one radius per strand
+    elif r.size not in (1, len(pts)):
+        raise ValueError(f"write_curve_file: radius has {r.size} values; give one, one per strand "
+                         f"({len(strands)}) or one per point ({len(pts)})")
+    r = np.broadcast_to(r, (len(pts),))
     if (r <= 0).any() or not np.isfinite(r).all():
         raise ValueError("write_curve_file: radius must be finite and > 0 (metres)")
     table = np.concatenate([pts, r[:, None]], axis=1)

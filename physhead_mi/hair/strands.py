@@ -105,6 +105,8 @@ class Strands:
         """List of ``(n_i, 3)`` views."""
         return np.split(self.points, np.cumsum(self.counts)[:-1]) if len(self.counts) else []
 
+    to_list = as_list  # the name other parts of the project call it by
+
     @property
     def roots(self) -> np.ndarray:
         """``[m, 3]`` first point of every strand (strands need ≥ 1 point)."""
