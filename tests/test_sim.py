@@ -321,9 +321,9 @@ def test16_drjit_matches_the_numpy_float64_step(contacts):
         assert np.median(diff) < 2e-6 and diff.max() < 2e-3
 
 
-def test17_symbolic_substep_loop_matches_numpy():
+def test17_unrolled_frame_matches_numpy():
     model = build_model(_radial_strands(m=16))
-    cfg = SolverConfig(substeps=8, iterations=2)  # > UNROLL_SUBSTEPS: a symbolic loop
+    cfg = SolverConfig(substeps=1, iterations=2)  # = UNROLL_SUBSTEPS: the unrolled frame
     xj = _run(SolverStrandXPBD(model, BASE, cfg), 4, 1 / 24).positions()
     xn = _run(SolverStrandXPBD(model, BASE, cfg, backend="numpy"), 4, 1 / 24).positions()
     assert np.abs(xn - model.rest).max() > 0.01

@@ -119,8 +119,9 @@ def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) ->
                              max_speed=float(solver.max_speed), **kw)
 
 
-#: frames with more substeps run them in a symbolic Dr.Jit loop (smaller kernel, faster compile)
-UNROLL_SUBSTEPS = 4
+#: frames with more substeps run them in a symbolic Dr.Jit loop: measured (300 strands, 4 substeps)
+#: 1.3 ms vs 3.9 ms per frame and 1.2 s vs 6.3 s for the first (tracing + compiling) call
+UNROLL_SUBSTEPS = 1
 
 
 def _frozen_frame(B, cfg: _step.FrameConfig):
