@@ -55,8 +55,9 @@ def write_curve_file(path, strands, radius=5e-5, *, kind: str = "linearcurve") -
     """Write ``x y z r`` lines, a blank line between strands; returns the path.
 
     ``strands``: ``[m, n, 3]`` array, a list of ``(n_i, 3)`` or a :class:`Strands` (metres).
-    ``radius``: a float, per strand ``[m]`` or per point (``[m, n]`` / flat ``[P]``), metres. Mitsuba does not apply
-    ``to_world`` to radii, so they are written as world sizes.
+    ``radius``: a float, per strand ``[m]`` or per point (``[m, n]`` / flat ``[P]``), metres.
+    Mitsuba does not apply ``to_world`` to radii, so they are written as world sizes. The radius
+    drawing the same coverage as strand Gaussians of std σ is √(2π)/2·σ ≈ 1.25σ (docs/hair.md).
     """
     from .strands import Strands
 
