@@ -1,7 +1,7 @@
 """Strand file readers and writers: Cem Yuksel ``.hair``, USC-HairSalon ``.data``, ``.npz``/``.npy``, strand ``.ply``.
 
 Every reader returns :class:`~physhead_mi.hair.strands.Strands` in the project's frame (metres,
-y up): ``up`` and ``units`` describe the *file* (``up="z", units="cm"`` for most published `.hair`
+y up): ``up`` and ``units`` describe the *file* (``up="z"`` for the published `.hair`
 models) and the points are converted on load; the writers take the same two arguments and convert
 back, so ``write_strands(p, read_strands(p, up="z"), up="z")`` round-trips.
 
