@@ -70,7 +70,7 @@ def _drjit_params(p):
     return q
 
 
-def bench_lbs(model, label, repeats, rng) -> list[Row]:
+def bench_lbs(model, repeats, rng) -> list[Row]:
     import drjit as dr
     import mitsuba as mi
     from physhead_mi.flame import flame_vertices_numpy
@@ -204,7 +204,7 @@ def main(argv=None) -> int:
     print(f"variant {variant}; model {base.name}: n_shape={base.n_shape}, n_expr={base.n_expr}")
     rows = []
     for m in models:
-        rows += bench_lbs(m, m.name, args.repeats, rng)
+        rows += bench_lbs(m, args.repeats, rng)
     dense = models[-1] if not args.quick else subdivide_model(load_flame(n_shape=1, n_expr=1))
     for n in ([10_000] if args.quick else [10_000, 100_000]):
         rows += bench_binding(dense, n, args.repeats, rng)

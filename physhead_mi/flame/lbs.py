@@ -123,11 +123,11 @@ def flame_vertices(model: FlameModel, params: FlameParams, return_joints: bool =
     V = m.V
     # 1. blend shapes (+ GaussianAvatars' static offset, before the joints are regressed)
     v_shaped = m.v_template
-    if params.static_offset is not None and (not isinstance(params.static_offset, np.ndarray)
-                                             or params.static_offset.size):
-        v_shaped = v_shaped + _flat(np.asarray(params.static_offset).ravel()
-                                    if isinstance(params.static_offset, np.ndarray)
-                                    else params.static_offset, V * 3, "static_offset")
+    offset = params.static_offset
+    if isinstance(offset, np.ndarray):
+        offset = offset.ravel() if offset.size else None
+    if offset is not None:
+        v_shaped = v_shaped + _flat(offset, V * 3, "static_offset")
     if m.K:
         betas = dr.concat([_flat(params.shape, model.n_shape, "shape"),
                            _flat(params.expr, model.n_expr, "expr")])

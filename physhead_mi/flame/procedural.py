@@ -18,6 +18,7 @@ Everything here is evaluated once per process (:func:`bundled_arrays` is cached)
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -293,13 +294,6 @@ def _skin_weights(v: np.ndarray, skin: slice, slit_upper, slit_lower) -> np.ndar
     return w
 
 
-def _rigid_on_eyes(field_fn, skin_v, eye_centers, n_eye):
-    """Evaluate a displacement field on the skin; eyeballs move rigidly with their centre."""
-    skin_d = field_fn(skin_v)
-    eye_d = field_fn(eye_centers)
-    return np.concatenate([skin_d, np.repeat(eye_d, n_eye, axis=0)])
-
-
 def _radial(p, center_z):
     r = np.stack([p[:, 0], np.zeros(len(p)), p[:, 2] - center_z], -1)
     return r / np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-9)
@@ -393,6 +387,102 @@ def _pose_fields(p, w, rng):
     return out                                                       # eyes (18 entries): zero
 
 
+@dataclass
+class _Mesh:
+    """The assembled bundled mesh before its components: vertices, faces, UVs, bookkeeping."""
+
+    v: np.ndarray            # [V, 3]
+    f: np.ndarray            # [F, 3]
+    uv: np.ndarray           # [V_uv, 2]
+    f_uv: np.ndarray         # [F, 3]
+    n_skin: int              # skin vertices come first, then the two eyeballs
+    feats: dict              # feature offsets of the skin vertices
+    slit_upper: np.ndarray   # skin vertex ids above the mouth slit
+    slit_lower: np.ndarray   # their lower-lip copies
+    eye_centers: np.ndarray  # [2, 3] left, right
+
+    @property
+    def skin(self) -> np.ndarray:
+        return self.v[:self.n_skin]
+
+    def eye_mask(self, side: int) -> np.ndarray:
+        """bool [V] of the left (0) or right (1) eyeball."""
+        n_eye = (len(self.v) - self.n_skin) // 2
+        idx = np.arange(len(self.v)) - self.n_skin
+        return (idx >= side * n_eye) & (idx < (side + 1) * n_eye)
+
+
+def _skin_with_slit():
+    """Skin vertices with the mouth slit cut (lower-lip copies appended), faces, UVs, features."""
+    rings = _base_rings()
+    base = np.concatenate([_skull_point(np.zeros(1), np.zeros(1)), rings.reshape(-1, 3)])
+    feats = feature_offsets(base)
+    skin = base + sum(feats.values())
+    # the slit runs along the ring closest to MOUTH_Y at the front column
+    mouth_row = int(np.argmin(np.abs(skin[1 + np.arange(N_ROWS) * N_COLS + N_COLS // 2, 1] - MOUTH_Y)))
+    cols = _mouth_columns(skin[1:].reshape(N_ROWS, N_COLS, 3), mouth_row)
+    upper = 1 + mouth_row * N_COLS + cols
+    lower = len(skin) + np.arange(len(cols))
+    f, f_uv = _skin_faces(mouth_row, cols, dict(zip(cols.tolist(), lower.tolist())))
+    feats = {k: np.concatenate([d, d[upper]]) for k, d in feats.items()}
+    return np.concatenate([skin, skin[upper]]), f, _skin_uv(), f_uv, feats, upper, lower
+
+
+def _assemble_mesh() -> _Mesh:
+    """Skin plus two eyeballs placed behind the closed-lid surface (the skin without sockets)."""
+    skin, f, uv, f_uv, feats, upper, lower = _skin_with_slit()
+    lid = skin - feats["eye_sockets"]
+    centers = []
+    for side in (1.0, -1.0):
+        near = np.argmin(np.hypot(lid[:, 0] - side * EYE_X, lid[:, 1] - EYE_Y) - 1e3 * (lid[:, 2] > 0))
+        centers.append([side * EYE_X, EYE_Y, lid[near, 2] - EYE_RADIUS - 0.0012])
+    verts, faces, uvs, fuvs = [skin], [f], [uv], [f_uv]
+    n_v, n_uv = len(skin), len(uv)
+    for c, origin in zip(centers, [(0.0, 0.0), (0.25, 0.0)]):
+        ev, ef, euv, efuv = _eyeball(np.asarray(c), origin)
+        verts.append(ev)
+        faces.append(ef + n_v)
+        uvs.append(euv)
+        fuvs.append(efuv + n_uv)
+        n_v, n_uv = n_v + len(ev), n_uv + len(euv)
+    return _Mesh(np.concatenate(verts), np.concatenate(faces), np.concatenate(uvs),
+                 np.concatenate(fuvs), len(skin), feats, upper, lower, np.array(centers))
+
+
+def _rig(mesh: _Mesh):
+    """Skinning weights [V,5] and J_regressor [5,V]."""
+    v = mesh.v
+    is_skin = np.arange(len(v)) < mesh.n_skin
+    eye_l, eye_r = mesh.eye_mask(0), mesh.eye_mask(1)
+    weights = _skin_weights(v, is_skin, mesh.slit_upper, mesh.slit_lower)
+    weights[eye_l, 3] = 1.0
+    weights[eye_r, 4] = 1.0
+    mirror = _mirror_index(N_ROWS * N_COLS)
+    J_reg = np.zeros((5, len(v)))
+    J_reg[0] = _pair_weights(v, mirror, [0.055, -0.15, -0.02])
+    J_reg[1] = _pair_weights(v, mirror, [0.056, -0.065, -0.02])
+    J_reg[2] = _pair_weights(v, mirror, [0.075, HINGE[1], HINGE[2]])
+    J_reg[3, eye_l] = 1.0 / eye_l.sum()
+    J_reg[4, eye_r] = 1.0 / eye_r.sum()
+    return weights, J_reg
+
+
+def _components(mesh: _Mesh, weights: np.ndarray, rng):
+    """shapedirs [V,3,400] (eyeballs follow their centre rigidly), names, posedirs [V,3,36]."""
+    n_skin, n_eye = mesh.n_skin, (len(mesh.v) - mesh.n_skin) // 2
+    head = weights[:n_skin, 1] + weights[:n_skin, 2]
+    p_all = np.concatenate([mesh.skin, mesh.eye_centers])
+    feats_all = {k: np.concatenate([d, np.zeros((2, 3))]) for k, d in mesh.feats.items()}
+    shape_names, S = _shape_fields(p_all, feats_all, np.concatenate([head, [1.0, 1.0]]),
+                                   N_SHAPE_MAX - 14, rng)
+    S = np.concatenate([S[:, :n_skin], np.repeat(S[:, n_skin:n_skin + 1], n_eye, 1),
+                        np.repeat(S[:, n_skin + 1:], n_eye, 1)], axis=1)
+    expr_names, E = _expr_fields(mesh.skin, mesh.feats, _soft_face(mesh.skin), N_EXPR_MAX - 10, rng)
+    E = np.concatenate([E, np.zeros((len(E), 2 * n_eye, 3))], axis=1)     # eyeballs: no expressions
+    shapedirs = np.transpose(np.concatenate([S, E]), (1, 2, 0))
+    return shapedirs, shape_names, expr_names, _pose_fields(mesh.v, weights, rng)
+
+
 @lru_cache(maxsize=1)
 def bundled_arrays() -> dict:
     """The bundled head in the official FLAME key layout, plus UVs, regions and names.
@@ -403,68 +493,18 @@ def bundled_arrays() -> dict:
     ``shape_names``, ``expr_names`` (the named leading components). Arrays are read-only.
     """
     rng = np.random.default_rng(SEED)
-    rings = _base_rings()
-    base = np.concatenate([_skull_point(np.zeros(1), np.zeros(1)), rings.reshape(-1, 3)])
-    feats = feature_offsets(base)
-    skin = base + sum(feats.values())
-    # mouth slit along the ring closest to MOUTH_Y at the front column
-    mouth_row = int(np.argmin(np.abs(skin[1 + np.arange(N_ROWS) * N_COLS + N_COLS // 2, 1] - MOUTH_Y)))
-    cols = _mouth_columns(skin[1:].reshape(N_ROWS, N_COLS, 3), mouth_row)
-    upper = 1 + mouth_row * N_COLS + cols
-    lower = len(skin) + np.arange(len(cols))
-    skin = np.concatenate([skin, skin[upper]])
-    f_skin, fuv_skin = _skin_faces(mouth_row, cols, dict(zip(cols.tolist(), lower.tolist())))
-    feats = {k: np.concatenate([d, d[upper]]) for k, d in feats.items()}
-    base = np.concatenate([base, base[upper]])
-    # eyeballs behind the closed-lid surface (the skin without its sockets)
-    lid = skin - feats["eye_sockets"]
-    centers = []
-    for side in (1.0, -1.0):
-        near = np.argmin(np.hypot(lid[:, 0] - side * EYE_X, lid[:, 1] - EYE_Y) - 1e3 * (lid[:, 2] > 0))
-        centers.append([side * EYE_X, EYE_Y, lid[near, 2] - EYE_RADIUS - 0.0012])
-    centers = np.array(centers)
-    uv_skin = _skin_uv()
-    verts, faces, uvs, fuvs = [skin], [f_skin], [uv_skin], [fuv_skin]
-    n_v, n_uv = len(skin), len(uv_skin)
-    for c, origin in zip(centers, [(0.0, 0.0), (0.25, 0.0)]):
-        ev, ef, euv, efuv = _eyeball(c, origin)
-        verts.append(ev); faces.append(ef + n_v); uvs.append(euv); fuvs.append(efuv + n_uv)
-        n_v += len(ev); n_uv += len(euv)
-    v = np.concatenate(verts)
-    n_skin, n_eye = len(skin), (len(v) - len(skin)) // 2
-    is_skin = np.arange(len(v)) < n_skin
-    eye_l = (np.arange(len(v)) >= n_skin) & (np.arange(len(v)) < n_skin + n_eye)
-    eye_r = np.arange(len(v)) >= n_skin + n_eye
-
-    weights = _skin_weights(v, is_skin, upper, lower)
-    weights[eye_l, 3] = 1.0
-    weights[eye_r, 4] = 1.0
-    mirror = np.concatenate([_mirror_index(N_ROWS * N_COLS), []]).astype(np.int64)
-    J_reg = np.zeros((5, len(v)))
-    J_reg[0] = _pair_weights(v, mirror, [0.055, -0.15, -0.02])
-    J_reg[1] = _pair_weights(v, mirror, [0.056, -0.065, -0.02])
-    J_reg[2] = _pair_weights(v, mirror, [0.075, HINGE[1], HINGE[2]])
-    J_reg[3, eye_l] = 1.0 / n_eye
-    J_reg[4, eye_r] = 1.0 / n_eye
-
-    head = weights[:n_skin, 1] + weights[:n_skin, 2]
-    p_all = np.concatenate([skin, centers])
-    feats_all = {k: np.concatenate([d, np.zeros((2, 3))]) for k, d in feats.items()}
-    head_all = np.concatenate([head, [1.0, 1.0]])
-    shape_names, S = _shape_fields(p_all, feats_all, head_all, N_SHAPE_MAX - 14, rng)
-    S = np.concatenate([S[:, :n_skin], np.repeat(S[:, n_skin:n_skin + 1], n_eye, 1),
-                        np.repeat(S[:, n_skin + 1:], n_eye, 1)], axis=1)
-    regions = _regions(v, skin, feats, is_skin, eye_l, eye_r, weights)
-    expr_names, E = _expr_fields(skin, feats, _soft_face(skin), N_EXPR_MAX - 10, rng)
-    E = np.concatenate([E, np.zeros((len(E), 2 * n_eye, 3))], axis=1)
-    shapedirs = np.transpose(np.concatenate([S, E]), (1, 2, 0))            # [V, 3, 400]
-    posedirs = _pose_fields(v, weights, rng)
+    mesh = _assemble_mesh()
+    weights, J_reg = _rig(mesh)
+    shapedirs, shape_names, expr_names, posedirs = _components(mesh, weights, rng)
+    is_skin = np.arange(len(mesh.v)) < mesh.n_skin
+    regions = _regions(mesh.v, mesh.skin, mesh.feats, is_skin, mesh.eye_mask(0), mesh.eye_mask(1), weights)
+    # the scalp moves rigidly (hair roots follow head_transform): no correctives there
     assert not np.any(posedirs[regions["scalp"]]) and not np.any(posedirs[~is_skin])
     out = dict(
-        v_template=v, f=np.concatenate(faces), shapedirs=shapedirs, posedirs=posedirs,
+        v_template=mesh.v, f=mesh.f, shapedirs=shapedirs, posedirs=posedirs,
         J_regressor=J_reg, weights=weights,
         kintree_table=np.array([[-1, 0, 1, 1, 1], [0, 1, 2, 3, 4]], dtype=np.int64),
-        uv=np.concatenate(uvs), f_uv=np.concatenate(fuvs), regions=regions,
+        uv=mesh.uv, f_uv=mesh.f_uv, regions=regions,
         shape_names=shape_names, expr_names=expr_names,
     )
     for a in list(out.values()) + list(regions.values()):

@@ -197,7 +197,7 @@ def load_object_npy(path) -> Any:
         version = np.lib.format.read_magic(fh)
         read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                        else np.lib.format.read_array_header_2_0)
-        shape, fortran, dtype = read_header(fh)
+        _, _, dtype = read_header(fh)
         if dtype != object:
             fh.seek(0)
             return np.load(fh, allow_pickle=False)
