@@ -170,7 +170,8 @@ def test09_shape_from_ply_keeps_id_and_parameter_names(tmp_path, rng):
     params = mi.traverse(scene)
     for key in ("face.data", "face.opacities", "face.sh_coeffs"):
         assert key in params
-    back = scene.shapes()[0].gaussian_set()
+    back = from_ellipsoid_data(params["face.data"], params["face.opacities"],
+                               params["face.sh_coeffs"])
     assert np.allclose(back.means, g.means) and np.allclose(back.sh, g.sh)
     assert dr.width(params["face.sh_coeffs"]) == 5 * 4 * 3
 

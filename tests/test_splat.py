@@ -278,9 +278,11 @@ def test12_termination_threshold_and_max_hits(rng):
     rgb, state = trace(scene_of(g), integ(min_transmittance=2e-2), o, d)
     ref, a, _, used = composite_ray(g, np.zeros(3), np.array([0, 0, 1.0]), min_transmittance=2e-2)
     assert len(used) == 2 and np.abs(rgb[0] - ref).max() < 1e-5  # T: 1, 0.1 ≥ 2e-2 > 0.01
-    # max_hits counts hull crossings, entries and exits: 5 = in, out, in, out, in -> 3 Gaussians
-    _, state = trace(scene_of(g), integ(max_hits=5, min_transmittance=0.0), o, d)
-    assert np.isclose(state[3][0], 1 - 0.1 ** 3, atol=1e-5)
+    # max_hits counts hull crossings: entries only for ellipsoidsmesh, entries and exits for
+    # our two-sided hull (5 = in, out, in, out, in); both give three Gaussians here
+    for proxy, hits in (("ellipsoidsmesh", 3), ("hull", 5)):
+        _, state = trace(scene_of(g, proxy=proxy), integ(max_hits=hits, min_transmittance=0.0), o, d)
+        assert np.isclose(state[3][0], 1 - 0.1 ** 3, atol=1e-5), proxy
 
 
 def test13_footprint_filter_keeps_projected_coverage():

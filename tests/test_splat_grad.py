@@ -22,17 +22,24 @@ CASES = [
 ]
 
 
-def small_scene(srgb=False, footprint_filter=False, overlap=True):
+def small_scene(srgb=False, footprint_filter=False, overlap=True, proxy="auto"):
+    """Four Gaussians (one thin) seen from 0.5 m. ``overlap``: within 3 cm of each other, so rays
+    cross several; else on a 12 cm grid, 5σ apart (no ray meets two)."""
     rng = np.random.default_rng(3)
     n = 4
-    spread = 0.03 if overlap else 0.1
-    means = rng.uniform(-spread, spread, (n, 3))
-    g = gset(means, np.exp(rng.uniform(np.log(0.015), np.log(0.03), (n, 3))),
-             random_quats(rng, n), rng.uniform(0.3, 0.8, n), random_colours(rng, n, 4) * 0.5)
+    if overlap:
+        means = rng.uniform(-0.03, 0.03, (n, 3))
+        scales = np.exp(rng.uniform(np.log(0.015), np.log(0.03), (n, 3)))
+    else:
+        means = np.array([[-0.06, -0.06, 0], [0.06, -0.06, 0], [-0.06, 0.06, 0], [0.06, 0.06, 0]])
+        scales = np.exp(rng.uniform(np.log(0.006), np.log(0.01), (n, 3)))
+    g = gset(means, scales, random_quats(rng, n), rng.uniform(0.3, 0.8, n),
+             random_colours(rng, n, 4) * 0.5)
     g.scales[3, 2] = 2e-4  # one thin Gaussian
     return mi.load_dict({
         "type": "scene",
-        "g": make_gaussian_shape("g", g, extent=5.0, srgb=srgb, footprint_filter=footprint_filter),
+        "g": make_gaussian_shape("g", g, extent=5.0, srgb=srgb, footprint_filter=footprint_filter,
+                                 proxy=proxy),
         "sensor": perspective([0, 0, 0.5], [0, 0, 0], res=RES, fov=20, spp=SPP)})
 
 
@@ -96,9 +103,10 @@ def check(grad, ref, what):
     assert abs(grad - ref) <= 0.04 * abs(ref) + 2e-3, f"{what}: AD {grad:g} vs FD {ref:g}"
 
 
+@pytest.mark.parametrize("proxy", ["ellipsoidsmesh", "hull"])
 @pytest.mark.parametrize("key, i, eps, kind", CASES, ids=[c[3] for c in CASES])
-def test01_reverse_and_forward_match_central_fd(key, i, eps, kind):
-    scene = small_scene()
+def test01_reverse_and_forward_match_central_fd(key, i, eps, kind, proxy):
+    scene = small_scene(proxy=proxy)
     integrator = mi.load_dict({"type": "gaussian_splat"})
     w = weights()
     ref = fd(scene, integrator, key, i, eps, w)
@@ -121,7 +129,8 @@ def test02_srgb_primitives_gradient_goes_through_the_conversion():
 
 def test03_footprint_filter_gradients():
     # Apart, so no two peaks swap order within ±ε (peak-ordered compositing jumps where they
-    # swap; that is the model, as in 3D Gaussian ray tracing, not a gradient error)
+    # swap; that is the model, as in 3D Gaussian ray tracing, not a gradient error: measured
+    # jumps of 0.05 in single samples when overlapping filtered Gaussians move by 1e-3 m)
     scene = small_scene(footprint_filter=True, overlap=False)
     integrator = mi.load_dict({"type": "gaussian_splat"})
     w = weights()

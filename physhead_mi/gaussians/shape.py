@@ -14,7 +14,7 @@ import numpy as np
 
 from .core import GaussianSet, GaussianSetError, to_ellipsoid_data
 
-PROXIES = ("auto", "icosahedron")
+PROXIES = ("auto", "ellipsoidsmesh", "hull")
 
 
 def _shape_dict(shape_id: str, gaussians: GaussianSet, proxy: str, footprint_filter: bool,
@@ -36,6 +36,7 @@ def _shape_dict(shape_id: str, gaussians: GaussianSet, proxy: str, footprint_fil
         "sh_coeffs": mi.TensorXf(np.ascontiguousarray(g.sh.reshape(1, -1))),
         "footprint_filter": bool(footprint_filter),
         "srgb": bool(srgb),
+        "proxy": proxy,
         **kw,
     }
 
@@ -44,8 +45,9 @@ def make_gaussian_shape(shape_id: str, gaussians: GaussianSet, *, proxy: str = "
                         footprint_filter: bool = False, srgb: bool = False, **kw):
     """A ``gaussians`` shape (``mi.Shape``) named ``shape_id`` drawing ``gaussians``.
 
-    ``kw`` passes further shape properties: ``extent`` (σ, default 3), ``footprint_scale``
-    (pixels, default 0.5). Gradients: enable them on ``mi.traverse(scene)['<id>.data']`` etc.
+    ``proxy``: ``auto`` (Mitsuba's ``ellipsoidsmesh``, entry faces only, unless the footprint
+    filter needs our widened ``hull``), ``ellipsoidsmesh`` or ``hull``. ``kw`` passes further
+    shape properties: ``extent`` (σ, default 3), ``footprint_scale`` (pixels, default 0.5). Gradients: enable them on ``mi.traverse(scene)['<id>.data']`` etc.
     (NumPy or Dr.Jit fields are accepted; values are copied.)
     """
     import mitsuba as mi

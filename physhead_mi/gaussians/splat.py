@@ -34,9 +34,30 @@ class SplatSceneError(ValueError):
     """A scene the integrator cannot render (no Gaussian shapes, mixed colour spaces, …)."""
 
 
+_SHAPE_FLAGS: dict = {}  # flags of built-in (C++) proxy shapes, which hold no Python attributes
+
+
+def _shape_key(shape) -> int:
+    import drjit as dr
+    import mitsuba as mi
+
+    return int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0])  # registry id
+
+
+def set_shape_flags(shape, **flags) -> None:
+    """Remember ``srgb`` / ``strand_points`` of a built-in ``ellipsoidsmesh`` Gaussian shape."""
+    _SHAPE_FLAGS[_shape_key(shape)] = dict(flags)
+
+
+def shape_flags(shape) -> dict:
+    return _SHAPE_FLAGS.get(_shape_key(shape), {})
+
+
 def gaussian_shapes(scene) -> list:
-    """The scene's shapes made by the ``gaussians`` plugin, in scene order."""
-    return [s for s in scene.shapes() if getattr(s, "is_gaussian_shape", False)]
+    """The scene's Gaussian shapes, in scene order: ``gaussians`` shapes (either proxy) and
+    Mitsuba's own ``ellipsoidsmesh`` / ``ellipsoids``."""
+    return [s for s in scene.shapes()
+            if getattr(s, "is_gaussian_shape", False) or s.is_ellipsoids()]
 
 
 def pixel_angle(sensor) -> float:
@@ -89,55 +110,98 @@ class SplatPack:
                          sh_degree=self.sh_degree, filtered=self.filtered)
 
 
-def _shape_arrays(shape, sensor, k_max: int):
+@dataclass
+class ShapeView:
+    """What the integrator needs of one Gaussian shape, whichever its proxy."""
+
+    shape: object
+    count: int
+    data: object         # mi.Float [N·10] (centre, scale, quaternion xyzw)
+    opacities: object    # mi.Float [N]
+    sh_coeffs: object    # mi.Float [N·K·3]
+    sh_degree: int
+    extent: float
+    srgb: bool
+    footprint_filter: bool
+    footprint_scale: float
+    faces_per_gaussian: int  # hull triangles per Gaussian (1 for analytic ``ellipsoids``)
+    two_sided: bool          # exits are hit too (our hull) and must be skipped
+
+
+def shape_view(shape) -> ShapeView:
+    """A :class:`ShapeView` of a ``gaussians`` hull shape or a built-in ellipsoid shape."""
     import drjit as dr
     import mitsuba as mi
 
-    n = shape.count
+    if getattr(shape, "is_gaussian_shape", False):
+        return ShapeView(shape, shape.count, shape.data, shape.opacities, shape.sh_coeffs,
+                         shape.sh_degree, shape.extent, shape.srgb, shape.footprint_filter,
+                         shape.footprint_scale, FACES_PER_GAUSSIAN, True)
+    params = mi.traverse(shape)
+    data, sh = params["data"], params["sh_coeffs"]
+    n = dr.width(data) // 10
+    k = dr.width(sh) // (3 * n)
+    flags = shape_flags(shape)
+    mesh = shape.shape_type() == int(mi.ShapeType.EllipsoidsMesh)
+    return ShapeView(shape, n, data, params["opacities"], sh, int(round(np.sqrt(k))) - 1,
+                     float(params["extent"]), bool(flags.get("srgb", False)), False, 0.0,
+                     FACES_PER_GAUSSIAN if mesh else 1, False)
+
+
+def _shape_arrays(v: ShapeView, sensor, k_max: int):
+    import drjit as dr
+    import mitsuba as mi
+
+    n = v.count
     idx = dr.arange(mi.UInt32, n)
     col = lambda arr, stride, j: dr.gather(mi.Float, arr, idx * stride + j)  # noqa: E731
-    mu = [col(shape.data, 10, j) for j in range(3)]
-    s = [col(shape.data, 10, 3 + j) for j in range(3)]
-    q = [col(shape.data, 10, 6 + j) for j in range(4)]
+    mu = [col(v.data, 10, j) for j in range(3)]
+    s = [col(v.data, 10, 3 + j) for j in range(3)]
+    q = [col(v.data, 10, 6 + j) for j in range(4)]
     qn = dr.rsqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
     q = [c * qn for c in q]
-    opacity = mi.Float(shape.opacities)
-    if shape.footprint_filter:
+    opacity = mi.Float(v.opacities)
+    fp = None
+    if v.footprint_filter:
         o = sensor_origin(sensor)
         dist = dr.detach(dr.sqrt(sum(dr.square(mu[j] - o[j]) for j in range(3))))
-        s_px = shape.footprint_scale * pixel_angle(sensor) * dist
-        if shape.ensure_footprint(s_px):
-            shape._hulls_changed = True
+        s_px = v.footprint_scale * pixel_angle(sensor) * dist
+        if v.shape.ensure_footprint(s_px):
+            v.shape._hulls_changed = True
         sf = [dr.sqrt(dr.square(c) + dr.square(s_px)) for c in s]
         opacity = opacity * (s[0] / sf[0]) * (s[1] / sf[1]) * (s[2] / sf[2])
-        fp = shape.proxy_footprint
+        fp = v.shape.proxy_footprint
     else:
-        sf, fp = s, None
-    k = (shape.sh_degree + 1) ** 2
-    sh = [col(shape.sh_coeffs, 3 * k, j) for j in range(3 * k)]
+        sf = s
+    k = (v.sh_degree + 1) ** 2
+    sh = [col(v.sh_coeffs, 3 * k, j) for j in range(3 * k)]
     sh += [dr.zeros(mi.Float, n) for _ in range(3 * (k_max - k))]
-    sd = [dr.detach(c) for c in s]
-    if fp is not None:
-        sd = [dr.sqrt(dr.square(c) + dr.square(fp)) for c in sd]
-    inv_h = [dr.rcp(c * shape.extent) for c in sd]
+    if v.two_sided:
+        sd = [dr.detach(c) for c in s]
+        if fp is not None:
+            sd = [dr.sqrt(dr.square(c) + dr.square(fp)) for c in sd]
+        inv_h = [dr.rcp(c * v.extent) for c in sd]
+    else:
+        inv_h = [dr.zeros(mi.Float, n) for _ in range(3)]  # culled proxies need no entry test
     return dict(mu=mu, q=q, inv_sf=[dr.rcp(c) for c in sf], inv_s=[dr.rcp(c) for c in s],
                 opacity=opacity, sh=sh, inv_h=inv_h)
 
 
-def build_pack(scene, sensor) -> SplatPack:
+def build_pack(scene, sensor, views=None) -> SplatPack:
     """One :class:`SplatPack` for every Gaussian shape of ``scene`` (differentiable where
     gradients are enabled on the shapes' parameters and not suspended)."""
     import drjit as dr
 
-    shapes = gaussian_shapes(scene)
-    if not shapes:
-        raise SplatSceneError("gaussian_splat: the scene holds no 'gaussians' shape")
-    k_max = max((s.sh_degree + 1) ** 2 for s in shapes)
-    per = [_shape_arrays(s, sensor, k_max) for s in shapes]
-    if any(getattr(s, "_hulls_changed", False) for s in shapes):
+    views = views if views is not None else [shape_view(s) for s in gaussian_shapes(scene)]
+    if not views:
+        raise SplatSceneError("gaussian_splat: the scene holds no Gaussian shape ('gaussians', "
+                              "'ellipsoidsmesh' or 'ellipsoids')")
+    k_max = max((v.sh_degree + 1) ** 2 for v in views)
+    per = [_shape_arrays(v, sensor, k_max) for v in views]
+    if any(getattr(v.shape, "_hulls_changed", False) for v in views):
         scene.parameters_changed([])  # hulls grew for this sensor's footprint: rebuild the BVH
-        for s in shapes:
-            s._hulls_changed = False
+        for v in views:
+            v.shape._hulls_changed = False
     cat = (lambda xs: xs[0]) if len(per) == 1 else dr.concat
 
     def join(key):
@@ -146,12 +210,12 @@ def build_pack(scene, sensor) -> SplatPack:
             return [cat([p[key][j] for p in per]) for j in range(len(first))]
         return cat([p[key] for p in per])
 
-    offsets = list(np.cumsum([0] + [s.count for s in shapes])[:-1].astype(int))
+    offsets = [int(x) for x in np.cumsum([0] + [v.count for v in views])[:-1]]  # Python ints
     return SplatPack(mu=join("mu"), q=join("q"), inv_sf=join("inv_sf"), inv_s=join("inv_s"),
                      opacity=join("opacity"), sh=join("sh"), inv_h=join("inv_h"),
-                     offsets=offsets, counts=[s.count for s in shapes],
-                     extents=[s.extent for s in shapes], sh_degree=int(np.sqrt(k_max)) - 1,
-                     filtered=any(s.footprint_filter for s in shapes))
+                     offsets=offsets, counts=[v.count for v in views],
+                     extents=[v.extent for v in views], sh_degree=int(np.sqrt(k_max)) - 1,
+                     filtered=any(v.footprint_filter for v in views))
 
 
 def _gather3(arrs, g, active):
@@ -231,6 +295,3 @@ def shape_index(pack: SplatPack, g):
         out = dr.select(g >= off, mi.UInt32(k), out)
     return out
 
-
-def faces_per_gaussian() -> int:
-    return FACES_PER_GAUSSIAN

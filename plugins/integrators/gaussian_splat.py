@@ -126,8 +126,11 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         return ["alpha", "depth"] + [f"coverage_{s.id()}" for s in shapes]
 
     # ------------------------------------------------------------- helpers
-    def _srgb(self, scene) -> bool:
-        flags = {bool(s.srgb) for s in splat.gaussian_shapes(scene)}
+    def _srgb(self, views) -> bool:
+        flags = {bool(v.srgb) for v in views}
+        if not flags:
+            raise splat.SplatSceneError("gaussian_splat: the scene holds no Gaussian shape "
+                                        "('gaussians', 'ellipsoidsmesh' or 'ellipsoids')")
         if len(flags) > 1:
             raise splat.SplatSceneError("gaussian_splat: all Gaussian shapes of a scene must "
                                         "agree on 'srgb' (composited in one colour space)")
@@ -177,49 +180,47 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
                     lo_sum[i] = lo_sum[i] + dr.select(mask, e + r * ratio, 0.0)
         st.T = dr.select(mask, st.T * (1.0 - dr.detach(alpha)), st.T)
 
-    def _flush_prefix(self, st, pack, o, d, t_limit, mode, lo_sum, n_shapes):
-        """Composite (in order) pending hits with peak ≤ ``t_limit``; shift the rest forward."""
+    def _shift(self, st, mask):
+        """Drop slot 0 where ``mask`` (slots move one forward, the last becomes empty)."""
         k_buf = self.buffer_size
-        take = [(st.slot_t[i] < INF) & (st.slot_t[i] <= t_limit)  # a prefix (slots are sorted)
-                for i in range(k_buf)]
-        for i in range(k_buf):
-            self._composite(st, pack, o, d, st.slot_t[i], st.slot_g[i], st.slot_a[i],
-                            take[i], mode, lo_sum, n_shapes)
-        count = mi.UInt32(0)
-        for i in range(k_buf):
-            count += dr.select(take[i], 1, 0)
-        new_t, new_g, new_a = [], [], []
-        for i in range(k_buf):
-            nt, ng, na = mi.Float(INF), mi.UInt32(0), mi.Float(0)
-            for c in range(k_buf - i):
-                sel = count == c
-                nt = dr.select(sel, st.slot_t[i + c], nt)
-                ng = dr.select(sel, st.slot_g[i + c], ng)
-                na = dr.select(sel, st.slot_a[i + c], na)
-            new_t.append(nt), new_g.append(ng), new_a.append(na)
-        st.slot_t, st.slot_g, st.slot_a = new_t, new_g, new_a
+        nxt = lambda xs, empty, i: xs[i + 1] if i + 1 < k_buf else empty  # noqa: E731
+        st.slot_t = [dr.select(mask, nxt(st.slot_t, INF, i), st.slot_t[i]) for i in range(k_buf)]
+        st.slot_g = [dr.select(mask, nxt(st.slot_g, 0, i), st.slot_g[i]) for i in range(k_buf)]
+        st.slot_a = [dr.select(mask, nxt(st.slot_a, 0.0, i), st.slot_a[i]) for i in range(k_buf)]
 
-    def _insert(self, st, pack, o, d, t_new, g_new, a_new, accept, mode, lo_sum, n_shapes):
-        """Insert a hit into the sorted buffer; when full, composite the earliest peak first."""
+    def _pop_front(self, st, pack, o, d, t_limit, mode, lo_sum, n_shapes):
+        """Composite the earliest pending hit if its peak ≤ ``t_limit`` (the next hull entry).
+
+        One per iteration keeps the loop body small; hits that are ready but wait stay ready
+        (later entries are never earlier), so the order is unchanged.
+        """
+        ready = (st.slot_t[0] < INF) & (st.slot_t[0] <= t_limit)
+        self._composite(st, pack, o, d, st.slot_t[0], st.slot_g[0], st.slot_a[0], ready, mode,
+                        lo_sum, n_shapes)
+        self._shift(st, ready)
+
+    def _flush_all(self, st, pack, o, d, mode, lo_sum, n_shapes):
+        """After the loop: composite every pending hit, in order."""
+        for _ in range(self.buffer_size):
+            self._pop_front(st, pack, o, d, mi.Float(INF), mode, lo_sum, n_shapes)
+
+    def _insert(self, st, pack, o, d, t_hit, t_new, g_new, a_new, accept, mode, lo_sum, n_shapes):
+        """Insert a hit into the sorted buffer. When it is full, the earliest of (buffer front,
+        new hit) is composited first: exact if that peak lies before the current entry ``t_hit``,
+        else an overflow (counted) that may break the order."""
         k_buf = self.buffer_size
         full = accept & (st.slot_t[k_buf - 1] < INF)
-        st.n_overflow += dr.select(full, 1, 0)
+        st.n_overflow += dr.select(full & (st.slot_t[0] > t_hit), 1, 0)
         new_first = full & (t_new <= st.slot_t[0])
-        # overflow: the earliest of (buffer, new) is composited now (counted: order may break)
-        self._composite(st, pack, o, d, t_new, g_new, a_new, new_first, mode, lo_sum, n_shapes)
-        pop = full & ~new_first
-        self._composite(st, pack, o, d, st.slot_t[0], st.slot_g[0], st.slot_a[0], pop, mode,
-                        lo_sum, n_shapes)
+        self._composite(st, pack, o, d, dr.select(new_first, t_new, st.slot_t[0]),
+                        dr.select(new_first, g_new, st.slot_g[0]),
+                        dr.select(new_first, a_new, st.slot_a[0]), full, mode, lo_sum, n_shapes)
+        self._shift(st, full & ~new_first)
         ins = accept & ~new_first
-        sl_t = [dr.select(pop, st.slot_t[i + 1] if i + 1 < k_buf else INF, st.slot_t[i])
-                for i in range(k_buf)]
-        sl_g = [dr.select(pop, st.slot_g[i + 1] if i + 1 < k_buf else 0, st.slot_g[i])
-                for i in range(k_buf)]
-        sl_a = [dr.select(pop, st.slot_a[i + 1] if i + 1 < k_buf else 0.0, st.slot_a[i])
-                for i in range(k_buf)]
         pos = mi.UInt32(0)
         for i in range(k_buf):
-            pos += dr.select(sl_t[i] <= t_new, 1, 0)
+            pos += dr.select(st.slot_t[i] <= t_new, 1, 0)
+        sl_t, sl_g, sl_a = st.slot_t, st.slot_g, st.slot_a
         out_t, out_g, out_a = [], [], []
         for i in range(k_buf):
             here, after = ins & (pos == i), ins & (pos < i)
@@ -253,9 +254,8 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         n_ch = 5 + (n_shapes if (n_shapes > 1 or self.use_aovs) else 0)
         o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
         omax = dr.max(dr.abs(o))
-        ptrs = [mi.ShapePtr(s) for s in shapes]
+        ptrs = [mi.ShapePtr(v.shape) for v in shapes]
         ext2 = [e * e for e in pack.extents]
-        fpg = splat.faces_per_gaussian()
         st = SplatLoopState(
             t_off=mi.Float(0.0), prev_g=mi.UInt32(0xFFFFFFFF), T=mi.Float(1.0),
             acc=[mi.Float(a) for a in acc0],
@@ -275,23 +275,30 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             pi = scene.ray_intersect_preliminary(r, coherent=False, active=st.active)
             hit = st.active & pi.is_valid()
             t_hit = dr.select(hit, st.t_off + pi.t, INF)
-            # ----------------------------- composite what peaks before it
-            self._flush_prefix(st, pack, o, d, t_hit, mode, lo_sum, n_shapes)
+            # ----------------------------- composite the earliest pending hit if it peaks before
+            self._pop_front(st, pack, o, d, t_hit, mode, lo_sum, n_shapes)
             # ----------------------------- which Gaussian, entry or exit
             off, is_g, e2 = mi.UInt32(0), mi.Bool(False), mi.Float(0.0)
-            for ptr, base, x2 in zip(ptrs, pack.offsets, ext2):
+            g, face, two_sided = mi.UInt32(0), mi.UInt32(0), mi.Bool(False)
+            for v, ptr, base, x2 in zip(shapes, ptrs, pack.offsets, ext2):
                 sel = pi.shape == ptr
-                off, is_g, e2 = dr.select(sel, base, off), is_g | sel, dr.select(sel, x2, e2)
+                is_g, e2 = is_g | sel, dr.select(sel, x2, e2)
+                fpg = v.faces_per_gaussian
+                g = dr.select(sel, base + (pi.prim_index // fpg if fpg > 1 else pi.prim_index), g)
+                if v.two_sided:
+                    face = dr.select(sel, pi.prim_index % fpg, face)
+                    two_sided |= sel
             is_g &= hit
-            g = off + pi.prim_index // fpg
-            face = pi.prim_index % fpg
             p_hit = o + d * t_hit
             t_rel, m2, alpha, rt_d = splat.peak_eval(pack, g, dr.select(is_g, p_hit, o), d, is_g)
-            entry = is_g & splat.is_entry(pack, g, face, rt_d, is_g)
+            entry = is_g
+            if any(v.two_sided for v in shapes):  # our hulls: skip exits (n · d > 0)
+                # (not `&=`: Dr.Jit's in-place operators would also change is_g)
+                entry = is_g & (~two_sided | splat.is_entry(pack, g, face, rt_d, is_g & two_sided))
             accept = entry & (g != st.prev_g) & (m2 <= e2) & (alpha > 0)
             st.prev_g = dr.select(entry, g, st.prev_g)
             t_peak = t_hit + dr.maximum(t_rel, 0.0)
-            self._insert(st, pack, o, d, t_peak, g, alpha, accept, mode, lo_sum, n_shapes)
+            self._insert(st, pack, o, d, t_hit, t_peak, g, alpha, accept, mode, lo_sum, n_shapes)
             # ----------------------------- other shapes are opaque occluders
             st.T = dr.select(hit & ~is_g, 0.0, st.T)
             # ----------------------------- replay: push gradients of this iteration
@@ -311,7 +318,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
                               label=f"gaussian_splat ({mode.name})")
         # ----------------------------- flush what is left, in order
         lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
-        self._flush_prefix(st, pack, o, d, mi.Float(INF), mode, lo_sum, n_shapes)
+        self._flush_all(st, pack, o, d, mode, lo_sum, n_shapes)
         if not primal:
             with dr.resume_grad():
                 res = self._emit(mode, lo_sum, dvec)
@@ -325,10 +332,10 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         primal = mode == dr.ADMode.Primal
         ray = mi.Ray3f(dr.detach(ray))
         active = mi.Bool(active)
-        shapes = splat.gaussian_shapes(scene)
-        srgb = self._srgb(scene)
+        shapes = [splat.shape_view(s) for s in splat.gaussian_shapes(scene)]
+        srgb = self._srgb(shapes)
         with dr.resume_grad(when=not primal):
-            pack = splat.build_pack(scene, self._sensor)
+            pack = splat.build_pack(scene, self._sensor, shapes)
         n_shapes = len(shapes)
         n_ch = 5 + (n_shapes if (n_shapes > 1 or self.use_aovs) else 0)
         bg = self._background(scene, ray, srgb)

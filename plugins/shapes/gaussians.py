@@ -38,12 +38,18 @@ Gaussians (:monosp:`gaussians`)
    - |int|
    - Points per strand when the Gaussians are strand segments (strand-major order), 0 otherwise.
      (Default: 0)
+ * - proxy
+   - |string|
+   - Hit proxy: ``ellipsoidsmesh`` (Mitsuba's, 20 entry-only triangles per Gaussian; the shape
+     then *is* an ``ellipsoidsmesh``), ``hull`` (ours, 20 two-sided triangles, widened for the
+     footprint filter), ``auto`` (``hull`` with the filter, else ``ellipsoidsmesh``).
+     (Default: auto)
 
 ``mi.traverse`` names the parameters ``<id>.data``, ``<id>.opacities`` and ``<id>.sh_coeffs``
-like Mitsuba's ``ellipsoids``. The shape is a triangle mesh of one circumscribing icosahedron per
-Gaussian (``physhead_mi.gaussians.proxy``) that the ``gaussian_splat`` integrator uses to find
-hits; the Gaussians themselves are evaluated exactly by the integrator. Changing ``<id>.data``
-rebuilds the hulls.
+like Mitsuba's ``ellipsoids``, whichever the proxy. Both proxies are triangle meshes of one
+circumscribing icosahedron per Gaussian that the ``gaussian_splat`` integrator uses to find hits
+(triangles are hit robustly at any thinness); the Gaussians themselves are evaluated exactly by
+the integrator. Changing ``<id>.data`` rebuilds the hulls.
 """
 
 from __future__ import annotations
@@ -56,6 +62,7 @@ from physhead_mi.gaussians import proxy
 from physhead_mi.gaussians.core import (ELLIPSOID_STRUCT_SIZE, GaussianSet, GaussianSetError,
                                         from_ellipsoid_data, sh_degree_from_count,
                                         to_ellipsoid_data)
+from physhead_mi.gaussians.splat import set_shape_flags
 from physhead_mi.props import Param, PluginParameterError, read_props
 
 PLUGIN_NAME = "gaussians"
@@ -71,6 +78,7 @@ PARAMS = (
     Param("footprint_scale", 0.5, "footprint std (pixels)", low=0.0, high=8.0, convert=float),
     Param("srgb", False, "SH colours are sRGB", convert=bool),
     Param("strand_points", 0, "points per strand (0: not strands)", low=0, convert=int),
+    Param("proxy", "auto", "hit proxy", choices=("auto", "ellipsoidsmesh", "hull"), convert=str),
 )
 
 FOOTPRINT_GROWTH = 1.25  # the proxy covers 25 % more footprint than asked, so nearby views fit
@@ -113,16 +121,8 @@ class GaussianShape(mi.Mesh):
     __doc__ = __doc__
     is_gaussian_shape = True  # what gaussian_splat looks for (class identity changes per variant)
 
-    def __init__(self, props):
-        where = f"{PLUGIN_NAME} shape {props.id()!r}" if props.id() else f"{PLUGIN_NAME} shape"
-        cfg = read_props(props, PLUGIN_NAME, PARAMS)
-        try:
-            g = _gaussians_from_props(cfg, where).validate(where)
-        except GaussianSetError as e:
-            raise PluginParameterError(str(e)) from None
+    def __init__(self, props, cfg: dict, g: GaussianSet):
         n = g.count
-        if n == 0:
-            raise PluginParameterError(f"{where}: holds no Gaussians")
         super().__init__(props.id() or PLUGIN_NAME, n * proxy.VERTS_PER_GAUSSIAN,
                          n * proxy.FACES_PER_GAUSSIAN, props)
         self.count = n
@@ -132,9 +132,6 @@ class GaussianShape(mi.Mesh):
         self.footprint_scale = cfg["footprint_scale"]
         self.srgb = cfg["srgb"]
         self.strand_points = cfg["strand_points"]
-        if self.strand_points and n % max(self.strand_points - 1, 1):
-            raise PluginParameterError(f"{where}: {n} Gaussians is not a whole number of strands "
-                                       f"of {self.strand_points - 1} segments")
         self.data = mi.Float(to_ellipsoid_data(g))
         self.opacities = mi.Float(g.opacities.reshape(-1))
         self.sh_coeffs = mi.Float(g.sh.reshape(-1))
@@ -196,4 +193,40 @@ class GaussianShape(mi.Mesh):
                 f"srgb={self.srgb}]")
 
 
-mi.register_shape(PLUGIN_NAME, lambda props: GaussianShape(props))
+def resolve_proxy(cfg: dict) -> str:
+    """``auto``: Mitsuba's ``ellipsoidsmesh`` (entry faces only: half the loop iterations of
+    ``hull``), or our own ``hull`` mesh when the footprint filter must widen the hulls."""
+    if cfg["proxy"] == "auto":
+        return "hull" if cfg["footprint_filter"] else "ellipsoidsmesh"
+    if cfg["proxy"] == "ellipsoidsmesh" and cfg["footprint_filter"]:
+        raise PluginParameterError(f"{PLUGIN_NAME}: proxy='ellipsoidsmesh' cannot widen its hulls "
+                                   f"for footprint_filter=true; use proxy='hull' or 'auto'")
+    return cfg["proxy"]
+
+
+def create(props):
+    """The plugin constructor: a GaussianShape (hull proxy) or a built-in ``ellipsoidsmesh``."""
+    where = f"{PLUGIN_NAME} shape {props.id()!r}" if props.id() else f"{PLUGIN_NAME} shape"
+    cfg = read_props(props, PLUGIN_NAME, PARAMS)
+    try:
+        g = _gaussians_from_props(cfg, where).validate(where)
+    except GaussianSetError as e:
+        raise PluginParameterError(str(e)) from None
+    n = g.count
+    if n == 0:
+        raise PluginParameterError(f"{where}: holds no Gaussians")
+    if cfg["strand_points"] and n % max(cfg["strand_points"] - 1, 1):
+        raise PluginParameterError(f"{where}: {n} Gaussians is not a whole number of strands "
+                                   f"of {cfg['strand_points'] - 1} segments")
+    if resolve_proxy(cfg) == "hull":
+        return GaussianShape(props, cfg, g)
+    shape = mi.load_dict({
+        "type": "ellipsoidsmesh", "id": props.id(), "extent": cfg["extent"],
+        "data": mi.TensorXf(to_ellipsoid_data(g).reshape(n, ELLIPSOID_STRUCT_SIZE)),
+        "opacities": mi.TensorXf(g.opacities.reshape(n, 1)),
+        "sh_coeffs": mi.TensorXf(g.sh.reshape(n, -1))})
+    set_shape_flags(shape, srgb=cfg["srgb"], strand_points=cfg["strand_points"])
+    return shape
+
+
+mi.register_shape(PLUGIN_NAME, create)
