@@ -70,8 +70,9 @@ def test01_create():
         integ(bogus=1)
 
 
-@pytest.mark.parametrize("k_buf", [1, 4, 8])
-def test02_overlapping_rays_match_numpy_reference(rng, k_buf):
+@pytest.mark.parametrize("k_buf, proxy", [(1, "ellipsoidsmesh"), (4, "ellipsoidsmesh"),
+                                          (8, "ellipsoidsmesh"), (8, "hull")])
+def test02_overlapping_rays_match_numpy_reference(rng, k_buf, proxy):
     """K overlapping Gaussians of very different sizes along each ray: shell order ≠ peak order."""
     n = 12
     means = np.stack([rng.uniform(-0.02, 0.02, n), rng.uniform(-0.02, 0.02, n),
@@ -79,18 +80,20 @@ def test02_overlapping_rays_match_numpy_reference(rng, k_buf):
     scales = np.exp(rng.uniform(np.log(0.005), np.log(0.15), (n, 3)))
     g = gset(means, scales, random_quats(rng, n), rng.uniform(0.2, 0.9, n),
              random_colours(rng, n, 4))
-    sc = scene_of(g)
+    sc = scene_of(g, proxy=proxy)
     origins = np.stack([rng.uniform(-0.01, 0.01, 32), rng.uniform(-0.01, 0.01, 32),
                         np.full(32, -1.5)], axis=1)
     dirs = np.stack([rng.uniform(-0.01, 0.01, 32), rng.uniform(-0.01, 0.01, 32),
                      np.ones(32)], axis=1)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    rgb, state = trace(sc, integ(buffer_size=k_buf, min_transmittance=0.0), origins, dirs)
+    i = integ(buffer_size=k_buf, min_transmittance=0.0)
+    rgb, state = trace(sc, i, origins, dirs)
+    overflows = int(dr.sum(i.last_overflows)[0])
     ref = np.array([composite_ray(g, o, d, min_transmittance=0.0)[0] for o, d in zip(origins, dirs)])
     counts = [len(composite_ray(g, o, d)[3]) for o, d in zip(origins, dirs)]
     assert min(counts) >= 4  # each ray really crosses several Gaussians
     if k_buf >= 8:  # exact while the buffer does not overflow
-        assert np.abs(rgb - ref).max() < 1e-4
+        assert overflows == 0 and np.abs(rgb - ref).max() < 1e-4
     else:  # small buffers overflow here: still close, never exact for all rays at K = 1
         assert np.abs(rgb - ref).max() < 0.2
     # alpha and expected depth channels (state: rgb, alpha, depth·alpha)
@@ -139,8 +142,9 @@ def volprim_shape(g, extent=5.0):
             "sh_coeffs": mi.TensorXf(np.asarray(g.sh, np.float32).reshape(n, -1))}
 
 
+@pytest.mark.parametrize("proxy", ["ellipsoidsmesh", "hull"])
 @pytest.mark.parametrize("distance", [0.3, 1.0, 5.0])
-def test04_hit_completeness_thin_flat_tilted_stacks(rng, distance):
+def test04_hit_completeness_thin_flat_tilted_stacks(rng, distance, proxy):
     """Stacks of discs and needles 1e-5..1e-2 m thick, tilted up to 1.2 rad: every Gaussian is
     composited exactly once, in peak order (distinct colours make order and count visible)."""
     rgbs, refs = [], []
@@ -158,7 +162,7 @@ def test04_hit_completeness_thin_flat_tilted_stacks(rng, distance):
                            np.full(n, thick / 6)], axis=1)  # full 3σ thickness = thick
         g = gset(np.stack([np.zeros(n), np.zeros(n), z], 1), scales, quats, np.full(n, 0.5),
                  random_colours(rng, n))
-        sc = scene_of(g)
+        sc = scene_of(g, proxy=proxy)
         m = 24
         offs = rng.uniform(-0.15, 0.15, (m, 2)) * long
         origins = np.concatenate([offs, np.zeros((m, 1))], axis=1)
