@@ -193,3 +193,30 @@ def test07_curve_radius_per_strand_and_ragged(tmp_path):
     with pytest.raises(ValueError, match="radius has 2 values; give one, one per strand"):
         write_curve_file(tmp_path / "x.txt", Strands.from_list(parts), [1e-4, 2e-4])
     assert Strands.from_list(parts).to_list()[2].shape == (4, 3)
+
+
+def test08_animation_frame_update_of_a_strand_shape(curtain_file):
+    """update_strand_shape writes the packed Gaussians of moved strands into <id>.data."""
+    import mitsuba as mi
+
+    from physhead_mi.gaussians.core import to_ellipsoid_data
+    from physhead_mi.gaussians.strands import (strand_ellipsoid_data, strand_gaussians,
+                                               update_strand_shape)
+
+    strands = resample_arclength(_curtain(), 12).astype(np.float32)       # what the shape holds
+    packed = strand_ellipsoid_data(strands, 30, 12).numpy()
+    np.testing.assert_allclose(packed, to_ellipsoid_data(strand_gaussians(strands)), atol=1e-7)
+    scene = mi.load_dict({"type": "scene", "hair": _load(curtain_file, points_per_strand=12)})
+    params = mi.traverse(scene)
+    np.testing.assert_allclose(np.asarray(params["hair.data"]), packed, atol=1e-6)
+    moved = strands + np.array([0.0, 0.0, 0.05], np.float32)
+    moved[:, 1:, 0] += 0.01 * np.linspace(0, 1, 11, dtype=np.float32)   # and bent a little
+    update_strand_shape(params, "hair", moved, 30, 12)
+    data = np.asarray(mi.traverse(scene)["hair.data"]).reshape(-1, 10)
+    ref_m, ref_s, _ = strand_geometry_numpy(moved)
+    np.testing.assert_allclose(data[:, :3], ref_m, atol=1e-6)
+    np.testing.assert_allclose(data[:, 3:6], ref_s, rtol=1e-5)
+    with pytest.raises(KeyError, match="no parameter 'hare.data'"):
+        update_strand_shape(params, "hare", moved, 30, 12)
+    with pytest.raises(ValueError, match="holds 330 Gaussians, the strands give 300"):
+        update_strand_shape(params, "hair", moved[:, :11], 30, 11)

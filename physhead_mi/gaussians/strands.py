@@ -104,22 +104,48 @@ def strand_geometry(points, m: int, n: int, frame: str = "rmf",
     from NumPy may be mapped memory: pass it through :func:`owned_float` (NumPy input here is) or
     expect one more trace the first time its alignment differs (Dr.Jit's documented behaviour).
     """
-    import drjit as dr
     import mitsuba as mi
 
-    if frame not in FRAMES:
-        raise ValueError(f"frame={frame!r}: choose one of {', '.join(FRAMES)}")
-    if n < 2 or m < 1:
-        raise ValueError(f"strand_geometry: need m >= 1 strands of n >= 2 points (m={m}, n={n})")
-    if not isinstance(points, mi.Float):
-        points = owned_float(np.ascontiguousarray(points, np.float32).reshape(-1))
-    if dr.width(points) != m * n * 3:
-        raise ValueError(f"strand_geometry: {dr.width(points)} values for m={m}, n={n} (need m·n·3)")
+    points = _check_points(points, m, n, frame)
     means, scales, quats = _frozen_geometry()(points, m, n, frame, float(long_axis_factor),
                                               float(thickness))
     count = m * (n - 1)
     return (mi.TensorXf(means, (count, 3)), mi.TensorXf(scales, (count, 3)),
             mi.TensorXf(quats, (count, 4)))
+
+
+def strand_ellipsoid_data(points, m: int, n: int, frame: str = "rmf",
+                          long_axis_factor: float = DEFAULT_LONG_AXIS_FACTOR,
+                          thickness: float = DEFAULT_THICKNESS):
+    """The same Gaussians as :func:`strand_geometry`, packed as a shape's ``data``: ``mi.Float
+    [N·10]`` (centre, scale, quaternion **x y z w**), one frozen kernel (for animation frames)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    points = _check_points(points, m, n, frame)
+    return _frozen_geometry()(points, m, n, frame, float(long_axis_factor), float(thickness), True)
+
+
+def update_strand_shape(params, shape_id: str, points, m: int, n: int, *, frame: str = "rmf",
+                        long_axis_factor: float = DEFAULT_LONG_AXIS_FACTOR,
+                        thickness: float = DEFAULT_THICKNESS) -> None:
+    """Move a strand shape in ``params = mi.traverse(scene)`` to new strand ``points`` and update.
+
+    Writes ``<shape_id>.data`` from :func:`strand_ellipsoid_data` and calls ``params.update()``
+    (the shape rebuilds its hit proxies). Colours and opacities are left as they are.
+    """
+    key = f"{shape_id}.data"
+    if key not in params:
+        raise KeyError(f"update_strand_shape: no parameter {key!r} in the scene "
+                       f"(shape ids with data: {sorted(k[:-5] for k in params.keys() if k.endswith('.data'))})")
+    import drjit as dr
+
+    data = strand_ellipsoid_data(points, m, n, frame, long_axis_factor, thickness)
+    if dr.width(params[key]) != dr.width(data):
+        raise ValueError(f"update_strand_shape: {shape_id!r} holds {dr.width(params[key]) // 10} "
+                         f"Gaussians, the strands give {m * (n - 1)}")
+    params[key] = type(params[key])(data) if not isinstance(params[key], type(data)) else data
+    params.update()
 
 
 def segment_colors(colors, m: int, s: int) -> np.ndarray:
@@ -184,6 +210,23 @@ def neighbour_colour_loss(values, edges: np.ndarray, width: int = 3):
     return dr.sum(d * d)
 
 
+def _check_points(points, m: int, n: int, frame: str):
+    import drjit as dr
+    import mitsuba as mi
+
+    if frame not in FRAMES:
+        raise ValueError(f"frame={frame!r}: choose one of {', '.join(FRAMES)}")
+    if n < 2 or m < 1:
+        raise ValueError(f"strand_geometry: need m >= 1 strands of n >= 2 points (m={m}, n={n})")
+    if isinstance(points, mi.TensorXf):
+        points = points.array
+    if not isinstance(points, mi.Float):
+        points = owned_float(np.ascontiguousarray(points, np.float32).reshape(-1))
+    if dr.width(points) != m * n * 3:
+        raise ValueError(f"strand_geometry: {dr.width(points)} values for m={m}, n={n} (need m·n·3)")
+    return points
+
+
 def _flat_points(strands):
     import mitsuba as mi
 
@@ -234,13 +277,17 @@ def _frozen_geometry():
 
 
 @dr_syntax
-def _geometry_kernel(points, m: int, n: int, frame: str, factor: float, thickness: float):
+def _geometry_kernel(points, m: int, n: int, frame: str, factor: float, thickness: float,
+                     packed: bool = False):
     """One thread per strand, a symbolic loop over its segments (one kernel, whatever n is).
 
     Loop state: the previous segment's filled tangent, midpoint and normal (for the double
     reflection) and the current segment's end points. Every output value is scattered inside
     the loop: a scatter recorded once in a symbolic loop costs no extra kernel (unrolled
     scatters into one buffer each launched their own kernel, measured: 4 scatters, 4 kernels).
+
+    ``packed``: write one buffer in Mitsuba's ellipsoid layout instead (10 floats per Gaussian:
+    centre, scale, quaternion x y z w), ready for a shape's ``<id>.data``.
     """
     import drjit as dr
     import mitsuba as mi
@@ -262,9 +309,10 @@ def _geometry_kernel(points, m: int, n: int, frame: str, factor: float, thicknes
         found |= ok
         j += 1
 
-    means = dr.empty(mi.Float, m * s * 3)
-    scales = dr.empty(mi.Float, m * s * 3)
-    quats = dr.empty(mi.Float, m * s * 4)
+    # packed: one buffer in the ellipsoid layout; else three. (Three names aliasing one buffer
+    # as scatter targets inside the symbolic loop wrote garbage: measured.)
+    bufs = [dr.empty(mi.Float, m * s * 10)] if packed else \
+        [dr.empty(mi.Float, m * s * 3), dr.empty(mi.Float, m * s * 3), dr.empty(mi.Float, m * s * 4)]
     t_prev = mi.Vector3f(t_first)
     x_prev = mi.Vector3f(0.0)
     r = mi.Vector3f(0.0)
@@ -288,23 +336,33 @@ def _geometry_kernel(points, m: int, n: int, frame: str, factor: float, thicknes
             r = dr.select(nb > EPS_TURN, frenet, r)
         q = _quat_from_columns(t, r, dr.cross(t, r))      # (w, x, y, z)
         g = strand * s + j
-        dr.scatter(means, x.x, 3 * g)
-        dr.scatter(means, x.y, 3 * g + 1)
-        dr.scatter(means, x.z, 3 * g + 2)
-        dr.scatter(scales, dr.maximum(factor * length, thickness), 3 * g)
-        dr.scatter(scales, mi.Float(thickness), 3 * g + 1)
-        dr.scatter(scales, mi.Float(thickness), 3 * g + 2)
-        dr.scatter(quats, q[0], 4 * g)
-        dr.scatter(quats, q[1], 4 * g + 1)
-        dr.scatter(quats, q[2], 4 * g + 2)
-        dr.scatter(quats, q[3], 4 * g + 3)
+        _emit(bufs, g, x, dr.maximum(factor * length, thickness), thickness, q, packed)
         t_prev = t
         x_prev = x
         pa = pb
         pb = _point(points, base, dr.minimum(j + 2, s))
         j += 1
-    dr.eval(means, scales, quats)
-    return means, scales, quats
+    dr.eval(*bufs)
+    return bufs[0] if packed else tuple(bufs)
+
+
+def _emit(bufs, g, x, long, thickness, q, packed: bool):
+    """Scatter Gaussian ``g``: centre, scale (long, thin, thin), quaternion ``q`` = (w, x, y, z)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    thin = mi.Float(thickness)
+    if packed:                     # 10 floats: centre, scale, quaternion x y z w (Mitsuba order)
+        values = (x.x, x.y, x.z, long, thin, thin, q[1], q[2], q[3], q[0])
+        for c, v in enumerate(values):
+            dr.scatter(bufs[0], v, 10 * g + c)
+        return
+    for c, v in enumerate((x.x, x.y, x.z)):
+        dr.scatter(bufs[0], v, 3 * g + c)
+    for c, v in enumerate((long, thin, thin)):
+        dr.scatter(bufs[1], v, 3 * g + c)
+    for c in range(4):
+        dr.scatter(bufs[2], q[c], 4 * g + c)
 
 
 def _point(points, base, j):
