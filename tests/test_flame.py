@@ -211,13 +211,13 @@ def _fd_case(model, rng, field, index, base):
 
     eps = 1e-3
     lo, hi = base.to_numpy(), base.to_numpy()
-    getattr(lo, field)[index] -= eps
-    getattr(hi, field)[index] += eps
+    getattr(lo, field).reshape(-1)[index] -= eps             # index into the flat vector
+    getattr(hi, field).reshape(-1)[index] += eps
     fd = (loss_np(hi) - loss_np(lo)) / (2 * eps)
 
     def ad_params():
         p = base.to_numpy()
-        x = mi.Float(np.asarray(getattr(p, field), dtype=np.float32))
+        x = mi.Float(np.asarray(getattr(p, field), dtype=np.float32).ravel())
         dr.enable_grad(x)
         setattr(p, field, x)
         return p, x
@@ -248,6 +248,26 @@ def test13_gradients_match_finite_differences(model, field, index):
     assert abs(fd) > 1e-3                  # not vacuous: float64 FD noise is ~1e-12, AD tol 1e-5
     assert fwd == pytest.approx(fd, rel=2e-4, abs=1e-5)
     assert rev == pytest.approx(fd, rel=2e-4, abs=1e-5)
+
+
+def test14a_static_offset_gradient(model):
+    """static_offset moves its vertex and, through the regressed joints, the skinning."""
+    rng = np.random.default_rng(5)
+    base = _random_params(model, rng, 0.5)
+    jaw_vertex = int(np.argmax(model.J_regressor[2]))         # a vertex the jaw joint reads
+    fd, fwd, rev = _fd_case(model, rng, "static_offset", 3 * jaw_vertex + 1, base)
+    assert abs(fd) > 1e-3
+    assert fwd == pytest.approx(fd, rel=2e-4) and rev == pytest.approx(fd, rel=2e-4)
+
+
+def test14b_drjit_parameter_lengths_are_checked(model):
+    import mitsuba as mi
+    from physhead_mi.flame.lbs import flame_vertices
+
+    with pytest.raises(FlameParamsError, match="expr has 101 values but the model uses 100"):
+        flame_vertices(model, FlameParams(expr=mi.Float(np.ones(101, np.float32))))
+    short = flame_vertices(model, FlameParams(expr=mi.Float(1.0)))      # padded with zeros
+    np.testing.assert_allclose(short.numpy(), flame_vertices_numpy(model, FlameParams(expr=[1.0])), atol=2e-6)
 
 
 def test14_gradient_at_zero_pose_is_finite_and_right(model):
