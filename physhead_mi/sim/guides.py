@@ -87,17 +87,34 @@ def propagate_numpy(guide_rest, guide_pos, dense_rest, index, weight, R=np.eye(3
 
 @dataclass
 class _PropArrays:
-    """PyTree of the propagation's static arrays (by column)."""
-    dense_rest: list   # [n] Vector3f (width M), head frame
-    guide_rest: list   # [n_g] Vector3f (width G)
-    index: list        # [k] UInt32 (width M)
-    weight: list       # [k] Float (width M)
+    """PyTree of the propagation's static arrays."""
+    dense_rest: object   # Vector3f, width M·n, index i·n + j (head frame)
+    guide_rest: object   # Vector3f, width n·G, index j·G + g (head frame)
+    index: object        # UInt32, width M·k: guide of dense strand i, neighbour c at i·k + c
+    weight: object       # Float,  width M·k
+
+
+def owned(a, kind):
+    """A Dr.Jit array holding a copy of NumPy ``a`` in Dr.Jit's own memory.
+
+    ``mi.Float(numpy)`` may map aligned NumPy memory without a copy, and a frozen function
+    records mapped and owned inputs separately (one more trace the first time it differs).
+    """
+    import drjit as dr
+
+    out = kind(a)
+    out = out + dr.opaque(type(out), 0)
+    dr.eval(out)
+    return out
 
 
 class Propagator:
     """Guide → dense propagation in Dr.Jit (frozen), see the module docstring.
 
-    ``guide_rest [G, n_g, 3]`` and ``dense_rest [M, n, 3]`` are head-frame rest poses.
+    ``guide_rest [G, n_g, 3]`` and ``dense_rest [M, n, 3]`` are head-frame rest poses. With
+    ``world = R·head + t`` the dense particle is ``R·rest_ij + Σ_c w_ic (x_gj − R·rest_gj)``
+    (the weights sum to 1, so t cancels): three kernels per call — guide displacements laid
+    out by (column, guide), one thread per dense particle, the [M, n, 3] interleave.
     """
 
     def __init__(self, guide_rest: np.ndarray, dense_rest: np.ndarray, k: int = 10, power: float = 1.0):
@@ -107,63 +124,62 @@ class Propagator:
         self.dr, self.mi = dr, mi
         self.guide_rest = check_finite("guide_rest", guide_rest)
         self.dense_rest = check_finite("dense_rest", dense_rest)
+        if self.guide_rest.shape[1] != self.dense_rest.shape[1]:
+            raise ValueError("Propagator: guides and dense strands need the same number of points "
+                             f"({self.guide_rest.shape[1]} vs {self.dense_rest.shape[1]}); resample them")
         self.index, self.weight = knn_weights(self.guide_rest[:, 0], self.dense_rest[:, 0], k, power)
         self.k = self.index.shape[1]
-        self.columns = _column_map(self.guide_rest.shape[1], self.dense_rest.shape[1])
-        V = lambda a: mi.Vector3f(np.ascontiguousarray(a.T, dtype=np.float32))  # noqa: E731
+        G, n = self.guide_rest.shape[:2]
+        V = lambda a: owned(np.ascontiguousarray(a.T, dtype=np.float32), mi.Vector3f)  # noqa: E731
         self.arrays = _PropArrays(
-            dense_rest=[V(self.dense_rest[:, j]) for j in range(self.dense_rest.shape[1])],
-            guide_rest=[V(self.guide_rest[:, j]) for j in range(self.guide_rest.shape[1])],
-            index=[mi.UInt32(self.index[:, c].astype(np.uint32)) for c in range(self.k)],
-            weight=[mi.Float(self.weight[:, c].astype(np.float32)) for c in range(self.k)])
-        dr.make_opaque(self.arrays)
+            dense_rest=V(self.dense_rest.reshape(-1, 3)),
+            guide_rest=V(self.guide_rest.transpose(1, 0, 2).reshape(-1, 3)),
+            index=owned(self.index.reshape(-1).astype(np.uint32), mi.UInt32),
+            weight=owned(self.weight.reshape(-1).astype(np.float32), mi.Float))
         # a module-level kernel: no reference cycle through self (see solver._frozen_frame)
-        self._frozen = dr.freeze(_propagation_kernel(self.k, self.columns, self.dense_rest.shape[:2]))
+        self._frozen = dr.freeze(_propagation_kernel(self.k, G, self.dense_rest.shape[:2]))
 
     def __call__(self, guide_x: list, R=np.eye(3), t=np.zeros(3)):
         """Dense positions, flat ``mi.Float`` of ``M·n·3`` (strand-major [M, n, 3]), world frame.
 
-        ``guide_x``: the guides' State.x (list of n_g Vector3f, world frame).
+        ``guide_x``: the guides' State.x (list of n Vector3f of width G, world frame).
         """
-        mi, dr = self.mi, self.dr
+        mi = self.mi
         tr = np.concatenate([check_finite("R", R).reshape(-1), check_finite("t", t)]).astype(np.float32)
-        buf = mi.Float(tr)
-        dr.make_opaque(buf)
-        return self._frozen(self.arrays, list(guide_x), buf)
+        return self._frozen(self.arrays, list(guide_x), owned(tr, mi.Float))
 
     def numpy(self, flat) -> np.ndarray:
         return np.asarray(flat, np.float64).reshape(self.dense_rest.shape)
 
 
-def _propagation_kernel(k: int, columns, shape):
+def _propagation_kernel(k: int, G: int, shape):
     import drjit as dr
     import mitsuba as mi
 
-    j0, j1, f = columns
     M, n = shape
+
+    def rotate(R, v):
+        return mi.Vector3f(*(R[c][0] * v[0] + R[c][1] * v[1] + R[c][2] * v[2] for c in range(3)))
 
     def kernel(arrays, guide_x, transform):
         val = [dr.gather(mi.Float, transform, mi.UInt32(i)) for i in range(12)]
         R = [[val[3 * i + c] for c in range(3)] for i in range(3)]
-        t = mi.Vector3f(val[9], val[10], val[11])
-        # guide displacements in the head frame, one column at a time (evaluated: gathered below)
-        disp = []
-        for j, x in enumerate(guide_x):
-            d = x - t
-            h = mi.Vector3f(*(R[0][c] * d[0] + R[1][c] * d[1] + R[2][c] * d[2] for c in range(3)))
-            disp.append(h - arrays.guide_rest[j])
-        out = dr.empty(mi.Float, M * n * 3)
-        base = dr.arange(mi.UInt32, M) * (3 * n)
+        # 1. E[j·G + g] = x_gj − R·rest_gj (width n·G: small); column j read by masked gathers
+        q = dr.arange(mi.UInt32, n * G)
+        col, g = q // G, q % G
+        x = mi.Vector3f(0.0)
         for j in range(n):
-            acc = mi.Vector3f(arrays.dense_rest[j])
-            for c in range(k):
-                g0 = dr.gather(mi.Vector3f, disp[j0[j]], arrays.index[c])
-                if f[j] > 0:
-                    g0 = g0 * float(1 - f[j]) + dr.gather(mi.Vector3f, disp[j1[j]], arrays.index[c]) * float(f[j])
-                acc = acc + g0 * arrays.weight[c]
-            world = mi.Vector3f(*(R[c][0] * acc[0] + R[c][1] * acc[1] + R[c][2] * acc[2] for c in range(3))) + t
-            for c in range(3):
-                dr.scatter(out, world[c], base + (3 * j + c))
-        return out
+            x = dr.select(col == j, dr.gather(mi.Vector3f, guide_x[j], g, col == j), x)
+        E = x - rotate(R, arrays.guide_rest)
+        dr.eval(E)
+        # 2. one thread per dense particle p = i·n + j
+        p = dr.arange(mi.UInt32, M * n)
+        i, j = p // n, p % n
+        acc = rotate(R, arrays.dense_rest)
+        for c in range(k):
+            gi = dr.gather(mi.UInt32, arrays.index, i * k + c)
+            acc += dr.gather(mi.Vector3f, E, j * G + gi) * dr.gather(mi.Float, arrays.weight, i * k + c)
+        # 3. interleave to [M, n, 3]
+        return dr.ravel(acc)
 
     return kernel

@@ -206,8 +206,12 @@ class SolverStrandXPBD:
         """``[m]`` or ``[m, 3]`` NumPy → backend Float / vector."""
         if self.backend == "numpy":
             return a.T.copy() if a.ndim == 2 else a.copy()
+        from .guides import owned  # Dr.Jit-owned copies: mapped NumPy memory would re-trace the frame
+
         mi = self.B.mi
-        return mi.Vector3f(a.T.astype(np.float32)) if a.ndim == 2 else mi.Float(a.astype(np.float32))
+        if a.ndim == 2:
+            return owned(np.ascontiguousarray(a.T, dtype=np.float32), mi.Vector3f)
+        return owned(np.ascontiguousarray(a, dtype=np.float32), mi.Float)
 
     def _arrays(self, colliders) -> _step.Arrays:
         m = self.model
@@ -219,7 +223,7 @@ class SolverStrandXPBD:
         grid = None
         if colliders is not None and colliders.grid is not None and "collision" in self.config.terms:
             flat = colliders.grid.values.reshape(-1)
-            grid = flat.copy() if self.backend == "numpy" else self.B.mi.Float(flat.astype(np.float32))
+            grid = flat.copy() if self.backend == "numpy" else self._column(flat)
         arrays = _step.Arrays(
             rest=[self._column(m.rest[:, j]) for j in range(m.point_count)],
             seg=[self._column(m.seg_length[:, j]) for j in range(m.point_count - 1)],
@@ -262,8 +266,9 @@ class SolverStrandXPBD:
                                  self._rows_numpy(rows), float(dt))
         else:
             dr, mi = self.B.dr, self.B.mi
-            buf = mi.Float(rows.reshape(-1).astype(np.float32))
-            dr.make_opaque(buf)
+            from .guides import owned
+
+            buf = owned(rows.reshape(-1).astype(np.float32), mi.Float)
             xs, vs = self._frozen(self.arrays, state_in.x, state_in.v, buf, float(dt))
         state_out.x, state_out.v = list(xs), list(vs)
         return state_out
