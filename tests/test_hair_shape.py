@@ -87,6 +87,10 @@ def test03_curve_file_round_trip_and_mitsuba_control_points(tmp_path):
     np.testing.assert_allclose(cp[:, :3], pts.reshape(-1, 3), atol=1e-7)
     np.testing.assert_allclose(cp[:, 3], radius.reshape(-1), rtol=1e-6)
     assert shape.primitive_count() == 4 * 4                             # prim = strand·(n−1) + seg
+    bspline = mi.load_dict(curve_shape_dict(path, kind="bsplinecurve", shape_id="bs"))
+    assert bspline.id() == "bs" and bspline.primitive_count() == 4 * (5 - 3)   # cubic: n − 3 each
+    cp = np.asarray(mi.traverse(bspline)["control_points"]).reshape(-1, 4)
+    np.testing.assert_allclose(cp[:, :3], pts.reshape(-1, 3), atol=1e-7)
     with pytest.raises(ValueError, match="bsplinecurve needs >= 4 points"):
         write_curve_file(tmp_path / "b.txt", pts[:, :3], 1e-4, kind="bsplinecurve")
     with pytest.raises(ValueError, match="radius must be finite and > 0"):
