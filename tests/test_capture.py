@@ -25,11 +25,12 @@ TINY = """<scene version="3.0.0">
         <render><integer name="mask_samples" value="4"/><integer name="max_depth" value="4"/></render>
         <head><integer name="texture_resolution" value="128"/></head>
         <hair><float name="radius" value="6e-4"/></hair>
-        <motion><integer name="frames" value="$frames"/><float name="turn_deg" value="20"/></motion>
+        <motion><integer name="frames" value="$frames"/><float name="turn_deg" value="20"/>
+                <float name="fps" value="4"/><float name="period" value="1.0"/></motion>
         <envmap><integer name="width" value="64"/><integer name="height" value="32"/></envmap>
     </capture>
     <simulation type="xpbd">
-        <float name="fps" value="12"/>
+        <float name="fps" value="4"/>
         <integer name="substeps" value="4"/>
         <integer name="iterations" value="4"/>
         <head type="flame"/>
@@ -82,6 +83,7 @@ def test01_tiny_capture_has_every_file_and_key(tiny):
             assert getattr(f, key) is not None and getattr(f, key).is_file(), key
     assert cap.static is not None and len(cap.static.frames()) == 2
     assert cap.manifest["seed"] == 0 and cap.manifest["config"]["render"]["spp"] == 4
+    assert cap.manifest["config"]["render"]["sampler"] == "ldsampler"
     assert cap.manifest["config"]["rig"]["n_views"] == 2
     p = cap.flame_params(1)
     assert p["eyes_pose"].shape == (6,) and p["rotation"][1] != 0  # the head turned
@@ -211,9 +213,11 @@ def test07_default_scene_parses_and_cli_overrides_win(repo_root):
 
     cfg = load_capture_scene(repo_root / "scenes" / "synthetic" / "default.xml")
     assert cfg.rig.n_views == 16 and cfg.has_simulation and cfg.hair.source == "auto"
-    args = Namespace(views=3, frames=2, res=48, spp=2, static_views=0, strands=10, seed=5)
+    args = Namespace(views=3, frames=2, res=48, spp=4, static_views=0, strands=10, seed=5)
     cfg = apply_overrides(cfg, args)
     assert (cfg.rig.n_views, cfg.motion.frames, cfg.render.width, cfg.rig.height, cfg.render.spp,
-            cfg.static, cfg.hair.count, cfg.seed) == (3, 2, 48, 48, 2, False, 10, 5)
+            cfg.static, cfg.hair.count, cfg.seed) == (3, 2, 48, 48, 4, False, 10, 5)
     with pytest.raises(ValueError, match="--spp must be >= 1"):
         apply_overrides(cfg, Namespace(**{**vars(args), "spp": 0}))
+    with pytest.raises(ValueError, match="ldsampler needs spp = 4"):
+        apply_overrides(cfg, Namespace(**{**vars(args), "spp": 8}))

@@ -14,7 +14,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--views", type=int, default=None, help="cameras on the sphere cap")
     parser.add_argument("--frames", type=int, default=None, help="timesteps of the motion")
     parser.add_argument("--res", type=int, default=None, help="image width = height, pixels")
-    parser.add_argument("--spp", type=int, default=None, help="path-tracer samples per pixel")
+    parser.add_argument("--spp", type=int, default=None,
+                        help="path-tracer samples per pixel (4^k with the default ldsampler)")
     parser.add_argument("--static-views", type=int, default=None,
                         help="cameras of the 360 degree static ring (0: no static capture)")
     parser.add_argument("--strands", type=int, default=None, help="number of hair strands")
@@ -45,7 +46,10 @@ def apply_overrides(cfg, args):
     if args.frames is not None:
         cfg.motion = dataclasses.replace(cfg.motion, frames=args.frames)
     if args.spp is not None:
-        cfg.render = dataclasses.replace(cfg.render, spp=args.spp)
+        try:
+            cfg.render = dataclasses.replace(cfg.render, spp=args.spp)
+        except ValueError as e:
+            raise ValueError(f"--spp {args.spp}: {e}") from None
     if args.static_views is not None:
         if args.static_views < 0:
             raise ValueError(f"--static-views must be >= 0, got {args.static_views}")

@@ -35,11 +35,19 @@ FORMAT_VERSION = 1
 class RenderConfig:
     width: int = 256
     height: int = 256
-    spp: int = 32
+    spp: int = 16
+    sampler: str = "ldsampler"     # "ldsampler" (spp = 4^k) | "independent" | any Mitsuba sampler
     max_depth: int = 6
     mask_samples: int = 4          # per axis: mask_samples² stratified rays per pixel
     exr: bool = False              # also write linear EXR images
     background: str = "envmap"     # what the camera sees behind the head: "envmap" | "black"
+
+    def __post_init__(self):
+        if self.spp < 1 or self.width < 1 or self.height < 1 or self.mask_samples < 1:
+            raise ValueError(f"render: spp, width, height, mask_samples must be >= 1")
+        if self.sampler == "ldsampler" and 4 ** round(math.log(self.spp, 4)) != self.spp:
+            raise ValueError(f"render: the ldsampler needs spp = 4^k (1, 4, 16, 64, 256, ...), got "
+                             f"{self.spp}; choose one of those or sampler 'independent'")
 
 
 @dataclass
@@ -67,14 +75,23 @@ class HairSpec:
 
 @dataclass
 class MotionConfig:
+    """Timestep k is at time k / fps; the motion is periodic in time (not in frame count), so a
+    short sequence samples part of a natural-speed movement instead of squeezing a whole one."""
+
     frames: int = 4
-    fps: float = 12.0
+    fps: float = 6.0
+    period: float = 2.0            # s, one head turn back and forth
     turn_deg: float = 25.0         # head turn (yaw) amplitude
     nod_deg: float = 10.0          # nod (pitch) amplitude
     jaw: float = 0.15              # rad, jaw opening amplitude
     expression: str = "smile"      # expression component name (or its index as a string)
     expression_amount: float = 1.0
     sim_backend: str = "numpy"     # simulator backend for the hair ("numpy" | "drjit")
+
+    def __post_init__(self):
+        if self.frames < 1 or self.fps <= 0 or self.period <= 0:
+            raise ValueError(f"motion: need frames >= 1, fps > 0, period > 0; got {self.frames}, "
+                             f"{self.fps}, {self.period}")
 
 
 @dataclass
@@ -122,15 +139,15 @@ def motion_params(cfg: MotionConfig, head: HeadAsset) -> list[dict]:
     k = _expression_index(head, cfg.expression) if n_expr else None
     out = []
     for t in range(cfg.frames):
-        ph = t / max(cfg.frames - 1, 1)
+        ph = t / cfg.fps / cfg.period            # fraction of the period at timestep t
         p = {"translation": np.zeros(3), "rotation": np.zeros(3), "neck_pose": np.zeros(3),
              "jaw_pose": np.zeros(3), "eyes_pose": np.zeros(6), "shape": np.zeros(head.n_shape),
              "expr": np.zeros(n_expr), "static_offset": np.zeros((len(head.v_rest), 3))}
         p["rotation"][1] = math.radians(cfg.turn_deg) * math.sin(2 * math.pi * ph)
-        p["neck_pose"][0] = math.radians(cfg.nod_deg) * math.sin(math.pi * ph)
+        p["neck_pose"][0] = math.radians(cfg.nod_deg) * math.sin(4 * math.pi * ph)
         p["jaw_pose"][0] = cfg.jaw * 0.5 * (1 - math.cos(2 * math.pi * ph))
         if k is not None and k < n_expr:
-            p["expr"][k] = cfg.expression_amount * math.sin(math.pi * ph)
+            p["expr"][k] = cfg.expression_amount * math.sin(math.pi * ph) ** 2
         out.append(p)
     return out
 
@@ -353,7 +370,8 @@ def write_sequence(cfg, root: Path, seq: _Sequence, head, scenes, params_, split
     face_tri = head.face_triangles()
     corners = split_corners(head.faces, head.f_uv)
     records = []
-    sensors = [camera_to_sensor(c, spp=cfg.render.spp) for c in seq.cameras]
+    sensors = [camera_to_sensor(c, spp=cfg.render.spp, sampler=cfg.render.sampler)
+               for c in seq.cameras]
     for t, (p, v, s) in enumerate(zip(seq.params, seq.verts, seq.strands)):
         ti = t + seq.timestep_offset
         for prm in params_:

@@ -4,10 +4,10 @@
      for the smaller settings and every key). -->
 <scene version="3.0.0">
     <default name="views" value="16"/>
-    <default name="frames" value="6"/>
+    <default name="frames" value="4"/>
     <default name="res" value="256"/>
-    <default name="spp" value="32"/>
-    <default name="fps" value="12"/>
+    <default name="spp" value="16"/>
+    <default name="fps" value="6"/>
     <default name="strands" value="2000"/>
     <default name="seed" value="0"/>
 
@@ -17,12 +17,12 @@
         <rig>
             <integer name="n_views" value="$views"/>
             <float name="radius" value="1.0"/>
-            <vector name="target" value="0, 0.0, 0.0"/>
+            <vector name="target" value="0, 0.02, 0.0"/>
             <vector name="azimuth_deg" value="-75, 75"/>
             <vector name="elevation_deg" value="-15, 30"/>
             <integer name="width" value="$res"/>
             <integer name="height" value="$res"/>
-            <float name="fov_x_deg" value="22"/>
+            <float name="fov_x_deg" value="19"/>
             <float name="principal_jitter" value="0.02"/>
         </rig>
         <static_rig>
@@ -30,12 +30,15 @@
             <float name="radius" value="1.0"/>
             <integer name="width" value="$res"/>
             <integer name="height" value="$res"/>
-            <float name="fov_x_deg" value="22"/>
+            <float name="fov_x_deg" value="19"/>
         </static_rig>
         <render>
             <integer name="width" value="$res"/>
             <integer name="height" value="$res"/>
+            <!-- low-discrepancy samples: at 16 spp as little noise as 64 independent ones
+                 (scripts/bench_capture.py); spp must be a power of 4 -->
             <integer name="spp" value="$spp"/>
+            <string name="sampler" value="ldsampler"/>
             <integer name="max_depth" value="6"/>
             <integer name="mask_samples" value="4"/>
         </render>
@@ -50,6 +53,7 @@
         <motion>
             <integer name="frames" value="$frames"/>
             <float name="fps" value="$fps"/>
+            <float name="period" value="2.0"/>
             <float name="turn_deg" value="25"/>
             <float name="nod_deg" value="10"/>
             <float name="jaw" value="0.15"/>
@@ -75,6 +79,11 @@
             <integer name="count" value="$strands"/>
             <integer name="points" value="16"/>
             <float name="length" value="0.14"/>
+            <float name="backwards" value="1.2"/>
+            <float name="sideways" value="0.9"/>
+            <integer name="clumps" value="120"/>
+            <float name="clumping" value="0.35"/>
+            <float name="waviness" value="0.004"/>
             <float name="settle" value="0.5"/>
             <integer name="seed" value="$seed"/>
         </groom>
