@@ -224,3 +224,21 @@ def test08_animation_frame_update_of_a_strand_shape(curtain_file):
         update_strand_shape(params, "hare", moved, 30, 12)
     with pytest.raises(ValueError, match="holds 330 Gaussians, the strands give 300"):
         update_strand_shape(params, "hair", moved[:, :11], 30, 11)
+
+
+def test09_reference_curves_are_the_shapes_geometry(tmp_path, curtain_file):
+    """Chosen (strand_count < file) strands: the curve file's segment midpoints = Gaussian means."""
+    import mitsuba as mi
+
+    from physhead_mi.hair.prepare import StrandHairConfig, write_reference_curves
+
+    T = mi.ScalarTransform4f().translate([0.0, 0.1, 0.0])
+    shape = _load(curtain_file, strand_count=12, points_per_strand=9, seed=4, to_world=T)
+    means = np.asarray(mi.traverse(shape)["data"]).reshape(-1, 10)[:, :3]
+    cfg = StrandHairConfig(str(curtain_file), strand_count=12, points_per_strand=9, seed=4)
+    path = write_reference_curves(cfg, tmp_path / "ref.txt", to_world=np.array(T.matrix))
+    pts, r = read_curve_file(path)
+    pts = np.stack(pts)
+    assert pts.shape == (12, 9, 3)
+    np.testing.assert_allclose((0.5 * (pts[:, 1:] + pts[:, :-1])).reshape(-1, 3), means, atol=1e-6)
+    np.testing.assert_allclose(np.concatenate(r), np.sqrt(2 * np.pi) / 2 * 1e-4, rtol=1e-6)

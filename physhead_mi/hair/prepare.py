@@ -104,3 +104,19 @@ def prepare_strands(config: StrandHairConfig, to_world: np.ndarray | None = None
     if config.knn:
         out.neighbours = strand_knn(dense, min(config.knn, len(dense) - 1))[0]
     return PreparedStrands(out, report, len(clean), notes)
+
+
+def write_reference_curves(config: StrandHairConfig, path, *, thickness: float = 1e-4,
+                           radius: float | None = None, to_world: np.ndarray | None = None,
+                           kind: str = "linearcurve"):
+    """Write the very strands a ``strand_hair`` shape with ``config`` draws as a curve file.
+
+    Same reading, cleaning, resampling, choosing/densifying (same seed) and transform, so a
+    ``path`` render of the file is a reference of the same geometry. ``radius`` defaults to the
+    equal-coverage radius √(2π)/2 · ``thickness`` (docs/hair.md). Returns the path.
+    """
+    from .curves import write_curve_file
+
+    prepared = prepare_strands(config, to_world)
+    r = np.sqrt(2 * np.pi) / 2 * thickness if radius is None else radius
+    return write_curve_file(path, prepared.strands, r, kind=kind)
