@@ -82,7 +82,13 @@ def test01_official_pickle_layout_loads(tmp_path, bundled):
     p = FlameParams(shape=np.ones(50) * 0.3, expr=np.ones(20) * 0.5, jaw_pose=[0.2, 0, 0])
     full = FlameParams(shape=np.r_[np.ones(50) * 0.3], expr=np.r_[np.ones(20) * 0.5], jaw_pose=[0.2, 0, 0])
     np.testing.assert_allclose(flame_vertices_numpy(m, p), flame_vertices_numpy(bundled, full), atol=1e-14)
-    assert m.scalp_mask.sum() > 100                          # geometric masks for official files
+    # official files carry no masks: geometric estimates, eyeballs from the eye joints' weights
+    assert m.scalp_mask.sum() > 100 and m.regions["face"].sum() > 100
+    np.testing.assert_array_equal(m.regions["eye_left"], bundled.regions["eye_left"])
+    np.testing.assert_array_equal(m.regions["eye_right"], bundled.regions["eye_right"])
+    assert not np.any(m.regions["face"] & m.regions["eye_left"])
+    overlap = (m.scalp_mask & bundled.scalp_mask).sum() / bundled.scalp_mask.sum()
+    assert overlap > 0.6                                     # a fair guess of the true scalp
 
 
 def test02_too_many_components_named(tmp_path):

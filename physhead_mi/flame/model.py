@@ -247,7 +247,7 @@ def load_flame(path=None, n_shape: int | None = None, n_expr: int | None = None,
             if not isinstance(d, dict):
                 raise FlameModelError(f"{path}: expected a dict of arrays, found {type(d).__name__}")
             model = _assemble(d, str(path), str(path), n_shape, n_expr)
-            model.regions = geometric_regions(model.v_template)
+            model.regions = geometric_regions(model.v_template, model.weights)
         elif suffix == ".npz":
             model = _load_npz(path, n_shape, n_expr)
         else:
@@ -271,7 +271,7 @@ def _load_npz(path: Path, n_shape, n_expr) -> FlameModel:
     n_file = int(d["n_shape"]) if "n_shape" in d else None
     model = _assemble(d, str(path), str(path), n_shape, n_expr, n_shape_file=n_file, extras=extras)
     if not model.regions:
-        model.regions = geometric_regions(model.v_template)
+        model.regions = geometric_regions(model.v_template, model.weights)
     if "lmk_faces_idx" in d:
         model.landmarks = _check_landmarks(d, len(model.f), str(path))
     return model
@@ -394,13 +394,28 @@ def load_landmark_embedding(path, n_faces: int) -> LandmarkEmbedding:
     return _check_landmarks(d, n_faces, str(path))
 
 
-def geometric_regions(v: np.ndarray) -> dict[str, np.ndarray]:
-    """Approximate 'scalp', 'face' and 'neck' masks of any FLAME-frame head from its geometry.
+def geometric_regions(v: np.ndarray, weights: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Approximate 'scalp', 'face', 'neck' (and eyeball) masks of a FLAME-frame head.
 
     Used for official model files, which carry no masks: directions from a point inside the
     cranium (40 % down from the top, mid-depth); scalp above a hairline that is high at the
-    front and low at the back, face in front below it, the rest (below the jaw) neck.
+    front and low at the back, face in front below it, the rest (below the jaw) neck. With
+    skinning ``weights [V,5]``, the eyeballs are the vertices carried by the eye joints, named
+    by side (x > 0 is the subject's left), and left out of the other regions.
     """
+    out = _hairline_regions(v)
+    if weights is not None:
+        eyes = [weights[:, 3] > 0.5, weights[:, 4] > 0.5]
+        if all(e.any() for e in eyes):
+            left_first = v[eyes[0], 0].mean() > v[eyes[1], 0].mean()
+            out["eye_left"], out["eye_right"] = eyes if left_first else eyes[::-1]
+            either = eyes[0] | eyes[1]
+            for k in ("scalp", "face", "neck"):
+                out[k] = out[k] & ~either
+    return out
+
+
+def _hairline_regions(v: np.ndarray) -> dict[str, np.ndarray]:
     lo, hi = v.min(0), v.max(0)
     c = np.array([(lo[0] + hi[0]) / 2, hi[1] - 0.4 * (hi[1] - lo[1]) * 0.75, (lo[2] + hi[2]) / 2])
     rel = v - c
