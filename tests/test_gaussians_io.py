@@ -208,3 +208,26 @@ def test12_strand_shape_checks_segment_count(rng):
     assert s.strand_points == 5 and s.footprint_filter
     with pytest.raises(GaussianSetError, match=r"12 Gaussians for 3 strands of 3 segments \(expected 9\)"):
         make_strand_gaussian_shape("hair", strands[:, :4], g)
+
+
+def test13_scene_files_load_and_render(tmp_path, rng, repo_root):
+    """scenes/gaussians/*.xml with .ply files written here; AOV channels come out."""
+    from physhead_mi.scene import load_scene
+
+    g = random_set(rng, n=20, degree=3)
+    g.means = (g.means * 0.03).astype(np.float32)
+    g.scales = np.full((20, 3), 0.01, np.float32)
+    write_gaussians_ply(tmp_path / "a.ply", g)
+    hair = random_set(rng, n=30, degree=0)
+    hair.means = (hair.means * 0.03).astype(np.float32)
+    hair.scales = np.tile(np.array([[0.01, 1e-4, 1e-4]], np.float32), (30, 1))
+    write_gaussians_ply(tmp_path / "h.ply", hair)
+    sc = load_scene(str(repo_root / "scenes/gaussians/splat_ply.xml"), ply=str(tmp_path / "a.ply"),
+                    res="16")
+    img = np.array(mi.render(sc))
+    assert img.shape == (16, 16, 3) and img.max() > 0
+    sc = load_scene(str(repo_root / "scenes/gaussians/hair_filter.xml"),
+                    hair=str(tmp_path / "h.ply"), face=str(tmp_path / "a.ply"), res="16")
+    img = np.array(mi.render(sc))
+    assert img.shape == (16, 16, 3 + 2 + 2)  # rgb, alpha, depth, coverage_face, coverage_hair
+    assert np.allclose(img[..., 3], img[..., 5] + img[..., 6], atol=1e-5)  # layers sum to alpha

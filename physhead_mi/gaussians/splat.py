@@ -198,10 +198,11 @@ def build_pack(scene, sensor, views=None) -> SplatPack:
                               "'ellipsoidsmesh' or 'ellipsoids')")
     k_max = max((v.sh_degree + 1) ** 2 for v in views)
     per = [_shape_arrays(v, sensor, k_max) for v in views]
-    if any(getattr(v.shape, "_hulls_changed", False) for v in views):
+    grown = [v.shape for v in views if getattr(v.shape, "_hulls_changed", False)]
+    if grown:
         scene.parameters_changed([])  # hulls grew for this sensor's footprint: rebuild the BVH
-        for v in views:
-            v.shape._hulls_changed = False
+        for shape in grown:
+            shape._hulls_changed = False
     cat = (lambda xs: xs[0]) if len(per) == 1 else dr.concat
 
     def join(key):

@@ -1,0 +1,370 @@
+"""Benchmark: gaussian_splat against Mitsuba's volprim_rf_basic; thin hair with/without the
+pixel-footprint filter; forward+backward time per optimisation step.
+
+Prints three tables (error is RMSE against a converged reference rendered by ``gaussian_splat``
+at ``--ref-spp``; ours is exact per ray, so that reference is the true image):
+
+1. surface scene (flat Gaussians on a sphere, 0.25 m, camera 1 m): time and RMSE per
+   (N, resolution, spp) for ours and volprim_rf_basic (``ellipsoids`` shape, its usual input);
+2. thin hair (procedural strands, thin axes 1e-4 m, camera 0.6 m): RMSE and time vs spp with
+   the footprint filter off and on;
+3. forward + backward time per step (gradients on data, opacities, sh_coeffs).
+
+First (compiling) calls are reported separately from warm ones. ``--quick`` runs small sizes in
+well under a minute; ``--plot FILE.png`` saves error-vs-time plots.
+
+    python scripts/bench_render.py --quick
+    python scripts/bench_render.py --sizes 10000,100000 --res 256,512 --plot bench.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Timing:
+    first: float
+    warm: float
+
+
+def timed(fn, repeats: int = 2) -> tuple[np.ndarray, Timing]:
+    import drjit as dr
+
+    t0 = time.perf_counter()
+    out = np.array(fn())
+    dr.sync_thread()
+    first = time.perf_counter() - t0
+    warm = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = np.array(fn())
+        dr.sync_thread()
+        warm.append(time.perf_counter() - t0)
+    return out, Timing(first, float(np.median(warm)) if warm else first)
+
+
+def rmse(a, b) -> float:
+    return float(np.sqrt(np.mean((np.asarray(a)[..., :3] - np.asarray(b)[..., :3]) ** 2)))
+
+
+# ------------------------------------------------------------------------------------ scenes
+def surface_gaussians(n: int, seed: int = 0, radius: float = 0.25, flatness: float = 0.1):
+    """N flat Gaussians tangent to a sphere, ~10 deep (σ = R·sqrt(10/N)), centres in a shell
+    2σ thick; normal axis ``flatness``·σ."""
+    from physhead_mi.gaussians.core import GaussianSet
+    from physhead_mi.gaussians.sh import SH_C0
+
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    sigma = radius * np.sqrt(10.0 / n)
+    # rotate local z onto the normal: quaternion from z to p (w first)
+    z = np.array([0.0, 0, 1])
+    axis = np.cross(z, p)
+    s = np.linalg.norm(axis, axis=1, keepdims=True)
+    ang = np.arctan2(s[:, 0], p @ z)
+    axis = np.where(s > 1e-9, axis / np.maximum(s, 1e-12), [1.0, 0, 0])
+    quats = np.concatenate([np.cos(ang / 2)[:, None], np.sin(ang / 2)[:, None] * axis], 1)
+    scales = np.stack([np.full(n, sigma), np.full(n, sigma), np.full(n, sigma * flatness)], 1)
+    scales *= rng.uniform(0.7, 1.3, (n, 1))
+    colour = 0.5 + 0.4 * np.stack([p[:, 0], p[:, 1], -p[:, 2]], 1)
+    sh = np.zeros((n, 4, 3))
+    sh[:, 0] = (colour - 0.5) / SH_C0
+    sh[:, 1:] = rng.normal(0, 0.05, (n, 3, 3))
+    shell = radius + rng.uniform(-1.0, 1.0, (n, 1)) * sigma  # a layer ~2σ thick, not one plane
+    return GaussianSet(means=(p * shell).astype(np.float32), scales=scales.astype(np.float32),
+                       quats=quats.astype(np.float32),
+                       opacities=rng.uniform(0.3, 0.9, n).astype(np.float32),
+                       sh=sh.astype(np.float32))
+
+
+def hair_gaussians(strands: int, segments: int, seed: int = 1, thin: float = 1e-4):
+    """Procedural hanging strands on a sphere cap, one thin Gaussian per segment."""
+    from physhead_mi.gaussians.core import GaussianSet
+    from physhead_mi.gaussians.sh import SH_C0
+
+    rng = np.random.default_rng(seed)
+    theta = rng.uniform(0, 2 * np.pi, strands)
+    phi = rng.uniform(0, 1.1, strands)
+    root = 0.1 * np.stack([np.sin(phi) * np.cos(theta), np.cos(phi), np.sin(phi) * np.sin(theta)], 1)
+    seg = 0.012
+    pts = [root]
+    d = root / np.linalg.norm(root, axis=1, keepdims=True)
+    for _ in range(segments):
+        d = d + np.array([0, -0.35, 0]) + rng.normal(0, 0.15, d.shape)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        pts.append(pts[-1] + seg * d)
+    pts = np.stack(pts, 1)                                        # [m, n, 3]
+    a, b = pts[:, :-1].reshape(-1, 3), pts[:, 1:].reshape(-1, 3)
+    t = b - a
+    length = np.linalg.norm(t, axis=1)
+    t /= length[:, None]
+    x = np.array([1.0, 0, 0])  # quaternion turning local x onto t
+    axis = np.cross(x, t)
+    s = np.linalg.norm(axis, axis=1, keepdims=True)
+    ang = np.arctan2(s[:, 0], t @ x)
+    axis = np.where(s > 1e-9, axis / np.maximum(s, 1e-12), [0.0, 0, 1])
+    quats = np.concatenate([np.cos(ang / 2)[:, None], np.sin(ang / 2)[:, None] * axis], 1)
+    n = len(a)
+    scales = np.stack([length / 2, np.full(n, thin), np.full(n, thin)], 1)
+    base = np.array([0.35, 0.22, 0.12]) * rng.uniform(0.7, 1.3, (strands, 1))
+    colour = np.repeat(base, segments, axis=0)
+    sh = np.zeros((n, 1, 3))
+    sh[:, 0] = (colour - 0.5) / SH_C0
+    return GaussianSet(means=((a + b) / 2).astype(np.float32), scales=scales.astype(np.float32),
+                       quats=quats.astype(np.float32), opacities=np.full(n, 1.0, np.float32),
+                       sh=sh.astype(np.float32))
+
+
+def sensor_dict(res: int, spp: int, origin, target, fov: float):
+    import mitsuba as mi
+
+    return {"type": "perspective", "fov": fov,
+            "to_world": mi.ScalarTransform4f().look_at(origin, target, [0, 1, 0]),
+            "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent", "sample_count": spp}}
+
+
+def our_scene(g, res, **kw):
+    import mitsuba as mi
+
+    from physhead_mi.gaussians.shape import make_gaussian_shape
+
+    cam = kw.pop("camera", ([0, 0, 1.0], [0, 0, 0], 35.0))
+    return mi.load_dict({"type": "scene", "g": make_gaussian_shape("g", g, **kw),
+                         "sensor": sensor_dict(res, 1, *cam)})
+
+
+def volprim_scene(g, res, shape_type="ellipsoids", camera=([0, 0, 1.0], [0, 0, 0], 35.0)):
+    import mitsuba as mi
+
+    from physhead_mi.gaussians.core import to_ellipsoid_data
+
+    n = g.count
+    return mi.load_dict({"type": "scene", "sensor": sensor_dict(res, 1, *camera), "e": {
+        "type": shape_type, "data": mi.TensorXf(to_ellipsoid_data(g).reshape(n, 10)),
+        "opacities": mi.TensorXf(g.opacities.reshape(n, 1)),
+        "sh_coeffs": mi.TensorXf(g.sh.reshape(n, -1))}})
+
+
+# ------------------------------------------------------------------------------------ tables
+def bench_surface(sizes, resolutions, spps, ref_spp, with_mesh):
+    import mitsuba as mi
+
+    ours_i = mi.load_dict({"type": "gaussian_splat"})
+    vp_i = mi.load_dict({"type": "volprim_rf_basic", "srgb_primitives": False})
+    rows = []
+    for n in sizes:
+        g = surface_gaussians(n)
+        t0 = time.perf_counter()
+        sc_ours = {r: our_scene(g, r) for r in resolutions}
+        load_ours = (time.perf_counter() - t0) / len(resolutions)
+        t0 = time.perf_counter()
+        sc_vp = {r: volprim_scene(g, r) for r in resolutions}
+        load_vp = (time.perf_counter() - t0) / len(resolutions)
+        sc_mesh = {r: volprim_scene(g, r, "ellipsoidsmesh") for r in resolutions} if with_mesh else {}
+        for r in resolutions:
+            ref = np.array(mi.render(sc_ours[r], integrator=ours_i, spp=ref_spp, seed=999))
+            for spp in spps:
+                for name, sc, integ, load in (("gaussian_splat", sc_ours[r], ours_i, load_ours),
+                                              ("volprim (ellipsoids)", sc_vp[r], vp_i, load_vp),
+                                              ("volprim (ellipsoidsmesh)", sc_mesh.get(r), vp_i, None)):
+                    if sc is None:
+                        continue
+                    img, t = timed(lambda: mi.render(sc, integrator=integ, spp=spp, seed=1))
+                    rows.append(dict(n=n, res=r, spp=spp, method=name, first=t.first,
+                                     warm=t.warm, rmse=rmse(img, ref), load=load,
+                                     mean=float(img[..., :3].mean()), ref_mean=float(ref.mean())))
+                    print_row(rows[-1])
+    return rows
+
+
+def print_row(r):
+    load = "" if r.get("load") is None else f"{r['load']:7.2f}"
+    print(f"{r['n']:>8} {r['res']:>4}² {r['spp']:>4} {r['method']:<26} {r['first']:8.3f} "
+          f"{r['warm']:8.3f} {r['rmse']:9.5f} {r['mean']:7.4f} {r['ref_mean']:7.4f} {load:>7}",
+          flush=True)
+
+
+def bench_hair(strands, segments, res, spps_off, spps_on, ref_spp, scales):
+    import mitsuba as mi
+
+    g = hair_gaussians(strands, segments)
+    cam = ([0, 0.0, 0.6], [0, -0.03, 0], 30.0)
+    integ = mi.load_dict({"type": "gaussian_splat"})
+    sc_off = our_scene(g, res, camera=cam)
+    ref = np.array(mi.render(sc_off, integrator=integ, spp=ref_spp, seed=999))
+    rows = []
+    for spp in spps_off:
+        img, t = timed(lambda: mi.render(sc_off, integrator=integ, spp=spp, seed=1), repeats=1)
+        rows.append(dict(filter="off", scale=0.0, spp=spp, first=t.first, warm=t.warm,
+                         rmse=rmse(img, ref), rel=rmse(img, ref) / max(float(ref.mean()), 1e-9),
+                         coverage=float(img.mean() / ref.mean())))
+        print_hair(rows[-1])
+    for scale in scales:
+        sc_on = our_scene(g, res, camera=cam, footprint_filter=True, footprint_scale=scale)
+        for spp in spps_on:
+            img, t = timed(lambda: mi.render(sc_on, integrator=integ, spp=spp, seed=1), repeats=1)
+            rows.append(dict(filter="on", scale=scale, spp=spp, first=t.first, warm=t.warm,
+                             rmse=rmse(img, ref), rel=rmse(img, ref) / max(float(ref.mean()), 1e-9),
+                             coverage=float(img.mean() / ref.mean())))
+            print_hair(rows[-1])
+    return rows, g.count
+
+
+def print_hair(r):
+    print(f"{r['filter']:>6} {r['scale']:>5.2f} {r['spp']:>4} {r['first']:8.3f} {r['warm']:8.3f} "
+          f"{r['rmse']:9.5f} {r['rel']:7.3f} {r['coverage']:8.3f}", flush=True)
+
+
+def bench_step(n, res, spp):
+    import drjit as dr
+    import mitsuba as mi
+
+    g = surface_gaussians(n)
+    sc = our_scene(g, res)
+    integ = mi.load_dict({"type": "gaussian_splat"})
+    params = mi.traverse(sc)
+    keys = ["g.data", "g.opacities", "g.sh_coeffs"]
+
+    def step():
+        for k in keys:
+            dr.enable_grad(params[k])
+        params.update()
+        img = mi.render(sc, params, integrator=integ, spp=spp, seed=3)
+        loss = dr.mean(dr.square(img - 0.5), axis=None)
+        dr.backward(loss)
+        grads = [dr.grad(params[k]) for k in keys]
+        dr.eval(grads)
+        for k in keys:
+            dr.disable_grad(params[k])
+        return grads[2]
+
+    def forward():
+        return mi.render(sc, integrator=integ, spp=spp, seed=3)
+
+    _, tf = timed(forward)
+    _, ts = timed(step)
+    return tf, ts
+
+
+# ---------------------------------------------------------------------------------------- main
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes, well under a minute")
+    ap.add_argument("--sizes", default="10000,100000,1000000", help="Gaussian counts")
+    ap.add_argument("--res", default="256,512", help="image resolutions")
+    ap.add_argument("--spp", default="1,4", help="samples per pixel")
+    ap.add_argument("--ref-spp", type=int, default=64, help="spp of the converged reference")
+    ap.add_argument("--mesh", action="store_true", help="also volprim on ellipsoidsmesh")
+    ap.add_argument("--hair", default="5000x15", help="strands x segments ('0' to skip)")
+    ap.add_argument("--step-size", type=int, default=100000, help="N of the fwd+bwd step (0: skip)")
+    ap.add_argument("--plot", default=None, help="save error-vs-time plots to this PNG")
+    ap.add_argument("--variant", default=None)
+    args = ap.parse_args(argv)
+
+    import physhead_mi
+
+    physhead_mi.set_variant(args.variant)
+    import mitsuba as mi
+
+    if args.quick:
+        sizes, res, spps, ref_spp = [5000], [96], [1, 4], 16
+        hair, hair_res, step_n, step_res = (500, 10), 96, 5000, 96
+        hair_spp_off, hair_spp_on, ref_hair = [1, 4, 16], [1, 4], 64
+    else:
+        sizes = [int(s) for s in args.sizes.split(",") if s]
+        res = [int(r) for r in args.res.split(",") if r]
+        spps, ref_spp = [int(s) for s in args.spp.split(",")], args.ref_spp
+        hair = None if args.hair == "0" else tuple(int(v) for v in args.hair.split("x"))
+        hair_res, step_n, step_res = 256, args.step_size, 256
+        hair_spp_off, hair_spp_on, ref_hair = [1, 4, 16], [1, 4], 256
+
+    print(f"variant {mi.variant()}; times in seconds (first call compiles; warm = median of "
+          f"repeats); RMSE against gaussian_splat at {ref_spp} spp")
+    print("\n1. surface scene: ours vs volprim_rf_basic")
+    print(f"{'N':>8} {'res':>5} {'spp':>4} {'method':<26} {'first':>8} {'warm':>8} {'RMSE':>9} "
+          f"{'mean':>7} {'ref':>7} {'load':>7}")
+    rows = bench_surface(sizes, res, spps, ref_spp, args.mesh)
+    print("\n   speed-up (volprim ellipsoids warm / ours warm) and error ratio (theirs / ours)")
+    for r in rows:
+        if r["method"] != "gaussian_splat":
+            continue
+        vp = [v for v in rows if v["method"] == "volprim (ellipsoids)" and
+              (v["n"], v["res"], v["spp"]) == (r["n"], r["res"], r["spp"])]
+        if vp:
+            print(f"   N={r['n']:>8} {r['res']}² {r['spp']} spp: speed-up {vp[0]['warm'] / r['warm']:5.2f}x,"
+                  f" RMSE ratio {vp[0]['rmse'] / max(r['rmse'], 1e-12):6.2f}")
+
+    hair_rows = []
+    if hair:
+        print(f"\n2. thin hair, {hair[0]} strands x {hair[1]} segments, thin axes 1e-4 m, camera "
+              f"0.6 m, {hair_res}²; reference: unfiltered at {ref_hair} spp")
+        print(f"{'filter':>6} {'scale':>5} {'spp':>4} {'first':>8} {'warm':>8} {'RMSE':>9} "
+              f"{'relRMSE':>7} {'coverage':>8}")
+        hair_rows, n_hair = bench_hair(*hair, hair_res, hair_spp_off, hair_spp_on, ref_hair,
+                                       [0.3, 0.5])
+        off16 = [r for r in hair_rows if r["filter"] == "off" and r["spp"] == 16]
+        if off16:
+            target = off16[0]
+            ok = [r for r in hair_rows if r["filter"] == "on" and r["rmse"] <= target["rmse"]]
+            best = min(ok, key=lambda r: r["warm"]) if ok else None
+            if best:
+                print(f"   filtered {best['spp']} spp (scale {best['scale']}) reaches RMSE "
+                      f"{best['rmse']:.4f} <= {target['rmse']:.4f} (unfiltered 16 spp) in "
+                      f"{best['warm']:.3f} s = {best['warm'] / target['warm']:.3f} of its time "
+                      f"{target['warm']:.3f} s")
+            else:
+                print("   no filtered setting reached the unfiltered 16 spp error")
+
+    if step_n:
+        print(f"\n3. forward + backward per step, N={step_n}, {step_res}², 1 spp")
+        tf, ts = bench_step(step_n, step_res, 1)
+        print(f"   forward : first {tf.first:.3f}  warm {tf.warm:.3f}")
+        print(f"   fwd+bwd : first {ts.first:.3f}  warm {ts.warm:.3f}  "
+              f"(backward ≈ {ts.warm - tf.warm:.3f} = {(ts.warm - tf.warm) / tf.warm:.2f}x forward)")
+
+    if args.plot:
+        plot(rows, hair_rows, args.plot)
+    return 0
+
+
+def plot(rows, hair_rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for method, marker in (("gaussian_splat", "o"), ("volprim (ellipsoids)", "s"),
+                           ("volprim (ellipsoidsmesh)", "^")):
+        sel = [r for r in rows if r["method"] == method]
+        if sel:
+            axes[0].scatter([r["warm"] for r in sel], [r["rmse"] for r in sel], marker=marker,
+                            label=method)
+            for r in sel:
+                axes[0].annotate(f"{r['n'] // 1000}k {r['res']} {r['spp']}", (r["warm"], r["rmse"]),
+                                 fontsize=6)
+    axes[0].set(xscale="log", yscale="log", xlabel="time per frame [s]", ylabel="RMSE",
+                title="surface scene")
+    axes[0].legend(fontsize=8)
+    for key, marker in (("off", "o"), ("on", "s")):
+        sel = [r for r in hair_rows if r["filter"] == key]
+        if sel:
+            axes[1].plot([r["warm"] for r in sel], [r["rmse"] for r in sel], marker=marker,
+                         label=f"filter {key}")
+    axes[1].set(xscale="log", yscale="log", xlabel="time per frame [s]", ylabel="RMSE",
+                title="thin hair")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print(f"plot saved to {path}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
