@@ -55,6 +55,7 @@ def bench(strand_counts, spps, ref_spp, res, samplers=("independent", "ldsampler
 
     from physhead_mi.data import synthetic as S
     from physhead_mi.data.cameras import camera_to_sensor
+    from physhead_mi.eval.metrics import psnr, rmse
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -72,16 +73,16 @@ def bench(strand_counts, spps, ref_spp, res, samplers=("independent", "ldsampler
                     sensor = camera_to_sensor(cam, spp=spp, sampler=sampler)
                     _render(scenes[0], sensor, spp, seed=2)  # warm: each sampler/spp compiles once
                     img, dt = _render(scenes[0], sensor, spp, seed=1)
-                    rmse = float(np.sqrt(np.mean((img - ref) ** 2)))
-                    rows.append(dict(strands=m, sampler=sampler, spp=spp, time=dt, rmse=rmse,
-                                     psnr=float(20 * np.log10(max(ref.max(), 1e-6) / max(rmse, 1e-12))),
+                    rows.append(dict(strands=m, sampler=sampler, spp=spp, time=dt, rmse=rmse(img, ref),
+                                     psnr=psnr(img, ref, data_range=float(ref.max())),
                                      first=first, ref_time=t_ref, bald_time=t_bald,
                                      mask_time=t_mask, ref_spp=ref_spp))
     return rows
 
 
 def print_table(rows, res):
-    print(f"\nper view, {res}x{res}; RMSE (linear RGB) against the same scene at {rows[0]['ref_spp']} spp")
+    print(f"\nper view, {res}x{res}; RMSE (linear RGB) against the same scene at {rows[0]['ref_spp']} spp "
+          f"(independent sampler); PSNR with the reference's maximum as peak")
     print(f"{'strands':>8} {'sampler':>12} {'spp':>5} {'time s':>8} {'RMSE':>9} {'PSNR dB':>8}")
     for r in rows:
         print(f"{r['strands']:>8} {r['sampler']:>12} {r['spp']:>5} {r['time']:>8.3f} {r['rmse']:>9.5f} {r['psnr']:>8.2f}")

@@ -131,3 +131,21 @@ def test07_mitsuba_bitmap_row_is_texcoord_t():
     si.uv = mi.Point2f(mi.Float([12.5 / 16, 2.5 / 16]), mi.Float([2.5 / 16, 12.5 / 16]))
     val = np.array(tex.eval(si))
     assert val[0, 0] == pytest.approx(1.0) and val[1, 0] == pytest.approx(0.0)
+
+
+def test08_metrics_against_numpy_formulas(rng):
+    from physhead_mi.eval.metrics import psnr, rmse
+
+    a = rng.random((16, 12, 3))
+    b = np.clip(a + rng.normal(0, 0.05, a.shape), 0, 1)
+    ref = np.sqrt(np.mean((a - b) ** 2))
+    assert rmse(a, b) == pytest.approx(ref, rel=1e-12)
+    assert psnr(a, b) == pytest.approx(10 * np.log10(1 / ref ** 2), rel=1e-9)
+    w = np.zeros((16, 12))
+    w[:8] = 1.0  # top half only
+    assert rmse(a, b, w) == pytest.approx(np.sqrt(np.mean((a[:8] - b[:8]) ** 2)), rel=1e-12)
+    assert psnr(a, a, mask=w) == float("inf")
+    with pytest.raises(ValueError, match="mask is empty"):
+        rmse(a, b, np.zeros((16, 12)))
+    with pytest.raises(ValueError, match="differ in shape"):
+        rmse(a, b[:, :5])
