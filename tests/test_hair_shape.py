@@ -68,6 +68,8 @@ def test02_transform_count_and_errors(curtain_file):
         _load(curtain_file, frame="frenet")
     with pytest.raises(Exception, match="'filename' is required"):
         mi.load_dict({"type": "strand_hair"})
+    with pytest.raises(Exception, match="nope.npz: no such strand file"):
+        _load(curtain_file.parent / "nope.npz")
     assert PluginParameterError  # the error type the messages above come from
 
 
