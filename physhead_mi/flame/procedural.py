@@ -146,11 +146,11 @@ def feature_offsets(p: np.ndarray) -> dict[str, np.ndarray]:
     ez = np.array([0.0, 0.0, 1.0])
     out = {}
     # nose: a ridge that grows from the bridge to the tip, then the base and the wings
-    ridge_t = smoothstep(0.04, -0.006, y)
-    ridge = (0.005 + 0.022 * ridge_t) * smoothstep(-0.022, -0.008, y)
-    sig_x = 0.006 + 0.005 * ridge_t
+    ridge_t = smoothstep(0.042, -0.006, y)
+    ridge = (0.006 + 0.026 * ridge_t ** 1.3) * smoothstep(-0.021, -0.009, y)
+    sig_x = 0.0062 + 0.0055 * ridge_t
     nose = ridge * np.exp(-0.5 * (x / sig_x) ** 2) * smoothstep(0.045, 0.032, y)
-    wings = 0.006 * _mirror(lambda q: gauss(q, [0.015, -0.012, 0], [0.006, 0.006, np.inf]), p)
+    wings = 0.008 * _mirror(lambda q: gauss(q, [0.015, -0.013, 0], [0.0055, 0.0055, np.inf]), p)
     out["nose"] = (nose + wings)[:, None] * front[:, None] * ez
     out["brows"] = (0.006 * _mirror(lambda q: gauss(q, [0.034, 0.047, 0], [0.022, 0.006, np.inf]), p)
                     )[:, None] * front[:, None] * ez
