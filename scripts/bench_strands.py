@@ -8,7 +8,7 @@ its peer, the float64 NumPy rebuild (:func:`strand_geometry_numpy`). The error c
 the Dr.Jit float32 result with the NumPy one (means in metres, rotations as max |ΔR| entry).
 
     python scripts/bench_strands.py [--quick] [--sizes 10000 60000] [--frame rmf] [--plot out.png]
-                                    [--cold-cache]
+                                    [--cold-cache] [--sweep-points [4 8 16 32 64]]
 """
 
 from __future__ import annotations
@@ -112,6 +112,48 @@ def print_table(rows: list[dict]) -> None:
         print(" ".join(fmt.format(r[name]) for name, fmt in COLUMNS))
 
 
+def points_sweep(m: int, counts, frame: str, frames: int, folder: Path) -> list[dict]:
+    """Accuracy knob: points per strand. Shape error = distance between the strand rebuilt from n
+    points and the strand itself (both sampled at 200 equal arc lengths), against rebuild time."""
+    import drjit as dr
+
+    from physhead_mi.gaussians.strands import owned_float, strand_geometry
+    from physhead_mi.hair.clean import clean_strands
+    from physhead_mi.hair.io import read_strands
+    from physhead_mi.hair.resample import resample_arclength
+
+    path = folder / f"sweep_{m}.data"
+    synthetic_usc(path, m)
+    clean, _ = clean_strands(read_strands(path))
+    truth = clean.resampled(200).dense().astype(np.float64)
+    rows = []
+    for n in counts:
+        coarse = resample_arclength(truth, n)
+        err = np.linalg.norm(resample_arclength(coarse, 200) - truth, axis=2)
+        flat = owned_float(coarse.astype(np.float32).reshape(-1))
+        strand_geometry(flat, len(coarse), n, frame)
+        dr.sync_thread()
+        times = []
+        for _ in range(frames):
+            t0 = time.perf_counter()
+            strand_geometry(flat, len(coarse), n, frame)
+            dr.sync_thread()
+            times.append((time.perf_counter() - t0) * 1e3)
+        rows.append({"points": n, "strands": len(coarse), "gaussians": len(coarse) * (n - 1),
+                     "err_max_mm": 1e3 * err.max(), "err_mean_mm": 1e3 * err.mean(),
+                     "warm": float(np.median(times))})
+    return rows
+
+
+def print_sweep(rows: list[dict]) -> None:
+    print(f"\npoints per strand ({rows[0]['strands']} strands): shape error of the resampled "
+          "strand vs rebuild time")
+    print(f"{'points':>7} {'gaussians':>10} {'err_max_mm':>11} {'err_mean_mm':>12} {'warm_ms':>8}")
+    for r in rows:
+        print(f"{r['points']:>7d} {r['gaussians']:>10d} {r['err_max_mm']:>11.3f} "
+              f"{r['err_mean_mm']:>12.4f} {r['warm']:>8.2f}")
+
+
 def plot(rows: list[dict], path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -140,6 +182,8 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="small sizes, a few seconds")
     p.add_argument("--variant", default=None, help="llvm_ad_rgb (default) or cuda_ad_rgb")
     p.add_argument("--plot", default=None, help="save a plot (PNG)")
+    p.add_argument("--sweep-points", type=int, nargs="*", default=None,
+                   help="also sweep points per strand (default 4 8 16 32 64) on the first size")
     p.add_argument("--cold-cache", action="store_true",
                    help="use an empty Dr.Jit kernel cache, so 'first' includes compiling")
     args = p.parse_args(argv)
@@ -157,11 +201,16 @@ def main(argv=None) -> int:
     import mitsuba as mi
     print(f"variant {mi.variant()}, {dr.thread_count()} threads, {args.points} points/strand, "
           f"frame={args.frame}")
-    rows = []
+    rows, sweep = [], None
     with tempfile.TemporaryDirectory() as tmp:
         for m in sizes:
             rows.append(run_size(m, args.points, args.frame, frames, Path(tmp)))
+        if args.sweep_points is not None:
+            counts = args.sweep_points or [4, 8, 16, 32, 64]
+            sweep = points_sweep(sizes[0], counts, args.frame, frames, Path(tmp))
     print_table(rows)
+    if sweep is not None:
+        print_sweep(sweep)
     if args.plot:
         plot(rows, args.plot)
     return 0
