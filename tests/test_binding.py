@@ -184,7 +184,8 @@ def test06_densify_and_prune_keep_bindings(model, rng):
 
 
 def test07_into_a_gaussians_shape_differentiably(model):
-    """The bound set goes into the project's ``gaussians`` shape; gradients reach FLAME."""
+    """The bound set goes into the project's ``gaussians`` shape and Mitsuba's ``ellipsoids``;
+    gradients reach FLAME's expression through either."""
     from physhead_mi.gaussians.shape import make_gaussian_shape
 
     b = init_per_triangle(len(model.f), color=(0.8, 0.6, 0.5), opacity=0.5)
@@ -213,3 +214,15 @@ def test07_into_a_gaussians_shape_differentiably(model):
 
     fd = (loss_np(1e-3) - loss_np(-1e-3)) / 2e-3
     assert abs(fd) > 1e-2 and grad == pytest.approx(fd, rel=2e-3)
+
+    # the same data drives Mitsuba's own `ellipsoids` shape (its layout, its `data` parameter)
+    ell = mi.load_dict({"type": "ellipsoids", "id": "e",
+                        "data": mi.TensorXf(np.array(params["data"]).reshape(b.count, 10))})
+    eparams = mi.traverse(ell)
+    expr = mi.Float(np.zeros(10, np.float32))
+    dr.enable_grad(expr)
+    g = bound_gaussians(b, flame_vertices(model, FlameParams(expr=expr)), model.f, table=table)
+    eparams["data"] = ellipsoid_data(g)
+    eparams.update()
+    dr.backward(dr.sum(eparams["data"] * mi.Float(weights)))
+    assert dr.grad(expr).numpy()[0] == pytest.approx(fd, rel=2e-3)
