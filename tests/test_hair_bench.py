@@ -17,6 +17,6 @@ def test01_bench_strands_tiny(repo_root, capsys, tmp_path):
     assert (tmp_path / "b.png").stat().st_size > 1000
     lines = out.splitlines()
     head = next(i for i, x in enumerate(lines) if x.split()[:2] == ["points", "gaussians"])
-    sweep = [line.split() for line in lines[head + 1:] if line.strip()]
+    sweep = [line.split() for line in lines[head + 1:] if line.split()[:1] and line.split()[0].isdigit()]
     assert [int(r[0]) for r in sweep] == [4, 16]
     assert float(sweep[1][2]) < 0.5 * float(sweep[0][2])         # more points, less shape error
