@@ -69,6 +69,10 @@ def test03_update_reposes():
     params["expression"] = mi.Float(np.zeros(3, np.float32))
     with pytest.raises(Exception, match="must keep 10 values"):
         params.update()
+    params["expression"] = mi.Float(np.zeros(10, np.float32))
+    params["jaw_pose"] = mi.Float(0.1, np.nan, 0.0)
+    with pytest.raises(Exception, match="'jaw_pose' contains NaN or inf"):
+        params.update()
 
 
 def _interior_mask(scene, res):

@@ -223,6 +223,8 @@ class FlameShape(mi.Mesh):
                 if dr.width(self.params[k]) != sizes[k]:
                     raise PluginParameterError(f"{PLUGIN_NAME} {self.id()!r}: '{k}' must keep "
                                                f"{sizes[k]} values (got {dr.width(self.params[k])})")
+                if not np.all(np.isfinite(dr.detach(self.params[k]).numpy())):
+                    raise PluginParameterError(f"{PLUGIN_NAME} {self.id()!r}: '{k}' contains NaN or inf")
             self._pose()
         super().parameters_changed([k for k in keys if k not in self.params])
 
