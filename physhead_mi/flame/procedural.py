@@ -1,12 +1,12 @@
 """The bundled FLAME-compatible head: procedural, deterministic, our own code only.
 
-No licensed data is used anywhere: the surface is an ellipsoidal skull blended into a neck tube,
+No licensed data is used anywhere: the surface is a superquadric skull blended into a neck tube,
 shaped by smooth analytic features (nose, brows, eye sockets, cheeks, lips, chin, ears), with two
 eyeball spheres, a mouth slit that opens with the jaw, and the FLAME joint tree
 (0 global, 1 neck, 2 jaw, 3 eye_left, 4 eye_right). The frame is FLAME's: metres, y up, the face
 looks along +z, the subject's left is +x.
 
-Vertex layout (``V`` ≈ 5.2k):
+Vertex layout (``V`` = 5460):
 
 - ``[0]`` the top pole, then ``N_ROWS × N_COLS`` skin rings from the crown down to the open neck
   bottom (ring ``i``, column ``j`` at ``1 + i·N_COLS + j``; column ``N_COLS/2`` faces +z);
