@@ -74,7 +74,7 @@ def test03_gaussians_follow_the_deformation(model):
         assert err.max() < 2e-4 and np.median(err) < 2e-6
 
 
-def test04_drjit_matches_reference(model, rng):
+def test04_drjit_matches_reference(model, rng, variant):
     b = _random_binding(len(model.f), rng, per_face=2)
     p = FlameParams(expr=rng.normal(size=10), jaw_pose=[0.2, 0, 0], neck_pose=[0.1, 0.3, 0])
     ref = bound_gaussians_numpy(b, flame_vertices_numpy(model, p), model.f)

@@ -184,7 +184,7 @@ def test11_params_validation_and_npz(model, tmp_path):
 
 # ------------------------------------------------------------------ Dr.Jit LBS
 
-def test12_drjit_matches_reference(model, rng):
+def test12_drjit_matches_reference(model, rng, variant):
     import mitsuba as mi  # noqa: F401
     from physhead_mi.flame.lbs import flame_vertices
 
