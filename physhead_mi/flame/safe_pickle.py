@@ -85,6 +85,8 @@ _SPARSE_NAMES = ("csc_matrix", "csr_matrix", "csc_array", "csr_array")
 
 
 def _allowed_globals() -> dict[tuple[str, str], Any]:
+    """The globals a model file may name. Python callables are fresh wrappers per load, so a
+    file that BUILDs attributes onto one (legal pickle opcodes) cannot affect later loads."""
     _reconstruct, scalar = _numpy_reconstruct()
     out = {}
     for mod in ("numpy.core.multiarray", "numpy._core.multiarray"):
@@ -93,9 +95,10 @@ def _allowed_globals() -> dict[tuple[str, str], Any]:
     for mod in ("numpy", "numpy.core.numeric"):
         out[(mod, "ndarray")] = np.ndarray
         out[(mod, "dtype")] = np.dtype
-    out[("_codecs", "encode")] = _codecs_encode
+    out[("_codecs", "encode")] = lambda *args: _codecs_encode(*args)
+    reconstructor = lambda *args: _safe_reconstructor(*args)  # noqa: E731
     for mod in ("copy_reg", "copyreg"):
-        out[(mod, "_reconstructor")] = _safe_reconstructor
+        out[(mod, "_reconstructor")] = reconstructor
     for mod in ("__builtin__", "builtins"):
         out[(mod, "object")] = object
         out[(mod, "set")] = set
