@@ -1,0 +1,309 @@
+"""Benchmark of the strand simulator: ms per frame, cost per effect, propagation, error vs cost.
+
+    python scripts/bench_sim.py [--quick] [--plot FILE.png] [--variant llvm_ad_rgb]
+
+Prints, in one run:
+1. ms per frame (first call = tracing + compiling, then the warm median) for 100 / 300 / 1000
+   guides and all strands (10k, 60k × 16), full effect set, with the NumPy float64 peer running
+   the same step (and Numba / Warp when installed: neither is required);
+2. the cost of each effect (the step with only stretch, plus one effect at a time);
+3. propagation 300 guides → 60k × 16 (Dr.Jit frozen vs NumPy einsum), and guides + propagation +
+   strand-Gaussian rebuild per frame;
+4. error against cost: substeps × iterations against a NumPy float64 reference with 64 substeps
+   × 16 iterations;
+5. propagation error: guides + propagation against simulating every strand.
+Each target of issue 4 is reported as met / not met. Timings on a shared machine are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+FULL = ("gravity", "stretch", "bending", "shape", "damping", "drag", "wind", "collision", "body")
+
+
+def _effects(names):
+    from physhead_mi.sim import scene as S
+
+    cls = {"gravity": S.GravityConfig, "stretch": S.StretchConfig, "bending": S.BendingConfig,
+           "shape": S.ShapeConfig, "damping": S.DampingConfig, "drag": S.DragConfig, "wind": S.WindConfig,
+           "collision": S.CollisionConfig, "body": S.BodyConfig}
+    return {n: cls[n]() for n in names}
+
+
+def _setup(count, quick):
+    """Bundled head, its SDF collider and a procedural groom of ``count`` strands × 16."""
+    from physhead_mi.hair.groom import GroomConfig, generate_groom
+    from physhead_mi.sim.colliders import build_colliders
+    from physhead_mi.sim.head import load_head
+    from physhead_mi.sim.scene import ColliderSpec, HeadConfig
+
+    head = load_head(HeadConfig())
+    col = build_colliders([ColliderSpec(type="sdf", resolution=64)], head)
+    dense = generate_groom(head, GroomConfig(count=count, points=16, length=0.15), seed=0)
+    return head, col, dense
+
+
+def _motion():
+    from physhead_mi.sim.head import head_motion
+    from physhead_mi.sim.model import Control
+    from physhead_mi.sim.run import wind_velocity
+    from physhead_mi.sim.scene import MotionConfig, WindConfig
+
+    motion = head_motion(MotionConfig(type="shake", amplitude=30, frequency=1.0))
+    wind = WindConfig()
+
+    def control(f, dt=1 / 24):
+        (R0, t0), (R1, t1) = motion(f * dt), motion((f + 1) * dt)
+        return Control(R0, t0, R1, t1, wind_velocity(wind, f * dt), wind_velocity(wind, (f + 1) * dt), f * dt)
+
+    return control
+
+
+def time_solver(model, names, col, frames, backend="drjit", substeps=4, iterations=4):
+    """(first ms, warm median ms, final positions) of ``frames`` frames."""
+    from physhead_mi.sim.scene import SolverConfig
+    from physhead_mi.sim.solver import SolverStrandXPBD
+
+    solver = SolverStrandXPBD(model, _effects(names), SolverConfig(substeps=substeps, iterations=iterations),
+                              col, backend=backend)
+    control = _motion()
+    st, spare = solver.state(), solver.state()
+    ts = []
+    for f in range(frames):
+        c = control(f)
+        t = time.perf_counter()
+        st, spare = solver.step(st, spare, c, 1 / 24), st
+        solver.sync(st)
+        ts.append((time.perf_counter() - t) * 1e3)
+    warm = ts[2:] if len(ts) > 3 else ts[1:]
+    return ts[0], float(np.median(warm)), st.positions()
+
+
+def _numba_step():
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return None
+    return "installed (no Numba port of the full step yet)"
+
+
+def section_sizes(args, out):
+    from physhead_mi.sim.guides import select_guides
+    from physhead_mi.sim.model import build_model
+
+    sizes = [100, 300, 1000] if args.quick else [100, 300, 1000, 10000, 60000]
+    head, col, dense = _setup(3000 if args.quick else 60000, args.quick)
+    print("\n## 1. ms per frame, full effect set (4 substeps × 4 iterations, SDF head, shake + wind)")
+    print("(first = trace + compile; Dr.Jit's kernel cache can make later sizes' first calls cheap)")
+    print(f"{'strands':>8} {'kind':>7} | {'Dr.Jit first':>12} {'Dr.Jit warm':>11} | {'NumPy':>9} | ratio NumPy/Dr.Jit | peers")
+    rows = {}
+    for m in sizes:
+        if m < len(dense):
+            _, guides = select_guides(dense, m)
+            kind = "guides"
+        else:
+            guides, kind = dense, "all"
+        model = build_model(guides)
+        first, warm, _ = time_solver(model, FULL, col, 8 if m >= 10000 else 16)
+        np_frames = 2 if m >= 10000 else 4
+        _, np_ms, _ = time_solver(model, FULL, col, np_frames, backend="numpy")
+        rows[m] = warm
+        print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms | {np_ms:>7.1f}ms | {np_ms / warm:>8.1f}× | "
+              f"numba: {_numba_step() or 'not installed'}; warp: {'installed' if _has('warp') else 'not installed'}")
+    out["sizes"] = rows
+    return head, col, dense
+
+
+def _has(mod):
+    try:
+        __import__(mod)
+        return True
+    except ImportError:
+        return False
+
+
+def section_effects(args, col, dense, out):
+    from physhead_mi.sim.guides import select_guides
+    from physhead_mi.sim.model import build_model
+
+    print("\n## 2. cost per effect (warm ms per frame; stretch alone, then + one effect; full set; full − one)")
+    counts = [300] if args.quick else [300, 10000]
+    for m in counts:
+        _, guides = select_guides(dense, min(m, len(dense)))
+        model = build_model(guides)
+        base = time_solver(model, ("stretch",), col, 10)[1]
+        line = [f"stretch {base:.2f}"]
+        for e in FULL:
+            if e == "stretch":
+                continue
+            ms = time_solver(model, ("stretch", e), col, 10)[1]
+            line.append(f"+{e} {ms - base:+.2f}")
+        full = time_solver(model, FULL, col, 10)[1]
+        print(f"{m:>6} strands: " + ", ".join(line) + f"; full {full:.2f}")
+        if not args.quick:
+            drop = []
+            for e in FULL:
+                ms = time_solver(model, tuple(x for x in FULL if x != e), col, 10)[1]
+                drop.append(f"−{e} {ms - full:+.2f}")
+            print(f"{'':>15}" + ", ".join(drop))
+
+
+def section_propagation(args, dense, out):
+    import drjit as dr
+    import mitsuba as mi
+
+    from physhead_mi.sim.guides import Propagator, propagate_numpy, select_guides
+
+    print("\n## 3. propagation 300 guides → dense × 16 (k = 10), + strand Gaussians rebuild")
+    idx, guides = select_guides(dense, 300)
+    prop = Propagator(guides, dense, k=10)
+    gx = [mi.Vector3f(np.ascontiguousarray(guides[:, j].T, np.float32)) for j in range(16)]
+    dr.make_opaque(gx)
+    ts = []
+    for _ in range(12):
+        t = time.perf_counter()
+        flat = prop(gx)
+        dr.eval(flat)
+        dr.sync_thread()
+        ts.append((time.perf_counter() - t) * 1e3)
+    t = time.perf_counter()
+    propagate_numpy(guides, guides, dense, prop.index, prop.weight)
+    np_ms = (time.perf_counter() - t) * 1e3
+    warm = float(np.median(ts[3:]))
+    print(f"dense {len(dense)} × 16: Dr.Jit first {ts[0]:.0f} ms, warm {warm:.2f} ms; NumPy {np_ms:.1f} ms "
+          f"(ratio {np_ms / warm:.1f}×); memory bound ≈ {len(dense) * 16 * 3 * 4 * 2 / 26e9 * 1e3:.2f} ms")
+    out["prop"] = warm if len(dense) >= 60000 else None
+    out["prop_size"] = (len(dense), warm)
+    rebuild = None
+    try:
+        from physhead_mi.gaussians.strands import strand_geometry
+
+        ts = []
+        for _ in range(8):
+            t = time.perf_counter()
+            g = strand_geometry(flat, len(dense), 16)
+            dr.eval(g)
+            dr.sync_thread()
+            ts.append((time.perf_counter() - t) * 1e3)
+        rebuild = float(np.median(ts[3:]))
+        print(f"strand Gaussian rebuild (physhead_mi.gaussians.strands.strand_geometry): {rebuild:.2f} ms warm")
+    except Exception as e:  # the strands part may not be there
+        print(f"strand Gaussian rebuild not measured: {type(e).__name__}: {e}")
+    out["rebuild"] = rebuild
+
+
+def section_accuracy(args, col, dense, out):
+    from physhead_mi.sim.guides import select_guides
+    from physhead_mi.sim.model import build_model
+
+    print("\n## 4. error against cost (100 guides, 24 frames shake + wind; reference NumPy float64 64 × 16)")
+    _, guides = select_guides(dense, 100)
+    model = build_model(guides)
+    frames = 12 if args.quick else 24
+    _, _, ref = time_solver(model, FULL, col, frames, backend="numpy", substeps=64, iterations=16)
+    grid = [(1, 4), (4, 4), (8, 8), (16, 8)] if args.quick else \
+        [(1, 1), (1, 4), (2, 2), (2, 4), (4, 2), (4, 4), (8, 4), (8, 8), (16, 8), (32, 16)]
+    print(f"{'substeps':>8} {'iters':>5} | {'ms/frame':>8} | {'RMS err (m)':>11} {'max err (m)':>11}")
+    pts = []
+    for S, it in grid:
+        _, ms, x = time_solver(model, FULL, col, frames, substeps=S, iterations=it)
+        err = np.linalg.norm(x - ref, axis=2)
+        rms = float(np.sqrt(np.mean(err ** 2)))
+        pts.append((S, it, ms, rms))
+        print(f"{S:>8} {it:>5} | {ms:>8.2f} | {rms:>11.2e} {err.max():>11.2e}")
+    out["accuracy"] = pts
+
+
+def section_guides_vs_all(args, col, dense, out):
+    from physhead_mi.sim.guides import knn_weights, propagate_numpy, select_guides
+    from physhead_mi.sim.model import build_model
+
+    M = 1000 if args.quick else 3000
+    print(f"\n## 5. propagation error: guides + propagation vs simulating all {M} strands")
+    sub = dense[np.linspace(0, len(dense) - 1, M).astype(int)]
+    frames = 12 if args.quick else 24
+    control = _motion()
+    _, _, full = time_solver(build_model(sub), FULL, col, frames)
+    R, t = control(frames - 1).rotation_end, control(frames - 1).translation_end
+    print(f"{'guides':>6} | {'RMS err (m)':>11} {'max err (m)':>11} | sim ms/frame")
+    for G in (50, 100, 300) if args.quick else (50, 100, 300, 1000):
+        _, guides = select_guides(sub, G)
+        _, ms, x = time_solver(build_model(guides), FULL, col, frames)
+        idx, w = knn_weights(guides[:, 0], sub[:, 0], 10)
+        dense_x = propagate_numpy(guides, x, sub, idx, w, R, t)
+        err = np.linalg.norm(dense_x - full, axis=2)
+        print(f"{G:>6} | {np.sqrt(np.mean(err ** 2)):>11.2e} {err.max():>11.2e} | {ms:.2f}")
+
+
+def report_targets(out):
+    print("\n## targets (issue 4)")
+    s = out.get("sizes", {})
+    prop, rebuild = out.get("prop"), out.get("rebuild")
+
+    def line(name, value, limit, better="≤"):
+        if value is None:
+            print(f"- {name}: not measured")
+            return
+        ok = value <= limit if better == "≤" else value >= limit
+        print(f"- {name}: {value:.2f} ({better} {limit}) → {'met' if ok else 'NOT met'}")
+
+    line("300 guides, full effect set, ms/frame", s.get(300), 1.0)
+    line("propagation to 60k × 16, ms", prop, 8.0)
+    if prop is None and "prop_size" in out:
+        print(f"- propagation measured at {out['prop_size'][0]} × 16 only ({out['prop_size'][1]:.2f} ms, --quick)")
+    if 300 in s and prop is not None:
+        line("guides + propagation + Gaussian rebuild, ms/frame", s[300] + prop + (rebuild or 0.0), 16.0)
+    if 60000 in s:
+        line("all 60k strands, full effect set, frames/s", 1e3 / s[60000], 30.0, "≥")
+    else:
+        print("- all 60k strands: not run (--quick)")
+    print("- fastest of the peers at every size: see the ratio column of section 1 (Numba/Warp not installed here)")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="small sizes (well under a minute of simulation)")
+    p.add_argument("--plot", default=None, help="save the error-vs-cost plot to this PNG")
+    p.add_argument("--variant", default=None, help="Mitsuba variant (default llvm_ad_rgb)")
+    args = p.parse_args(argv)
+    import physhead_mi
+
+    variant = physhead_mi.set_variant(args.variant)
+    print(f"# bench_sim — variant {variant}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    out = {}
+    head, col, dense = section_sizes(args, out)
+    section_effects(args, col, dense, out)
+    section_propagation(args, dense if not args.quick else dense, out)
+    section_accuracy(args, col, dense, out)
+    section_guides_vs_all(args, col, dense, out)
+    report_targets(out)
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        pts = out["accuracy"]
+        fig, ax = plt.subplots(figsize=(5, 4))
+        ax.loglog([q[2] for q in pts], [q[3] for q in pts], "o-")
+        for S, it, ms, e in pts:
+            ax.annotate(f"{S}×{it}", (ms, e), fontsize=7)
+        ax.set_xlabel("ms per frame (100 guides, Dr.Jit)")
+        ax.set_ylabel("RMS position error (m) vs 64×16 reference")
+        ax.set_title("strand simulator: error against cost")
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=120)
+        print(f"plot saved to {args.plot}")
+
+
+if __name__ == "__main__":
+    main()
