@@ -4,8 +4,9 @@ transform (local → world Gaussians) against its NumPy reference.
 Tables (one run, same machine):
 
 1. LBS forward and forward+backward (reverse mode, gradients on shape, expression and all
-   poses) for the bundled head (~5k vertices) and its 4× subdivision (~22k vertices);
-   the error column is the max vertex distance to the float64 reference;
+   poses) for the bundled head (~5k vertices; all 300+100 components, and 100+50) and its 4×
+   subdivision (~22k vertices); the error column is the max vertex distance (m) to the float64
+   reference. The blend-shape product dominates: time follows the component count K;
 2. binding transform for 10k / 100k Gaussians (bound to the subdivided head's triangles,
    several per triangle), forward and forward+backward; error = max |Δ mean| to the reference.
 
@@ -30,6 +31,7 @@ import numpy as np
 class Row:
     task: str
     size: int
+    components: int   # shape + expression components (LBS); 0 for the binding
     method: str
     first_ms: float
     warm_ms: float
@@ -78,7 +80,8 @@ def bench_lbs(model, repeats, rng) -> list[Row]:
 
     p = _random_params(model, rng)
     ref, t_first, t_warm = timed(lambda: flame_vertices_numpy(model, p), repeats)
-    rows = [Row("LBS fwd", model.n_vertices, "NumPy f64 (reference)", t_first, t_warm, 0.0)]
+    K = model.n_shape + model.n_expr
+    rows = [Row("LBS fwd", model.n_vertices, K, "NumPy f64 (reference)", t_first, t_warm, 0.0)]
 
     def fwd():
         v = flame_vertices(model, p)
@@ -87,7 +90,7 @@ def bench_lbs(model, repeats, rng) -> list[Row]:
         return v
 
     v, t_first, t_warm = timed(fwd, repeats)
-    rows.append(Row("LBS fwd", model.n_vertices, "Dr.Jit", t_first, t_warm,
+    rows.append(Row("LBS fwd", model.n_vertices, K, "Dr.Jit", t_first, t_warm,
                     float(np.abs(v.numpy() - ref).max())))
     w = mi.TensorXf(rng.normal(size=(model.n_vertices, 3)).astype(np.float32))
 
@@ -101,7 +104,7 @@ def bench_lbs(model, repeats, rng) -> list[Row]:
         return g
 
     _, t_first, t_warm = timed(fwd_bwd, repeats)
-    rows.append(Row("LBS fwd+bwd", model.n_vertices, "Dr.Jit", t_first, t_warm, float("nan")))
+    rows.append(Row("LBS fwd+bwd", model.n_vertices, K, "Dr.Jit", t_first, t_warm, float("nan")))
     return rows
 
 
@@ -120,7 +123,7 @@ def bench_binding(model, n_gaussians, repeats, rng) -> list[Row]:
                         sh=np.zeros((n_gaussians, 1, 3)))
     verts = flame_vertices_numpy(model, FlameParams(jaw_pose=[0.2, 0, 0]))
     ref, t_first, t_warm = timed(lambda: bound_gaussians_numpy(b, verts, model.f), repeats)
-    rows = [Row("binding fwd", n_gaussians, "NumPy f64 (reference)", t_first, t_warm, 0.0)]
+    rows = [Row("binding fwd", n_gaussians, 0, "NumPy f64 (reference)", t_first, t_warm, 0.0)]
     bd = b.to_drjit()
     table = binding_table(model.f, b)
     vd = mi.TensorXf(verts.astype(np.float32))
@@ -132,7 +135,7 @@ def bench_binding(model, n_gaussians, repeats, rng) -> list[Row]:
         return g
 
     g, t_first, t_warm = timed(fwd, repeats)
-    rows.append(Row("binding fwd", n_gaussians, "Dr.Jit", t_first, t_warm,
+    rows.append(Row("binding fwd", n_gaussians, 0, "Dr.Jit", t_first, t_warm,
                     float(np.abs(g.means.numpy() - ref.means).max())))
     wm = mi.TensorXf(rng.normal(size=(n_gaussians, 3)).astype(np.float32))
 
@@ -148,19 +151,21 @@ def bench_binding(model, n_gaussians, repeats, rng) -> list[Row]:
         dr.sync_thread()
 
     _, t_first, t_warm = timed(fwd_bwd, repeats)
-    rows.append(Row("binding fwd+bwd", n_gaussians, "Dr.Jit", t_first, t_warm, float("nan")))
+    rows.append(Row("binding fwd+bwd", n_gaussians, 0, "Dr.Jit", t_first, t_warm, float("nan")))
     return rows
 
 
 def print_table(rows: list[Row]) -> None:
-    print(f"{'task':<16} {'size':>7} {'method':<22} {'first ms':>9} {'warm ms':>9} {'vs NumPy':>9} {'max error':>10}")
+    print(f"{'task':<16} {'size':>7} {'K':>4} {'method':<22} {'first ms':>9} {'warm ms':>9} {'vs NumPy':>9} "
+          f"{'max error':>10}")
     # the NumPy reference has no backward pass: the ratio compares like with like (fwd only)
-    ref = {(r.task, r.size): r.warm_ms for r in rows if r.method.startswith("NumPy")}
+    ref = {(r.task, r.size, r.components): r.warm_ms for r in rows if r.method.startswith("NumPy")}
     for r in rows:
-        peer = ref.get((r.task, r.size))
+        peer = ref.get((r.task, r.size, r.components))
         ratio = "" if r.method.startswith("NumPy") or peer is None else f"{peer / r.warm_ms:8.1f}x"
         err = "" if np.isnan(r.error) else f"{r.error:10.2e}"
-        print(f"{r.task:<16} {r.size:>7} {r.method:<22} {r.first_ms:9.1f} {r.warm_ms:9.2f} {ratio:>9} {err}")
+        k = str(r.components) if r.components else "-"
+        print(f"{r.task:<16} {r.size:>7} {k:>4} {r.method:<22} {r.first_ms:9.1f} {r.warm_ms:9.2f} {ratio:>9} {err}")
 
 
 def plot(rows: list[Row], path: str) -> None:
@@ -173,7 +178,8 @@ def plot(rows: list[Row], path: str) -> None:
     for ax, kind in zip(axes, ("LBS", "binding")):
         for task in sorted({r.task for r in rows if r.task.startswith(kind)}):
             for method in sorted({r.method for r in rows if r.task == task}):
-                sel = [r for r in rows if r.task == task and r.method == method]
+                sel = [r for r in rows if r.task == task and r.method == method
+                       and r.components in (0, max(q.components for q in rows))]
                 ax.loglog([r.size for r in sel], [r.warm_ms for r in sel], "o-", label=f"{task}, {method}")
         ax.set_xlabel("vertices" if kind == "LBS" else "Gaussians")
         ax.set_ylabel("warm time [ms]")
@@ -200,7 +206,7 @@ def main(argv=None) -> int:
 
     rng = np.random.default_rng(0)
     base = load_flame()
-    models = [base] if args.quick else [base, subdivide_model(base)]
+    models = [base] if args.quick else [base, load_flame(n_shape=100, n_expr=50), subdivide_model(base)]
     print(f"variant {variant}; model {base.name}: n_shape={base.n_shape}, n_expr={base.n_expr}")
     rows = []
     for m in models:

@@ -170,7 +170,7 @@ class FlameShape(mi.Mesh):
             raise PluginParameterError(f"{where}: {e}") from None
 
     def _initial_params(self, cfg, where) -> dict:
-        """The parameters as NumPy float arrays of the model's sizes (file, then scene values)."""
+        """The parameters as ``mi.Float`` arrays of the model's sizes (file, then scene values)."""
         m = self.model
         base = FlameParams()
         if cfg["params"]:
