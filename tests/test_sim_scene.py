@@ -133,3 +133,43 @@ def test08_cli_reports_scene_errors(tmp_path, capsys):
     path.write_text(SMALL.replace('<effect type="gravity"/>', '<effect type="magnet"/>'))
     assert main(["simulate", str(path), "--frames", "1", "--out", str(tmp_path / "o")]) == 2
     assert "unknown effect type 'magnet'" in capsys.readouterr().err
+
+
+def test09_flame_parameter_motion_follows_head_transform(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    from physhead_mi.sim.head import head_motion, load_head
+    from physhead_mi.sim.scene import HeadConfig, MotionConfig
+
+    T = 4
+    rot = np.zeros((T, 3))
+    rot[:, 1] = np.linspace(0, 0.6, T)  # yaw, radians
+    trans = np.zeros((T, 3))
+    trans[:, 0] = np.linspace(0, 0.03, T)
+    path = tmp_path / "params.npz"
+    np.savez(path, rotation=rot, translation=trans)
+    head = load_head(HeadConfig())
+    motion = head_motion(MotionConfig(type="flame", filename=str(path)), head, fps=24.0)
+    for f in range(T):
+        R, t = motion(f / 24)
+        assert np.allclose(R, Rotation.from_rotvec(rot[f]).as_matrix(), atol=1e-9)
+    R, t = motion(1.5 / 24)  # between frames 1 and 2: halfway rotation (slerp) and translation
+    assert np.allclose(R, Rotation.from_rotvec(0.5 * (rot[1] + rot[2])).as_matrix(), atol=1e-9)
+    R1, t1 = motion(1 / 24)
+    R2, t2 = motion(2 / 24)
+    assert np.allclose(t, 0.5 * (t1 + t2))
+    assert abs(t2[0] - t1[0]) > 1e-3  # the translation is carried
+
+
+def test10_shipped_scene_on_the_bundled_head(tmp_path):
+    from physhead_mi.sim.run import Simulation
+
+    sc = load_sim_scene(REPO / "scenes" / "sim" / "headshake.xml", strands=80, guides=20)
+    sim = Simulation(sc)
+    assert sim.head.name == "bundled" and sim.colliders.grid is not None
+    stats = [st for _, st in sim.run(4)]
+    dense = next(iter(sim.run(1)))[0]
+    assert dense.shape == (80, 16, 3) and np.isfinite(dense).all()
+    assert max(s.max_stretch for s in stats) <= 0.01
+    assert max(s.max_penetration for s in stats) <= 5e-4
+    assert stats[-1].kinetic_energy > 0

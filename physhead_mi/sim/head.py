@@ -28,6 +28,7 @@ class HeadGeometry:
     name: str = "bundled"
     analytic_sphere: bool = False
     collision_f: np.ndarray | None = None  # faces the collider uses (default: all)
+    flame: object = None                    # the FlameModel (for FLAME-parameter motion)
 
     # the names the colliders use
     @property
@@ -69,6 +70,7 @@ def load_head(config: HeadConfig) -> HeadGeometry:
         scalp = np.asarray(model.scalp_mask, bool)
         name = getattr(model, "name", "bundled")
         regions = getattr(model, "regions", None) or {}
+        flame = model
     else:
         if config.filename:
             raise ValueError(f"head: cannot read {config.filename!r}: physhead_mi.flame.load_flame is not available")
@@ -77,6 +79,7 @@ def load_head(config: HeadConfig) -> HeadGeometry:
         a = bundled_arrays()
         v, f, scalp, name = np.asarray(a["v_template"], float), np.asarray(a["f"]), a["regions"]["scalp"], "bundled"
         regions = a["regions"]
+        flame = None
     # the eyeballs sit in the sockets behind the lids: a collider with them has thin concave
     # gaps whose signed distance flips sign, so collide with the skin only
     eyes = np.zeros(len(v), bool)
@@ -86,7 +89,8 @@ def load_head(config: HeadConfig) -> HeadGeometry:
     collision_f = f[~eyes[f].any(axis=1)] if eyes.any() else None
     lo, hi = v.min(0), v.max(0)
     return HeadGeometry(v_template=v, f=f, scalp_mask=scalp, center=(lo + hi) / 2,
-                        radius=float((hi - lo).max() / 2), name=name, collision_f=collision_f)
+                        radius=float((hi - lo).max() / 2), name=name, collision_f=collision_f,
+                        flame=flame)
 
 
 def _rotation(axis, angle: float) -> np.ndarray:
@@ -96,8 +100,42 @@ def _rotation(axis, angle: float) -> np.ndarray:
     return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
 
 
-def head_motion(config: MotionConfig):
-    """``transform(time) -> (R [3, 3], t [3])`` for the declared motion (rotation about ``pivot``)."""
+def _flame_sequence(config: MotionConfig, head: HeadGeometry | None, fps: float):
+    """Head transforms of a FLAME-parameter sequence (FLAME's head_transform per frame)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from ..flame import FlameParams, head_transform
+
+    if head is None or head.flame is None:
+        raise ValueError("motion type 'flame' needs a FLAME head (<head type=\"flame\"/>)")
+    with np.load(config.filename) as d:
+        T = len(np.atleast_2d(d["rotation"])) if "rotation" in d else 1
+    Rs, ts = [], []
+    for f in range(T):
+        R, t = head_transform(head.flame, FlameParams.from_npz(config.filename, frame=f if T > 1 else None))
+        Rs.append(R)
+        ts.append(t)
+    Rs, ts = np.stack(Rs), np.stack(ts)
+    if not (np.isfinite(Rs).all() and np.isfinite(ts).all()):
+        raise ValueError(f"{config.filename}: FLAME parameters give a non-finite head transform")
+    slerp = Slerp(np.arange(T) / fps, Rotation.from_matrix(Rs)) if T > 1 else None
+
+    def transform(time: float):
+        u = np.clip(time * fps, 0, T - 1)  # held at the ends
+        if slerp is None:
+            return Rs[0], ts[0]
+        i = min(int(u), T - 2)
+        w = u - i
+        return slerp([u / fps]).as_matrix()[0], (1 - w) * ts[i] + w * ts[i + 1]
+
+    return transform
+
+
+def head_motion(config: MotionConfig, head: HeadGeometry | None = None, fps: float = 24.0):
+    """``transform(time) -> (R [3, 3], t [3])`` for the declared motion (rotation about ``pivot``;
+    ``flame``: the skull transform of each frame of a FLAME-parameter file, interpolated)."""
+    if config.type == "flame":
+        return _flame_sequence(config, head, fps)
     pivot = np.asarray(config.pivot, float)
     vel = np.asarray(config.translation, float)
     if config.type in ("turn",) and np.linalg.norm(config.axis) == 0:

@@ -88,13 +88,27 @@ class Simulation:
         self.propagator = None
         if g.type != "all" and backend == "drjit":
             self.propagator = Propagator(self.model.rest, self.dense_rest, g.k, g.power)
-        self.motion = head_motion(scene.motion)
+        self.motion = head_motion(scene.motion, self.head, scene.solver.fps)
         self.dt = 1.0 / scene.solver.fps
         if scene.groom.settle > 0:
-            self.model = settle(self.model, scene, self.colliders, scene.groom.settle)
-            self.solver = SolverStrandXPBD(self.model, scene.effects, scene.solver, self.colliders, backend=backend)
-            if self.propagator is not None:
-                self.propagator = Propagator(self.model.rest, self.dense_rest, g.k, g.power)
+            self._settle(scene.groom.settle, backend)
+
+    def _settle(self, seconds: float, backend: str) -> None:
+        """Settle the guides under gravity, carry the settling to the dense strands (their new rest)."""
+        from .guides import knn_weights, propagate_numpy
+
+        g = self.scene.guides
+        old = self.model.rest
+        self.model = settle(self.model, self.scene, self.colliders, seconds)
+        if g.type == "all":
+            self.dense_rest = self.model.rest
+        else:
+            idx, w = knn_weights(old[:, 0], self.dense_rest[:, 0], g.k, g.power)
+            self.dense_rest = propagate_numpy(old, self.model.rest, self.dense_rest, idx, w)
+        self.solver = SolverStrandXPBD(self.model, self.scene.effects, self.scene.solver, self.colliders,
+                                       backend=backend)
+        if self.propagator is not None:
+            self.propagator = Propagator(self.model.rest, self.dense_rest, g.k, g.power)
 
     def _groom(self) -> np.ndarray:
         spec = self.scene.groom

@@ -188,7 +188,8 @@ HEAD_PARAMS = {"flame": ("filename",), "sphere": ("center", "radius")}
 
 @dataclass
 class MotionConfig:
-    type: str = "still"  # still | shake | nod | turn
+    type: str = "still"  # still | shake | nod | turn | flame
+    filename: str = field(default="", metadata=_p("flame: FLAME-parameter .npz with a time axis (one row per frame)"))
     amplitude: float = field(default=30.0, metadata=_p("degrees (shake/nod)", 0.0, 360.0))
     frequency: float = field(default=1.0, metadata=_p("Hz (shake/nod)", 0.0, 100.0))
     angular_speed: float = field(default=360.0, metadata=_p("degrees/s (turn)", -1e5, 1e5))
@@ -203,6 +204,7 @@ MOTION_PARAMS = {
     "shake": ("amplitude", "frequency", "pivot", "translation"),
     "nod": ("amplitude", "frequency", "pivot", "translation"),
     "turn": ("angular_speed", "stop", "axis", "pivot", "translation"),
+    "flame": ("filename",),
 }
 
 
@@ -514,6 +516,11 @@ def parse_sim_string(text: str, path: str = "<string>", **defines) -> SimScene:
                            f"<groom>, <guides>, <effect type=...> ({', '.join(EFFECTS)}) and values")
     if head.filename and not Path(head.filename).is_absolute():
         head.filename = str(Path(path).parent / head.filename)
+    if motion.type == "flame":
+        if not motion.filename:
+            raise SimSceneError(f"{path}: <motion type=\"flame\"> needs <string name=\"filename\" value=\"...npz\"/>")
+        if not Path(motion.filename).is_absolute():
+            motion.filename = str(Path(path).parent / motion.filename)
     return SimScene(path=path, solver=solver, head=head, motion=motion, groom=groom, guides=guides,
                     effects=effects)
 
