@@ -263,6 +263,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ref-spp", type=int, default=64, help="spp of the converged reference")
     ap.add_argument("--mesh", action="store_true", help="also volprim on ellipsoidsmesh")
     ap.add_argument("--hair", default="5000x15", help="strands x segments ('0' to skip)")
+    ap.add_argument("--hair-ref-spp", type=int, default=256, help="spp of the hair reference")
+    ap.add_argument("--hair-scales", default="0.25,0.5", help="footprint_scale values (pixels)")
     ap.add_argument("--step-size", type=int, default=100000, help="N of the fwd+bwd step (0: skip)")
     ap.add_argument("--plot", default=None, help="save error-vs-time plots to this PNG")
     ap.add_argument("--variant", default=None)
@@ -283,7 +285,7 @@ def main(argv=None) -> int:
         spps, ref_spp = [int(s) for s in args.spp.split(",")], args.ref_spp
         hair = None if args.hair == "0" else tuple(int(v) for v in args.hair.split("x"))
         hair_res, step_n, step_res = 256, args.step_size, 256
-        hair_spp_off, hair_spp_on, ref_hair = [1, 4, 16], [1, 4], 256
+        hair_spp_off, hair_spp_on, ref_hair = [1, 4, 16], [1, 4], args.hair_ref_spp
 
     print(f"variant {mi.variant()}; times in seconds (first call compiles; warm = median of "
           f"repeats); RMSE against gaussian_splat at {ref_spp} spp")
@@ -301,6 +303,20 @@ def main(argv=None) -> int:
             print(f"   N={r['n']:>8} {r['res']}² {r['spp']} spp: speed-up {vp[0]['warm'] / r['warm']:5.2f}x,"
                   f" RMSE ratio {vp[0]['rmse'] / max(r['rmse'], 1e-12):6.2f}")
 
+    print("\n   at equal or lower error: cheapest ours with RMSE <= volprim's, time ratio")
+    for v in rows:
+        if v["method"] != "volprim (ellipsoids)":
+            continue
+        ok = [r for r in rows if r["method"] == "gaussian_splat" and r["n"] == v["n"]
+              and r["res"] == v["res"] and r["rmse"] <= v["rmse"]]
+        if ok:
+            best = min(ok, key=lambda r: r["warm"])
+            print(f"   N={v['n']:>8} {v['res']}² volprim {v['spp']} spp (RMSE {v['rmse']:.4f}, "
+                  f"{v['warm']:.3f} s) vs ours {best['spp']} spp (RMSE {best['rmse']:.4f}, "
+                  f"{best['warm']:.3f} s): {v['warm'] / best['warm']:.2f}x faster")
+        else:
+            print(f"   N={v['n']:>8} {v['res']}² volprim {v['spp']} spp: no ours setting as accurate")
+
     hair_rows = []
     if hair:
         print(f"\n2. thin hair, {hair[0]} strands x {hair[1]} segments, thin axes 1e-4 m, camera "
@@ -308,7 +324,7 @@ def main(argv=None) -> int:
         print(f"{'filter':>6} {'scale':>5} {'spp':>4} {'first':>8} {'warm':>8} {'RMSE':>9} "
               f"{'relRMSE':>7} {'coverage':>8}")
         hair_rows, n_hair = bench_hair(*hair, hair_res, hair_spp_off, hair_spp_on, ref_hair,
-                                       [0.3, 0.5])
+                                       [float(v) for v in args.hair_scales.split(",")])
         off16 = [r for r in hair_rows if r["filter"] == "off" and r["spp"] == 16]
         if off16:
             target = off16[0]

@@ -333,6 +333,6 @@ def test14_proxy_grows_for_a_closer_sensor_footprint():
     first = float(np.array(shape.proxy_footprint)[0])
     coarse = mi.load_dict(perspective([0, 0, 0], [0, 0, 1], res=2, fov=30))  # 4x the footprint
     img = np.array(mi.render(sc, sensor=coarse, integrator=i, spp=64))
-    assert float(np.array(shape.proxy_footprint)[0]) > 3.5 * first
+    assert float(np.array(shape.proxy_footprint)[0]) > 3.5 * first  # 4x coarser pixels
     # with the grown hull the needle's (now wider) filtered image is found by the rays
     assert img.mean() > 0

@@ -101,6 +101,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         self._scene = None
         self._sensor = None
         self.last_overflows = None
+        self.last_iterations = None
 
     # ------------------------------------------------------- render entry
     def _remember(self, scene, sensor):
@@ -343,6 +344,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         if primal:
             st = self._trace(scene, pack, shapes, ray, mode, [0.0] * n_ch, None, active)
             self.last_overflows = st.n_overflow  # per ray; dr.sum() for the total
+            self.last_iterations = st.n_iter     # hull crossings per ray (the cost)
             acc = list(st.acc)
             for i in range(3):
                 acc[i] = acc[i] + st.T * bg[i]

@@ -81,7 +81,7 @@ PARAMS = (
     Param("proxy", "auto", "hit proxy", choices=("auto", "ellipsoidsmesh", "hull"), convert=str),
 )
 
-FOOTPRINT_GROWTH = 1.25  # the proxy covers 25 % more footprint than asked, so nearby views fit
+FOOTPRINT_GROWTH = 1.05  # the proxy covers 5 % more footprint than asked: slightly nearer views fit
 
 
 def _gaussians_from_props(cfg: dict, where: str) -> GaussianSet:
