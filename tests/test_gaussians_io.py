@@ -231,3 +231,11 @@ def test13_scene_files_load_and_render(tmp_path, rng, repo_root):
     img = np.array(mi.render(sc))
     assert img.shape == (16, 16, 3 + 2 + 2)  # rgb, alpha, depth, coverage_face, coverage_hair
     assert np.allclose(img[..., 3], img[..., 5] + img[..., 6], atol=1e-5)  # layers sum to alpha
+
+
+def test14_gaussian_set_is_a_drjit_pytree(rng):
+    g = random_set(rng, n=3, degree=0).to_drjit()
+    dr.enable_grad(g.means)
+    h = dr.detach(g)
+    assert isinstance(h, GaussianSet) and not dr.grad_enabled(h.means)
+    assert dr.grad_enabled(g.means) and np.array_equal(h.to_numpy().means, g.to_numpy().means)

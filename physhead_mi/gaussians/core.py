@@ -58,11 +58,12 @@ def _np(x, dtype=np.float32) -> np.ndarray:
 class GaussianSet:
     """N Gaussians (see the module docstring for units and conventions)."""
 
-    means: Any      # [N, 3] metres
-    scales: Any     # [N, 3] metres (standard deviations)
-    quats: Any      # [N, 4] unit, w first, local → world
-    opacities: Any  # [N] in [0, 1]
-    sh: Any         # [N, K, 3]
+    means: Any = None      # [N, 3] metres
+    scales: Any = None     # [N, 3] metres (standard deviations)
+    quats: Any = None      # [N, 4] unit, w first, local → world
+    opacities: Any = None  # [N] in [0, 1]
+    sh: Any = None         # [N, K, 3]
+    # (defaults only so that Dr.Jit can rebuild the PyTree, e.g. in dr.detach / dr.while_loop)
 
     DRJIT_STRUCT = {"means": object, "scales": object, "quats": object,
                     "opacities": object, "sh": object}
