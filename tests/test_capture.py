@@ -215,7 +215,7 @@ def test07_default_scene_parses_and_cli_overrides_win(repo_root):
     assert cfg.rig.n_views == 16 and cfg.has_simulation and cfg.hair.source == "auto"
     args = Namespace(views=3, frames=2, res=48, spp=4, static_views=0, strands=10, seed=5)
     cfg = apply_overrides(cfg, args)
-    assert (cfg.rig.n_views, cfg.motion.frames, cfg.render.width, cfg.rig.height, cfg.render.spp,
+    assert (cfg.rig.n_views, cfg.motion.frames, cfg.rig.width, cfg.static_rig.height, cfg.render.spp,
             cfg.static, cfg.hair.count, cfg.seed) == (3, 2, 48, 48, 4, False, 10, 5)
     with pytest.raises(ValueError, match="--spp must be >= 1"):
         apply_overrides(cfg, Namespace(**{**vars(args), "spp": 0}))

@@ -41,7 +41,6 @@ def apply_overrides(cfg, args):
     if args.res is not None:
         rig = dataclasses.replace(rig, width=args.res, height=args.res)
         cfg.static_rig = dataclasses.replace(cfg.static_rig, width=args.res, height=args.res)
-        cfg.render = dataclasses.replace(cfg.render, width=args.res, height=args.res)
     cfg.rig = rig
     if args.frames is not None:
         cfg.motion = dataclasses.replace(cfg.motion, frames=args.frames)
@@ -83,7 +82,7 @@ def run(args) -> int:
                                                    if cfg.static else 0)
     print(f"capture {args.scene}: {cfg.rig.n_views} views x {cfg.motion.frames} frames"
           f"{f' + {views - cfg.rig.n_views * cfg.motion.frames} static' if cfg.static else ''}, "
-          f"{cfg.render.width}x{cfg.render.height}, {cfg.render.spp} spp -> {args.out}", flush=True)
+          f"{cfg.rig.width}x{cfg.rig.height}, {cfg.render.spp} spp -> {args.out}", flush=True)
     t0 = time.perf_counter()
     manifest = generate_capture(cfg, args.out, progress=not args.quiet)
     dt = time.perf_counter() - t0

@@ -33,8 +33,8 @@ FORMAT_VERSION = 1
 
 @dataclass
 class RenderConfig:
-    width: int = 256
-    height: int = 256
+    """How each view is rendered (the image size is the cameras': ``<rig>`` width/height)."""
+
     spp: int = 16
     sampler: str = "ldsampler"     # "ldsampler" (spp = 4^k) | "independent" | any Mitsuba sampler
     max_depth: int = 6
@@ -43,8 +43,9 @@ class RenderConfig:
     background: str = "envmap"     # what the camera sees behind the head: "envmap" | "black"
 
     def __post_init__(self):
-        if self.spp < 1 or self.width < 1 or self.height < 1 or self.mask_samples < 1:
-            raise ValueError(f"render: spp, width, height, mask_samples must be >= 1")
+        if self.spp < 1 or self.mask_samples < 1:
+            raise ValueError(f"render: spp and mask_samples must be >= 1, got {self.spp}, "
+                             f"{self.mask_samples}")
         if self.sampler == "ldsampler" and 4 ** round(math.log(self.spp, 4)) != self.spp:
             raise ValueError(f"render: the ldsampler needs spp = 4^k (1, 4, 16, 64, 256, ...), got "
                              f"{self.spp}; choose one of those or sampler 'independent'")
@@ -363,49 +364,59 @@ def _render_view(cfg, scenes, sensor, face_tri, keys):
     return rgb[..., :3], bald[..., :3], masks
 
 
-def write_sequence(cfg, root: Path, seq: _Sequence, head, scenes, params_, splits_of, bar=None):
+def _pose_timestep(cfg, root: Path, ti: int, p: dict, v, s, scene_params, corners):
+    """Move the head (both scenes) and the hair; write the timestep's FLAME and strand files."""
+    for prm in scene_params:
+        update_head_mesh(prm, "head", corners, v)
+    if s is not None:
+        update_hair_curves(scene_params[0], "hair", s, cfg.hair.radius)
+    for prm in scene_params:
+        prm.update()  # Mitsuba rebuilds the BVH and the vertex normals
+    fp = Path(write_flame_npz(root / "flame_param" / f"{ti:05d}.npz", p))
+    sp = None
+    if s is not None:
+        sp = root / "strands" / f"{ti:05d}.npz"
+        sp.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(sp, strands=np.asarray(s, np.float32))  # hair.io.read_strands reads "strands"
+    return fp, sp
+
+
+def _write_view(cfg, root: Path, name: str, rgb, bald, masks) -> dict:
+    """Write one view's images and masks; returns the FrameRecord path fields."""
+    paths = dict(image_path=root / "images" / f"{name}.png",
+                 fg_mask_path=root / "fg_masks" / f"{name}.png",
+                 hair_mask_path=root / "hair_masks" / f"{name}.png",
+                 face_mask_path=root / "face_masks" / f"{name}.png",
+                 bald_file_path=root / "bald" / f"{name}.png")
+    _png(paths["image_path"], rgb)
+    _png(paths["bald_file_path"], bald)
+    if cfg.render.exr:
+        from ..io.images import write_image
+
+        write_image(root / "images_exr" / f"{name}.exr", rgb)
+        write_image(root / "bald_exr" / f"{name}.exr", bald)
+    for key in ("fg", "hair", "face"):
+        _write_mask(paths[f"{key}_mask_path"], masks[key])
+    return paths
+
+
+def write_sequence(cfg, root: Path, seq: _Sequence, head, scenes, scene_params, split_of, bar=None):
     """Render and write every (timestep, camera) of ``seq`` under ``root``; returns the records."""
     from .subject import split_corners
 
     face_tri = head.face_triangles()
     corners = split_corners(head.faces, head.f_uv)
-    records = []
     sensors = [camera_to_sensor(c, spp=cfg.render.spp, sampler=cfg.render.sampler)
                for c in seq.cameras]
+    records = []
     for t, (p, v, s) in enumerate(zip(seq.params, seq.verts, seq.strands)):
         ti = t + seq.timestep_offset
-        for prm in params_:
-            update_head_mesh(prm, "head", corners, v)
-        if s is not None:
-            update_hair_curves(params_[0], "hair", s, cfg.hair.radius)
-        for prm in params_:
-            prm.update()
-        fp = Path(write_flame_npz(root / "flame_param" / f"{ti:05d}.npz", p))
-        sp = None
-        if s is not None:
-            sp = root / "strands" / f"{ti:05d}.npz"
-            sp.parent.mkdir(parents=True, exist_ok=True)
-            np.savez(sp, strands=np.asarray(s, np.float32))
+        fp, sp = _pose_timestep(cfg, root, ti, p, v, s, scene_params, corners)
         for c, (cam, sensor) in enumerate(zip(seq.cameras, sensors)):
             rgb, bald, masks = _render_view(cfg, scenes, sensor, face_tri, (seq.tag, ti, c))
-            name = f"{ti:05d}_{c:02d}"
-            paths = dict(image_path=root / "images" / f"{name}.png",
-                         fg_mask_path=root / "fg_masks" / f"{name}.png",
-                         hair_mask_path=root / "hair_masks" / f"{name}.png",
-                         face_mask_path=root / "face_masks" / f"{name}.png",
-                         bald_file_path=root / "bald" / f"{name}.png")
-            _png(paths["image_path"], rgb)
-            _png(paths["bald_file_path"], bald)
-            if cfg.render.exr:
-                from ..io.images import write_image
-
-                write_image(root / "images_exr" / f"{name}.exr", rgb)
-                write_image(root / "bald_exr" / f"{name}.exr", bald)
-            for key in ("fg", "hair", "face"):
-                _write_mask(paths[f"{key}_mask_path"], masks[key])
-            rec = FrameRecord(splits_of(ti, c), 0, cam, ti, c, flame_param_path=fp, strands_path=sp,
-                              timestep_id=f"frame_{ti:05d}", **paths)
-            records.append(rec)
+            paths = _write_view(cfg, root, f"{ti:05d}_{c:02d}", rgb, bald, masks)
+            records.append(FrameRecord(split_of(ti, c), 0, cam, ti, c, flame_param_path=fp,
+                                       strands_path=sp, timestep_id=f"frame_{ti:05d}", **paths))
             if bar is not None:
                 bar.update(1)
     return records
@@ -445,6 +456,19 @@ def _manifest(cfg: CaptureConfig, head: HeadAsset, notes: list, n_strands: int) 
                             "masks": "8-bit coverage: fraction of the pixel's area whose first hit is it"}}
 
 
+def write_assets(cfg: CaptureConfig, head: HeadAsset, folder: Path):
+    """The skin albedo texture ``[R, R, 3]`` and the envmap ``[H, W, 3]`` (linear), also written."""
+    from ..io.images import write_image
+
+    skin = dataclasses.replace(cfg.skin, resolution=cfg.head.texture_resolution, seed=cfg.seed)
+    texture = paint_skin_albedo(head.tex_uv, head.f_uv, head.faces, head.texture_regions(), skin)
+    env = sky_envmap(cfg.envmap)
+    folder.mkdir(parents=True, exist_ok=True)
+    _png(folder / "skin_albedo.png", texture)
+    write_image(folder / "envmap.exr", env)
+    return texture, env
+
+
 def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict:
     """Render and write the whole capture to ``out_dir``; returns the manifest."""
     from tqdm import tqdm
@@ -454,14 +478,7 @@ def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict
     notes: list = []
     head = load_head(cfg.head.filename or None)
     notes += head.notes
-    skin = dataclasses.replace(cfg.skin, resolution=cfg.head.texture_resolution, seed=cfg.seed)
-    texture = paint_skin_albedo(head.tex_uv, head.f_uv, head.faces, head.texture_regions(), skin)
-    env = sky_envmap(cfg.envmap)
-    (root / "assets").mkdir(exist_ok=True)
-    _png(root / "assets" / "skin_albedo.png", texture)
-    from ..io.images import write_image
-
-    write_image(root / "assets" / "envmap.exr", env)
+    texture, env = write_assets(cfg, head, root / "assets")
     params = motion_params(cfg.motion, head)
     verts = [head.posed_vertices(p) for p in params]
     rest_params = {k: np.zeros_like(v) for k, v in params[0].items()}
@@ -482,8 +499,9 @@ def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict
     write_flame_npz(root / "canonical_flame_param.npz", rest_params)
     manifest = _manifest(cfg, head, notes, 0 if rest is None else len(rest))
     if static_cams:
-        srecs = write_sequence(cfg, root / "static", _Sequence(static_cams, [rest_params], [rest_verts], [rest], tag="static"),
-                               head, scenes, sparams, lambda t, c: "train", bar)
+        rest_seq = _Sequence(static_cams, [rest_params], [rest_verts], [rest], tag="static")
+        srecs = write_sequence(cfg, root / "static", rest_seq, head, scenes, sparams,
+                               lambda t, c: "train", bar)
         write_capture_index(root / "static", {"train": srecs}, dict(manifest, static=True))
     bar.close()
     write_capture_index(root, splits, manifest)

@@ -1,1 +1,5 @@
-"""physhead_mi.eval"""
+"""physhead_mi.eval: metrics (see :mod:`.metrics`)."""
+
+from .metrics import mse, psnr, rmse
+
+__all__ = ["mse", "psnr", "rmse"]

@@ -33,8 +33,6 @@
             <float name="fov_x_deg" value="19"/>
         </static_rig>
         <render>
-            <integer name="width" value="$res"/>
-            <integer name="height" value="$res"/>
             <!-- low-discrepancy samples: at 16 spp as little noise as 64 independent ones
                  (scripts/bench_capture.py); spp must be a power of 4 -->
             <integer name="spp" value="$spp"/>
@@ -79,8 +77,9 @@
             <integer name="count" value="$strands"/>
             <integer name="points" value="16"/>
             <float name="length" value="0.14"/>
-            <float name="backwards" value="1.2"/>
-            <float name="sideways" value="0.9"/>
+            <float name="backwards" value="4.0"/>
+            <float name="sideways" value="1.2"/>
+            <float name="stiffness" value="0.15"/>
             <integer name="clumps" value="120"/>
             <float name="clumping" value="0.35"/>
             <float name="waviness" value="0.004"/>
