@@ -221,3 +221,41 @@ def test07_default_scene_parses_and_cli_overrides_win(repo_root):
         apply_overrides(cfg, Namespace(**{**vars(args), "spp": 0}))
     with pytest.raises(ValueError, match="ldsampler needs spp = 4"):
         apply_overrides(cfg, Namespace(**{**vars(args), "spp": 8}))
+
+
+def test08_hair_from_a_strand_file_moves_rigidly_without_a_simulation(tmp_path):
+    """No <simulation>: strands from any file the hair reader knows, moved with the skull."""
+    from physhead_mi.data.subject import load_head
+    from physhead_mi.data.synthetic import generate_capture, head_transform
+    from physhead_mi.hair.groom import GroomConfig, generate_groom
+    from physhead_mi.hair.io import read_strands, write_strands
+    from physhead_mi.hair.strands import Strands
+
+    head = load_head()
+    strands = generate_groom(head.model, GroomConfig(count=80, points=6, length=0.1), 3)
+    write_strands(tmp_path / "groom.npz", Strands.from_dense(strands))
+    text = TINY.split("<simulation")[0] + "</scene>\n"
+    text = text.replace('<hair><float name="radius" value="6e-4"/></hair>',
+                        f'<hair><string name="source" value="file"/><string name="filename" '
+                        f'value="{tmp_path / "groom.npz"}"/><integer name="points" value="6"/>'
+                        f'<float name="radius" value="6e-4"/></hair>')
+    cfg = parse_capture_string(text, "file.xml")
+    assert not cfg.has_simulation
+    from argparse import Namespace
+
+    from physhead_mi.data.command import apply_overrides
+
+    cfg = apply_overrides(cfg, Namespace(views=1, frames=2, res=32, spp=1, static_views=0,
+                                         strands=None, seed=None))
+    manifest = generate_capture(cfg, tmp_path / "cap", progress=False)
+    assert any("rigidly" in n for n in manifest["fallbacks"])
+    cap = read_capture(tmp_path / "cap")
+    assert cap.static is None
+    from physhead_mi.hair.resample import resample_arclength
+
+    strands = resample_arclength(strands, 6)  # the capture resamples a file to `points`
+    for f in cap.frames():
+        s = read_strands(f.strands_path).dense()
+        R, t = head_transform(head, cap.flame_params(f.timestep_index))
+        assert np.abs(s - (strands @ R.T + t)).max() < 1e-5  # every point rigid, not just roots
+        assert f.load_mask("hair_mask_path").sum() > 3
