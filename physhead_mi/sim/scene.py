@@ -146,6 +146,10 @@ class CollisionConfig:
     """Collisions with the head (head frame) and Coulomb friction."""
     thickness: float = field(default=1e-3, metadata=_p("m, particle radius kept outside the collider", 0.0, 0.05))
     friction: float = field(default=0.2, metadata=_p("Coulomb friction coefficient", 0.0, 10.0))
+    every_iteration: bool = field(default=False, metadata=_p(
+        "resolve contacts in every constraint sweep (default: in the final follow-the-leader pass, "
+        "or the last sweep without it)"))
+    rounds: int = field(default=3, metadata=_p("contact / length rounds per particle in the follow-the-leader pass", 1, 16))
     colliders: list = field(default_factory=list)
 
 

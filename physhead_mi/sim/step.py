@@ -145,6 +145,7 @@ class FrameConfig:
     ftl: bool = True
     ftl_damping: float = 1.0
     ftl_contact_rounds: int = 3
+    contact_every_iteration: bool = False
     bend_compliance: float = 1e-3
     shape_compliance: tuple = ()  # per column (inf = no attraction)
     damping_rate: float = 0.0
@@ -366,8 +367,10 @@ def _collide_body(B, cfg, x, x_prev, friction_pass):
 
 def _contacts(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass):
     if _has_head_colliders(cfg):
+        cfg.trace_log.append("collision")
         x = _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass)
     if "body" in cfg.terms:
+        cfg.trace_log.append("body")
         x = _collide_body(B, cfg, x, x_prev, friction_pass)
     return x
 
@@ -386,6 +389,9 @@ def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
     """
     cfg.trace_log.append("ftl")
     contacts = _has_head_colliders(cfg) or "body" in cfg.terms
+    if contacts and not _is_const(arr.w[0], 0.0):  # a free first particle (a strand not pinned)
+        new = _contacts(B, cfg, arr, p[0], xs[0], Tp, Tc, True)
+        p[0] = new if _is_const(arr.w[0], 1.0) else B.select(arr.w[0] == 0, p[0], new)
     for j in range(1, cfg.n):
         if _is_const(arr.w[j], 0.0):
             continue
@@ -439,8 +445,9 @@ def substep(B, cfg: FrameConfig, arr: Arrays, xs: list, vs: list, Tp, Tc, wind, 
             _project_shape(B, cfg, arr, p, lam_g, Tc, h)
         if "stretch" in t and cfg.lra:
             _project_lra(B, cfg, arr, p)
-        if contacts:
-            cfg.trace_log.extend(n_ for n_ in ("collision", "body") if n_ in t)
+        # contacts in every sweep, or only where nothing resolves them later: the last sweep
+        # without a follow-the-leader pass (that pass resolves every particle's contacts)
+        if contacts and (cfg.contact_every_iteration or (last and not ftl)):
             for j in range(n):
                 if not _is_const(arr.w[j], 0.0):
                     p[j] = _contacts(B, cfg, arr, p[j], xs[j], Tp, Tc, last and not ftl)
