@@ -397,3 +397,15 @@ def test22_farthest_point_sampling_spreads_the_guides(rng):
     spacing_fps = cKDTree(pts[idx]).query(pts[idx], k=2)[0][:, 1].min()
     spacing_rand = cKDTree(pts[:50]).query(pts[:50], k=2)[0][:, 1].min()
     assert spacing_fps > 2 * spacing_rand
+
+
+def test23_control_slerps_the_head_inside_a_frame():
+    from scipy.spatial.transform import Rotation, Slerp
+
+    R0 = Rotation.from_rotvec([0.1, 0.5, -0.2]).as_matrix()
+    R1 = Rotation.from_rotvec([0.3, 0.2, 0.4]).as_matrix()
+    rows = Control(rotation_start=R0, rotation_end=R1, translation_end=np.array([0.0, 0.4, 0.0]),
+                   time=2.0).rows(4, 0.5)
+    ref = Slerp([0, 1], Rotation.from_matrix([R0, R1]))(np.linspace(0, 1, 5)).as_matrix()
+    assert np.abs(rows[:, :9].reshape(-1, 3, 3) - ref).max() < 1e-12
+    assert np.allclose(rows[:, 10], np.linspace(0, 0.4, 5)) and np.allclose(rows[:, 15], 2.0 + np.linspace(0, 0.5, 5))

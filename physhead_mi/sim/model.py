@@ -140,6 +140,34 @@ def _stack(cols: list) -> np.ndarray:
     return np.stack([np.asarray(c, dtype=np.float64).reshape(3, -1).T for c in cols], axis=1)
 
 
+def _axis_angle(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of a rotation matrix (robust near 0 and π)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``[K, 3, 3]`` of rotation vectors ``[K, 3]``."""
+    theta = np.linalg.norm(w, axis=1)
+    k = w / np.maximum(theta, 1e-300)[:, None]
+    K = np.zeros((len(w), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
+    return np.eye(3)[None] + s * K + (1 - c) * (K @ K)
+
+
+def slerp_rotations(R0: np.ndarray, R1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``[K, 3, 3]``: R0 · exp(u · log(R0ᵀ R1)) for fractions ``u [K]`` (the slerp); fast path
+    without SciPy when the frame's rotation is the identity (a still head)."""
+    rel = R0.T @ R1
+    if np.allclose(rel, np.eye(3), atol=0, rtol=0):
+        return np.broadcast_to(R0, (len(u), 3, 3)).copy()
+    w = _axis_angle(rel)
+    return R0[None] @ _rodrigues(np.outer(u, w))
+
+
 @dataclass
 class Control:
     """Inputs of one frame: the head transform at its start and end, the mean wind, the time.
@@ -158,15 +186,12 @@ class Control:
 
     def rows(self, substeps: int, dt: float) -> np.ndarray:
         """``[substeps + 1, 16]``: per substep boundary R (9), t (3), wind (3), time (1)."""
-        from scipy.spatial.transform import Rotation, Slerp
-
         for name in ("rotation_start", "translation_start", "rotation_end", "translation_end",
                      "wind_start", "wind_end"):
             check_finite(f"control.{name}", getattr(self, name))
         check_finite("control.time", self.time)
         u = np.arange(substeps + 1) / substeps
-        rots = Rotation.from_matrix(np.stack([self.rotation_start, self.rotation_end]))
-        R = Slerp([0.0, 1.0], rots)(u).as_matrix()
+        R = slerp_rotations(np.asarray(self.rotation_start, float), np.asarray(self.rotation_end, float), u)
         t = (1 - u)[:, None] * np.asarray(self.translation_start) + u[:, None] * np.asarray(self.translation_end)
         w = (1 - u)[:, None] * np.asarray(self.wind_start) + u[:, None] * np.asarray(self.wind_end)
         time = self.time + u * dt
