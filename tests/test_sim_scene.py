@@ -173,3 +173,29 @@ def test10_shipped_scene_on_the_bundled_head(tmp_path):
     assert max(s.max_stretch for s in stats) <= 0.01
     assert max(s.max_penetration for s in stats) <= 5e-4
     assert stats[-1].kinetic_energy > 0
+
+
+def test11_strand_file_groom_drops_and_reports_one_point_strands(tmp_path):
+    from physhead_mi.cli import main
+    from physhead_mi.hair.io import write_strands
+    from physhead_mi.hair.strands import Strands
+
+    rng = np.random.default_rng(0)
+    strands = []
+    for i in range(30):
+        d = rng.normal(size=3)
+        d[1] = abs(d[1])
+        d /= np.linalg.norm(d)
+        strands.append(d * (0.09 + np.linspace(0, 0.08, 6 + i % 3))[:, None])
+    strands.insert(7, np.array([[0.0, 0.09, 0.0]]))  # a one-point strand
+    write_strands(tmp_path / "hair.hair", Strands.from_list(strands))
+    scene = SMALL.replace('<groom type="procedural">', '<groom type="file"><string name="filename" value="hair.hair"/>'
+                          ).replace('<integer name="count" value="$strands"/>\n            <integer name="points" value="8"/>\n'
+                                    '            <float name="length" value="0.1"/>\n', '')
+    path = tmp_path / "file.xml"
+    path.write_text(scene)
+    out = tmp_path / "out"
+    assert main(["simulate", str(path), "--frames", "2", "--out", str(out), "--no-progress"]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["dropped_strands"] == [7] and stats["strands"] == 30
+    assert np.load(out / "frames" / "0001.npz")["positions"].shape == (30, 8, 3)

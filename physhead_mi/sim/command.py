@@ -38,8 +38,9 @@ def run(args) -> int:
     out = Path(args.out)
     (out / "frames").mkdir(parents=True, exist_ok=True)
     sim = Simulation(scene, backend=args.backend)
-    if len(sim.model.dropped):
-        print(f"dropped {len(sim.model.dropped)} strand(s) with fewer than 2 points")
+    if len(sim.dropped_input):
+        print(f"dropped {len(sim.dropped_input)} input strand(s) with fewer than 2 points: "
+              f"{sim.dropped_input[:10].tolist()}{' ...' if len(sim.dropped_input) > 10 else ''}")
     print(sim.solver.to_string())
     stats = []
     for dense, st in sim.run(frames, progress=not args.no_progress):
@@ -49,7 +50,7 @@ def run(args) -> int:
     summary = {
         "scene": str(args.scene), "frames": stats, "strands": int(sim.dense_rest.shape[0]),
         "points": int(sim.dense_rest.shape[1]), "guides": int(sim.model.strand_count),
-        "terms": list(sim.solver.terms), "dropped_strands": sim.model.dropped.tolist(),
+        "terms": list(sim.solver.terms), "dropped_strands": sim.dropped_input.tolist(),
     }
     (out / "stats.json").write_text(json.dumps(summary, indent=1))
     worst = max(stats, key=lambda s: s["max_penetration"])

@@ -70,6 +70,7 @@ class Simulation:
     def __init__(self, scene: SimScene, backend: str = "drjit", dense: np.ndarray | None = None):
         self.scene = scene
         self.head: HeadGeometry = load_head(scene.head)
+        self.dropped_input = np.zeros(0, np.int64)  # input strands with < 2 points (file grooms)
         self.dense_rest = self._groom() if dense is None else np.asarray(dense, np.float64)
         g = scene.guides
         if g.type == "all":
@@ -114,10 +115,14 @@ class Simulation:
         spec = self.scene.groom
         if spec.type == "file":
             from ..hair.io import read_strands
+            from ..hair.resample import resample_arclength
 
-            s = read_strands(spec.filename)
-            dense = s.dense() if hasattr(s, "dense") else np.asarray(s)
-            return np.asarray(dense, np.float64)
+            strands = read_strands(spec.filename).as_list()
+            keep = [i for i, a in enumerate(strands) if len(a) >= 2]
+            self.dropped_input = np.array([i for i, a in enumerate(strands) if len(a) < 2], np.int64)
+            if not keep:
+                raise ValueError(f"{spec.filename}: no strand has 2 or more points")
+            return np.asarray(resample_arclength([strands[i] for i in keep], self.scene.guides.points), np.float64)
         from ..hair.groom import GroomConfig, generate_groom
 
         return generate_groom(self.head, GroomConfig(**spec.params), spec.seed)
