@@ -289,7 +289,7 @@ def test15_step_contains_only_the_declared_terms():
     _run(solver, 2, 1 / 24)
     assert solver.terms == ("gravity", "stretch")
     traced = set(solver.config.trace_log)
-    assert traced == {"gravity", "stretch", "lra", "ftl"}
+    assert traced == {"gravity", "stretch", "ftl"}  # LRA is implied by the FTL pass
     full = SolverStrandXPBD(model, {**BASE, "wind": WindConfig(), "drag": DragConfig(), "shape": ShapeConfig(),
                                     "collision": CollisionConfig()}, colliders=Colliders(spheres=[(np.zeros(3), 0.1)]))
     _run(full, 1, 1 / 24)
@@ -409,3 +409,14 @@ def test23_control_slerps_the_head_inside_a_frame():
     ref = Slerp([0, 1], Rotation.from_matrix([R0, R1]))(np.linspace(0, 1, 5)).as_matrix()
     assert np.abs(rows[:, :9].reshape(-1, 3, 3) - ref).max() < 1e-12
     assert np.allclose(rows[:, 10], np.linspace(0, 0.4, 5)) and np.allclose(rows[:, 15], 2.0 + np.linspace(0, 0.5, 5))
+
+
+def test24_lra_keeps_particles_within_reach_without_ftl():
+    """Compliant stretch (no FTL): the long-range attachment still bounds the distance to the root."""
+    model = build_model(_radial_strands(m=16))
+    eff = {"gravity": GravityConfig(acceleration=(0, -200.0, 0)), "stretch": StretchConfig(compliance=1e-2)}
+    x = _run(SolverStrandXPBD(model, eff, SolverConfig(substeps=1, iterations=1)), 12, 1 / 24).positions()
+    assert _distance_from_root_ok(x, model, tol=1e-5)
+    x2 = _run(SolverStrandXPBD(model, {**eff, "stretch": StretchConfig(compliance=1e-2, lra=False)},
+                               SolverConfig(substeps=1, iterations=1)), 12, 1 / 24).positions()
+    assert not _distance_from_root_ok(x2, model, tol=1e-3)  # guard: without LRA the strands overstretch

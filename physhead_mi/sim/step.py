@@ -250,7 +250,7 @@ def _project_lra(B, cfg, arr, p):
     """Long-range attachment: |p_j − p_0| ≤ arc_j (only where the root is pinned)."""
     cfg.trace_log.append("lra")
     root_pinned = arr.w[0]
-    for j in range(2, cfg.n):
+    for j in range(1, cfg.n):
         if _is_const(arr.w[j], 0.0) or _is_const(root_pinned, 1.0):
             continue
         d = p[j] - p[0]
@@ -443,7 +443,7 @@ def substep(B, cfg: FrameConfig, arr: Arrays, xs: list, vs: list, Tp, Tc, wind, 
             _project_bending(B, cfg, arr, p, lam_b, h)
         if "shape" in t:
             _project_shape(B, cfg, arr, p, lam_g, Tc, h)
-        if "stretch" in t and cfg.lra:
+        if "stretch" in t and cfg.lra and not ftl:  # the FTL pass implies the LRA bound
             _project_lra(B, cfg, arr, p)
         # contacts in every sweep, or only where nothing resolves them later: the last sweep
         # without a follow-the-leader pass (that pass resolves every particle's contacts)
