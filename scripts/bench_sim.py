@@ -113,7 +113,7 @@ def section_sizes(args, out):
         else:
             guides, kind = dense, "all"
         model = build_model(guides)
-        first, warm, _ = time_solver(model, FULL, col, 8 if m >= 10000 else 16)
+        first, warm, _ = time_solver(model, FULL, col, 10 if m >= 10000 else 40)
         np_frames = 2 if m >= 10000 else 4
         _, np_ms, _ = time_solver(model, FULL, col, np_frames, backend="numpy")
         rows[m] = warm
@@ -140,19 +140,20 @@ def section_effects(args, col, dense, out):
     for m in counts:
         _, guides = select_guides(dense, min(m, len(dense)))
         model = build_model(guides)
-        base = time_solver(model, ("stretch",), col, 10)[1]
+        nf = 30 if m < 10000 else 8
+        base = time_solver(model, ("stretch",), col, nf)[1]
         line = [f"stretch {base:.2f}"]
         for e in FULL:
             if e == "stretch":
                 continue
-            ms = time_solver(model, ("stretch", e), col, 10)[1]
+            ms = time_solver(model, ("stretch", e), col, nf)[1]
             line.append(f"+{e} {ms - base:+.2f}")
-        full = time_solver(model, FULL, col, 10)[1]
+        full = time_solver(model, FULL, col, nf)[1]
         print(f"{m:>6} strands: " + ", ".join(line) + f"; full {full:.2f}")
         if not args.quick:
             drop = []
             for e in FULL:
-                ms = time_solver(model, tuple(x for x in FULL if x != e), col, 10)[1]
+                ms = time_solver(model, tuple(x for x in FULL if x != e), col, nf)[1]
                 drop.append(f"−{e} {ms - full:+.2f}")
             print(f"{'':>15}" + ", ".join(drop))
 
