@@ -9,8 +9,9 @@ drawn as a ``linearcurve`` (:func:`hair_curves`), moved with :func:`update_hair_
 
 from __future__ import annotations
 
+import dataclasses
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -28,11 +29,10 @@ class HeadAsset:
     tex_uv: np.ndarray          # [V_uv, 2] Mitsuba texcoords (t = 1 - v)
     f_uv: np.ndarray            # [F, 3] int, triangles in tex_uv
     regions: dict               # name -> [V] bool
-    model: object = None        # physhead_mi.flame FlameModel where available
+    model: object = None        # the physhead_mi.flame.FlameModel it came from
     name: str = "bundled"
     n_shape: int = 0
     n_expr: int = 0
-    notes: list = field(default_factory=list)
 
     def face_triangles(self) -> np.ndarray:
         """``[F]`` bool: triangles of the semantic face (the face mask's region)."""
@@ -48,65 +48,46 @@ class HeadAsset:
             r["eyes"] = r["eye_left"] | r["eye_right"]
         return r
 
+    def flame_params(self, params: dict):
+        """A :class:`~physhead_mi.flame.FlameParams` from a dict of GaussianAvatars keys."""
+        from ..flame import FlameParams
+
+        names = {f.name for f in dataclasses.fields(FlameParams)}
+        return FlameParams(**{k: np.asarray(v, dtype=np.float64) for k, v in params.items()
+                              if k in names})
+
     def posed_vertices(self, params: dict) -> np.ndarray:
-        """``[V, 3]`` float64 vertices for FLAME parameters (GaussianAvatars keys)."""
-        try:
-            from ..flame.lbs_reference import flame_vertices_numpy
-            from ..flame.params import FlameParams
-        except ImportError:
-            return _rigid_pose(self.v_rest, params)
-        return np.asarray(flame_vertices_numpy(self.model, _flame_params(FlameParams, params, self)),
-                          dtype=np.float64)
+        """``[V, 3]`` float64 vertices for FLAME parameters (GaussianAvatars keys), NumPy LBS."""
+        from ..flame import flame_vertices_numpy
 
+        return np.asarray(flame_vertices_numpy(self.model, self.flame_params(params)), np.float64)
 
-def _flame_params(cls, params: dict, head: HeadAsset):
-    import dataclasses
+    def head_transform(self, params: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Rigid skull motion ``(R [3, 3], t [3])``, ``x -> R x + t``: what the hair roots follow."""
+        from ..flame import head_transform
 
-    names = {f.name for f in dataclasses.fields(cls)}
-    return cls(**{k: np.asarray(v, dtype=np.float64) for k, v in params.items() if k in names})
-
-
-def _axis_angle(r) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(np.asarray(r, dtype=np.float64)).as_matrix()
-
-
-def _rigid_pose(v: np.ndarray, params: dict) -> np.ndarray:
-    """Fallback without FLAME's LBS: global rotation x neck rotation about the origin + translation."""
-    R = _axis_angle(params.get("rotation", np.zeros(3))) @ _axis_angle(params.get("neck_pose", np.zeros(3)))
-    return v @ R.T + np.asarray(params.get("translation", np.zeros(3)))
+        R, t = head_transform(self.model, self.flame_params(params))
+        return np.asarray(R, np.float64), np.asarray(t, np.float64)
 
 
 def load_head(filename: str | None = None, n_shape: int = 20, n_expr: int = 10) -> HeadAsset:
-    """The bundled head (``filename=None``) or a FLAME ``.pkl``/``.npz`` through ``load_flame``."""
-    try:
-        from ..flame import load_flame
-    except ImportError:
-        load_flame = None
-    if load_flame is not None:
-        model = load_flame(filename, n_shape=n_shape, n_expr=n_expr)
-        regions = dict(getattr(model, "regions", None) or {})
-        for key, attr in (("scalp", "scalp_mask"), ("face", "face_mask")):
-            if key not in regions and getattr(model, attr, None) is not None:
-                regions[key] = np.asarray(getattr(model, attr), bool)
-        if getattr(model, "uv", None) is None:
-            raise ValueError(f"FLAME model {filename}: has no UV layout (uv / f_uv); the capture "
-                             f"needs one for its skin texture")
-        return HeadAsset(np.asarray(model.v_template, np.float64), np.asarray(model.f, np.int64),
-                         mitsuba_texcoords(model.uv), np.asarray(model.f_uv, np.int64), regions,
-                         model, getattr(model, "name", filename or "bundled"),
-                         model.n_shape, model.n_expr)
-    if filename is not None:
-        raise ValueError(f"cannot read FLAME file {filename}: physhead_mi.flame.load_flame is "
-                         f"not available in this checkout")
-    from ..flame.procedural import bundled_arrays
+    """The bundled head (``filename=None``) or a FLAME ``.pkl``/``.npz``, via ``flame.load_flame``."""
+    from ..flame import load_flame
 
-    a = bundled_arrays()
-    return HeadAsset(np.asarray(a["v_template"], np.float64), np.asarray(a["f"], np.int64),
-                     mitsuba_texcoords(a["uv"]), np.asarray(a["f_uv"], np.int64), dict(a["regions"]),
-                     None, "bundled", 0, 0,
-                     ["FLAME LBS not available: rigid head motion (rotation, neck, translation) only"])
+    model = load_flame(filename, n_shape=n_shape, n_expr=n_expr)
+    regions = dict(model.regions or {})
+    for key in ("scalp", "face"):
+        mask = getattr(model, f"{key}_mask", None)
+        if key not in regions and mask is not None:
+            regions[key] = np.asarray(mask, bool)
+    if model.uv is None or model.f_uv is None:
+        raise ValueError(f"FLAME model {filename}: has no UV layout (uv / f_uv); the capture needs "
+                         f"one for its skin texture")
+    if "scalp" not in regions:
+        raise ValueError(f"FLAME model {filename}: has no scalp region (hair roots)")
+    return HeadAsset(np.asarray(model.v_template, np.float64), np.asarray(model.f, np.int64),
+                     mitsuba_texcoords(model.uv), np.asarray(model.f_uv, np.int64), regions, model,
+                     model.name, model.n_shape, model.n_expr)
 
 
 # ---- Mitsuba mesh -------------------------------------------------------------------------
@@ -154,22 +135,11 @@ def update_head_mesh(params, key_prefix: str, split: CornerSplit, vertices: np.n
 # ---- hair curves ---------------------------------------------------------------------------
 
 def write_curve_file(path, strands: np.ndarray, radius) -> str:
-    """``x y z r`` per point, a blank line between strands (Mitsuba's ``linearcurve`` file)."""
-    try:
-        from ..hair.curves import write_curve_file as _theirs
-    except ImportError:
-        _theirs = None
-    if _theirs is not None:
-        _theirs(path, strands, radius)
-        return str(path)
-    strands = np.asarray(strands, dtype=np.float64)
-    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), strands.shape[:2])
+    """The ``linearcurve`` file of ``strands`` ``[m, n, 3]`` (``hair.curves.write_curve_file``)."""
+    from ..hair.curves import write_curve_file as _write
+
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as fh:
-        for s, rs in zip(strands, r):
-            fh.write("\n".join(f"{p[0]:.7g} {p[1]:.7g} {p[2]:.7g} {q:.7g}" for p, q in zip(s, rs)))
-            fh.write("\n\n")
-    return str(path)
+    return str(_write(path, np.asarray(strands, dtype=np.float64), radius))
 
 
 def hair_curves(strands: np.ndarray, radius: float, bsdf: dict, path: str) -> dict:

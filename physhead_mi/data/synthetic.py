@@ -125,10 +125,6 @@ class CaptureConfig:
 
 def _expression_index(head: HeadAsset, name: str) -> int | None:
     names = list(getattr(head.model, "expr_names", None) or [])
-    if not names and head.model is None:
-        from ..flame.procedural import bundled_arrays
-
-        names = list(bundled_arrays().get("expr_names", []))
     if name.isdigit():
         return int(name)
     return names.index(name) if name in names else None
@@ -154,18 +150,8 @@ def motion_params(cfg: MotionConfig, head: HeadAsset) -> list[dict]:
 
 
 def head_transform(head: HeadAsset, params: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid skull motion (R [3,3], t [3]) the hair roots follow."""
-    try:
-        from ..flame import FlameParams
-        from ..flame import head_transform as _ht
-        from .subject import _flame_params
-    except ImportError:
-        from .subject import _axis_angle
-
-        R = _axis_angle(params["rotation"]) @ _axis_angle(params["neck_pose"])
-        return R, np.asarray(params["translation"], dtype=np.float64)
-    R, t = _ht(head.model, _flame_params(FlameParams, params, head))
-    return np.asarray(R, np.float64), np.asarray(t, np.float64)
+    """Rigid skull motion (R [3,3], t [3]) the hair roots follow (``flame.head_transform``)."""
+    return head.head_transform(params)
 
 
 # ---- hair ------------------------------------------------------------------------------------
@@ -191,24 +177,14 @@ def _file_strands(spec: HairSpec) -> np.ndarray:
     return resample_arclength(pts, spec.points).astype(np.float64)
 
 
-def _groom_strands(cfg: CaptureConfig, head: HeadAsset, notes: list) -> np.ndarray:
-    spec = cfg.hair
-    try:
-        from ..hair.groom import GroomConfig, generate_groom
-    except ImportError:
-        generate_groom = None
-    if generate_groom is not None and head.model is not None:
-        names = {f.name for f in dataclasses.fields(GroomConfig)}
-        wanted = dict(count=spec.count, points=spec.points, length=spec.length,
-                      waviness=spec.waviness, clumping=spec.clumping,
-                      clumps=max(1, spec.count // 25) if spec.clumping > 0 else 0)
-        gcfg = GroomConfig(**{k: v for k, v in wanted.items() if k in names})
-        return np.asarray(generate_groom(head.model, gcfg, cfg.seed), np.float64)
-    from .hair_fallback import simple_groom
+def _groom_strands(cfg: CaptureConfig, head: HeadAsset) -> np.ndarray:
+    from ..hair.groom import GroomConfig, generate_groom
 
-    notes.append("groom generator not available: hair from data.hair_fallback.simple_groom")
-    return simple_groom(head.v_rest, head.faces, head.regions["scalp"], spec.count, spec.points,
-                        spec.length, cfg.seed)
+    spec = cfg.hair
+    gcfg = GroomConfig(count=spec.count, points=spec.points, length=spec.length,
+                       waviness=spec.waviness, clumping=spec.clumping,
+                       clumps=max(1, spec.count // 25) if spec.clumping > 0 else 0)
+    return np.asarray(generate_groom(head.model, gcfg, cfg.seed), np.float64)
 
 
 def _interpolated_motion(transforms: list, dt: float):
@@ -253,9 +229,9 @@ def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: 
         for dense_t, _ in sim.run(len(params) - 1):
             out.append(np.asarray(dense_t, np.float64))
         return np.asarray(rest, np.float64), out
-    rest = _file_strands(cfg.hair) if src == "file" else _groom_strands(cfg, head, notes)
+    rest = _file_strands(cfg.hair) if src == "file" else _groom_strands(cfg, head)
     notes.append(f"hair source {src!r}: the hair moves rigidly with the skull (no simulation)")
-    return rest, [rest @ R.T + t for R, t in transforms]
+    return rest, [rest @ R.T + t for R, t in transforms]  # x -> R x + t, every point
 
 
 # ---- scene -----------------------------------------------------------------------------------
@@ -477,7 +453,6 @@ def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict
     root.mkdir(parents=True, exist_ok=True)
     notes: list = []
     head = load_head(cfg.head.filename or None)
-    notes += head.notes
     texture, env = write_assets(cfg, head, root / "assets")
     params = motion_params(cfg.motion, head)
     verts = [head.posed_vertices(p) for p in params]
