@@ -223,6 +223,19 @@ def test07_default_scene_parses_and_cli_overrides_win(repo_root):
         apply_overrides(cfg, Namespace(**{**vars(args), "spp": 8}))
 
 
+def test09_cli_reports_bad_input_without_a_traceback(tmp_path, capsys, repo_root):
+    scene = str(repo_root / "scenes" / "synthetic" / "default.xml")
+    assert cli_main(["capture", scene, "--out", str(tmp_path / "o"), "--spp", "8"]) == 2
+    assert "--spp 8: render: the ldsampler needs spp = 4^k" in capsys.readouterr().err
+    assert cli_main(["capture", str(tmp_path / "none.xml"), "--out", str(tmp_path / "o")]) == 2
+    assert "scene file not found" in capsys.readouterr().err
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<scene><capture><hair><string name='source' value='wig'/></hair></capture></scene>")
+    assert cli_main(["capture", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "line 1, <hair>: hair: source 'wig'; choose one of auto" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # nothing written before the input is known good
+
+
 def test08_hair_from_a_strand_file_moves_rigidly_without_a_simulation(tmp_path):
     """No <simulation>: strands from any file the hair reader knows, moved with the skull."""
     from physhead_mi.data.subject import load_head

@@ -26,8 +26,10 @@ def add_arguments(parser) -> None:
 
 
 def _positive(name: str, v):
+    from .scene_file import CaptureSceneError
+
     if v is not None and v < 1:
-        raise ValueError(f"--{name} must be >= 1, got {v}")
+        raise CaptureSceneError(f"--{name} must be >= 1, got {v}")
     return v
 
 
@@ -48,10 +50,14 @@ def apply_overrides(cfg, args):
         try:
             cfg.render = dataclasses.replace(cfg.render, spp=args.spp)
         except ValueError as e:
-            raise ValueError(f"--spp {args.spp}: {e}") from None
+            from .scene_file import CaptureSceneError
+
+            raise CaptureSceneError(f"--spp {args.spp}: {e}") from None
     if args.static_views is not None:
         if args.static_views < 0:
-            raise ValueError(f"--static-views must be >= 0, got {args.static_views}")
+            from .scene_file import CaptureSceneError
+
+            raise CaptureSceneError(f"--static-views must be >= 0, got {args.static_views}")
         cfg.static = args.static_views > 0
         if cfg.static:
             cfg.static_rig = dataclasses.replace(cfg.static_rig, n_views=args.static_views)

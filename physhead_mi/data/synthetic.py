@@ -59,6 +59,9 @@ class HeadSpec:
     specular: float = 0.4
 
 
+HAIR_SOURCES = ("auto", "simulation", "groom", "file", "none")
+
+
 @dataclass
 class HairSpec:
     source: str = "auto"           # "auto" (simulation if the scene has one, else groom) |
@@ -72,6 +75,15 @@ class HairSpec:
     pheomelanin: float = 0.2
     waviness: float = 0.0
     clumping: float = 0.3
+
+    def __post_init__(self):
+        if self.source not in HAIR_SOURCES:
+            raise ValueError(f"hair: source {self.source!r}; choose one of {', '.join(HAIR_SOURCES)}")
+        if self.source == "file" and not self.filename:
+            raise ValueError("hair: source 'file' needs a filename")
+        if self.count < 1 or self.points < 2 or not (self.length > 0 and self.radius > 0):
+            raise ValueError(f"hair: need count >= 1, points >= 2, length > 0, radius > 0; got "
+                             f"{self.count}, {self.points}, {self.length}, {self.radius}")
 
 
 @dataclass
@@ -160,9 +172,6 @@ def _hair_source(cfg: CaptureConfig) -> str:
     src = cfg.hair.source
     if src == "auto":
         src = "simulation" if cfg.has_simulation else "groom"
-    if src not in ("simulation", "groom", "file", "none"):
-        raise ValueError(f"hair source {cfg.hair.source!r}: choose 'auto', 'simulation', 'groom', "
-                         f"'file' or 'none'")
     if src == "simulation" and not (cfg.has_simulation and cfg.scene_file):
         raise ValueError("hair source 'simulation' needs a <simulation> element in the scene file")
     return src
@@ -452,6 +461,7 @@ def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
     notes: list = []
+    _hair_source(cfg)  # fail before any rendering
     head = load_head(cfg.head.filename or None)
     texture, env = write_assets(cfg, head, root / "assets")
     params = motion_params(cfg.motion, head)
