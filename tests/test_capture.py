@@ -22,7 +22,8 @@ TINY = """<scene version="3.0.0">
         <rig><float name="fov_x_deg" value="20"/><vector name="target" value="0, 0.02, 0"/>
              <float name="principal_jitter" value="0.05"/></rig>
         <static_rig><float name="fov_x_deg" value="20"/><vector name="target" value="0, 0.02, 0"/></static_rig>
-        <render><integer name="mask_samples" value="4"/><integer name="max_depth" value="4"/></render>
+        <render><integer name="mask_samples" value="4"/><integer name="max_depth" value="4"/>
+                <boolean name="exr" value="true"/></render>
         <head><integer name="texture_resolution" value="128"/></head>
         <hair><float name="radius" value="6e-4"/></hair>
         <motion><integer name="frames" value="$frames"/><float name="turn_deg" value="20"/>
@@ -88,6 +89,15 @@ def test01_tiny_capture_has_every_file_and_key(tiny):
     p = cap.flame_params(1)
     assert p["eyes_pose"].shape == (6,) and p["rotation"][1] != 0  # the head turned
     assert (out / "assets" / "skin_albedo.png").is_file()
+    sim = cap.manifest["simulation"]
+    assert sim["guides"]["type"] == "all" and sim["groom"]["params"]["count"] == 150
+    # the optional EXR is the linear image the PNG encodes (sRGB 8-bit of the clipped value)
+    from physhead_mi.io.images import read_image
+
+    f = cap.frames("test")[1]
+    exr = read_image(out / "images_exr" / f.image_path.with_suffix(".exr").name)
+    png = f.load_image()  # linearised
+    assert exr.shape[:2] == (64, 64) and np.abs(np.clip(exr[..., :3], 0, 1) - png).max() < 0.02
 
 
 def test02_masks_are_consistent_and_cover_where_the_bald_image_differs(tiny):

@@ -213,8 +213,9 @@ def _interpolated_motion(transforms: list, dt: float):
     return motion
 
 
-def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: list):
+def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: list, info: dict):
     """``(rest strands [m, n, 3] head frame, strands per timestep)``; ``(None, [None]*T)`` bald.
+    ``info["simulation"]`` receives the simulation scene's settings when the simulator runs.
 
     With a ``<simulation>`` in the scene, the simulator grooms (or takes the file's strands),
     settles and moves the hair, driven by the FLAME skull motion of ``params``; else the hair
@@ -229,6 +230,7 @@ def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: 
         from ..sim.scene import load_sim_scene
 
         scene = load_sim_scene(cfg.scene_file, **cfg.defines)
+        info["simulation"] = _jsonable(dataclasses.asdict(scene))
         dense = _file_strands(cfg.hair) if cfg.hair.filename else None
         sim = Simulation(scene, backend=cfg.motion.sim_backend, dense=dense)
         sim.dt = 1.0 / cfg.motion.fps       # one simulator frame per capture timestep
@@ -424,14 +426,28 @@ def default_splits(cfg: CaptureConfig, n_frames: int, n_views: int):
     return split_of
 
 
-def _manifest(cfg: CaptureConfig, head: HeadAsset, notes: list, n_strands: int) -> dict:
+def _jsonable(x):
+    """Dataclass dicts -> JSON types (tuples as lists, arrays as lists)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    return x
+
+
+def _manifest(cfg: CaptureConfig, head: HeadAsset, notes: list, n_strands: int, info: dict) -> dict:
     import drjit as dr
     import mitsuba as mi
 
     from .. import __version__
 
     return {"format": "physhead-mi synthetic capture", "format_version": FORMAT_VERSION,
-            "seed": cfg.seed, "config": dataclasses.asdict(cfg), "head": head.name,
+            "seed": cfg.seed, "config": _jsonable(dataclasses.asdict(cfg)), "head": head.name,
+            "simulation": info.get("simulation"),
             "n_strands": n_strands, "fallbacks": list(notes), "variant": mi.variant(),
             "versions": {"physhead_mi": __version__, "mitsuba": mi.__version__, "drjit": dr.__version__},
             "conventions": {"transform_matrix": "camera-to-world, OpenGL axes (x right, y up, z back)",
@@ -468,7 +484,8 @@ def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict
     verts = [head.posed_vertices(p) for p in params]
     rest_params = {k: np.zeros_like(v) for k, v in params[0].items()}
     rest_verts = head.posed_vertices(rest_params)
-    rest, strands = hair_motion(cfg, head, params, notes)
+    info: dict = {}
+    rest, strands = hair_motion(cfg, head, params, notes, info)
     scenes, sparams = build_scenes(cfg, head, rest_verts, rest, texture, env, root / "assets")
     cams = sphere_cap_rig(cfg.rig)
     static_cams = ring_rig(cfg.static_rig, cfg.static_elevations_deg) if cfg.static else []
@@ -482,7 +499,7 @@ def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict
         for i, r in enumerate(s):
             r.index = i
     write_flame_npz(root / "canonical_flame_param.npz", rest_params)
-    manifest = _manifest(cfg, head, notes, 0 if rest is None else len(rest))
+    manifest = _manifest(cfg, head, notes, 0 if rest is None else len(rest), info)
     if static_cams:
         rest_seq = _Sequence(static_cams, [rest_params], [rest_verts], [rest], tag="static")
         srecs = write_sequence(cfg, root / "static", rest_seq, head, scenes, sparams,
