@@ -50,7 +50,6 @@ def test03_area_light_faces_its_target():
     shape = mi.load_dict(area_light([0, 0, 2.0], [0, 0, 0], size=0.5))
     bbox = shape.bbox()
     assert np.allclose([bbox.max.x - bbox.min.x, bbox.max.y - bbox.min.y], 0.5, atol=1e-5)
-    si = mi.SurfaceInteraction3f()
     ps = shape.sample_position(0.0, mi.Point2f(0.5, 0.5))
     assert abs(ps.n.z[0] + 1.0) < 1e-5  # normal points from z=2 towards the origin
 

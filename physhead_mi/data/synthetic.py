@@ -13,15 +13,13 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .cameras import Camera, RigConfig, camera_to_sensor, ring_rig, sphere_cap_rig
+from .cameras import RigConfig, camera_to_sensor, ring_rig, sphere_cap_rig
 from .dataset import FrameRecord, write_capture_index, write_flame_npz
 from .lighting import EnvLightConfig, area_light, envmap_emitter, sky_envmap
 from .subject import (HeadAsset, head_mesh, hair_curves, load_head, update_hair_curves,
