@@ -89,6 +89,12 @@ def test01_tiny_capture_has_every_file_and_key(tiny):
     p = cap.flame_params(1)
     assert p["eyes_pose"].shape == (6,) and p["rotation"][1] != 0  # the head turned
     assert (out / "assets" / "skin_albedo.png").is_file()
+    # the JSON cameras are the rig the manifest describes (OpenGL on disk, OpenCV in memory)
+    from physhead_mi.data.cameras import RigConfig, sphere_cap_rig
+
+    rig = sphere_cap_rig(RigConfig(**cap.manifest["config"]["rig"]))
+    for c, cam in cap.cameras().items():
+        assert np.allclose(cam.c2w, rig[c].c2w, atol=1e-12) and cam.cx == rig[c].cx
     sim = cap.manifest["simulation"]
     assert sim["guides"]["type"] == "all" and sim["groom"]["params"]["count"] == 150
     # the optional EXR is the linear image the PNG encodes (sRGB 8-bit of the clipped value)
