@@ -298,6 +298,33 @@ def test15_step_contains_only_the_declared_terms():
         SolverStrandXPBD(model, {"magnetism": GravityConfig()})
 
 
+def _kernel_ops(model, effects):
+    """Operation count of the frame's main kernel (Dr.Jit kernel history)."""
+    import drjit as dr
+
+    solver = SolverStrandXPBD(model, effects)
+    st, spare = solver.state(), solver.state()
+    dr.kernel_history()  # clear
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        solver.sync(solver.step(st, spare, Control(), 1 / 24))
+        hist = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return max(k.get("operation_count") or 0 for k in hist)
+
+
+def test15b_undeclared_effects_add_no_code_to_the_kernel():
+    model = build_model(_radial_strands(m=8))
+    base = {"gravity": GravityConfig(), "stretch": StretchConfig()}
+    n_base = _kernel_ops(model, base)
+    n_wind = _kernel_ops(model, {**base, "wind": WindConfig()})
+    n_damp = _kernel_ops(model, {**base, "damping": DampingConfig()})
+    assert n_base > 100
+    assert n_wind > n_base + 100 and n_damp > n_base + 50  # each effect is real code ...
+    assert _kernel_ops(model, dict(base)) == n_base       # ... and absent when not declared
+
+
 @pytest.mark.parametrize("contacts", [False, True])
 def test16_drjit_matches_the_numpy_float64_step(contacts):
     model = build_model(_radial_strands(m=32))
