@@ -9,7 +9,8 @@ Gaussian splatting (:monosp:`gaussian_splat`)
 
  * - max_hits
    - |int|
-   - Most proxy hits (loop iterations) per ray. (Default: 512)
+   - Most proxy crossings (loop iterations) per ray: entries for ``ellipsoidsmesh`` proxies,
+     entries and exits for ``hull`` proxies. (Default: 512)
  * - min_transmittance
    - |float|
    - A ray stops once its transmittance falls below this. (Default: 1e-3)
@@ -21,19 +22,20 @@ Gaussian splatting (:monosp:`gaussian_splat`)
    - Linear RGB behind the Gaussians when the scene has no environment emitter. (Default: 0)
  * - aovs
    - |bool|
-   - Also output ``alpha``, ``depth`` (expected peak distance, m, normalised by alpha) and
-     ``coverage_<shape id>`` per Gaussian shape. (Default: false)
+   - Also output ``alpha``, ``depth`` (expected peak distance along the ray from its origin,
+     normalised by alpha) and ``coverage_<shape id>`` per Gaussian shape. (Default: false)
 
-Per ray: the scene's ``gaussians`` shapes are intersected through their triangle hulls; each
-hull entry gives one Gaussian, evaluated exactly at its peak response along the ray from the
-shape's own parameters (``physhead_mi.gaussians.splat``), α = min(opacity·G, 0.99). Hits arrive
-in hull-entry order; a buffer of K pending hits sorted by peak t composites a hit once the next
-hull entry lies beyond its peak (no later hit can peak earlier), so the order is exact while the
-buffer does not overflow (overflows per ray of the last primal pass:
-``self.last_overflows``). Rays continue from just past the hit, skipping a re-hit of the Gaussian just entered
-and hull exits. Colours: SH degree 0–3 (3DGS convention); shapes with ``srgb=true`` are
-composited in sRGB and converted to linear (differentiated through). Other shapes are opaque
-black occluders.
+Renders the scene's Gaussian shapes (``gaussians``, or Mitsuba's ``ellipsoidsmesh`` /
+``ellipsoids``). Per ray, hits are found through each shape's triangle hull proxy; each hull entry
+gives one Gaussian, evaluated exactly at its peak response along the ray from the shape's own
+parameters (``physhead_mi.gaussians.splat``), α = min(opacity·G, 0.99). Hits arrive in
+hull-entry order; a buffer of K pending hits sorted by peak t composites the earliest once the
+next hull entry lies beyond its peak (no later hit can peak earlier), so the order is exact while
+the buffer does not overflow (per ray of the last primal pass: ``self.last_overflows``; loop
+iterations: ``self.last_iterations``). Rays continue from a few ulps past the hit, skipping a
+re-hit of the Gaussian just entered and the exits of two-sided hulls. Colours: SH degree 0–3
+(3DGS convention); shapes with ``srgb=true`` are composited in sRGB and converted to linear
+(differentiated through). Other shapes are opaque black occluders. See docs/rendering.md.
 
 Differentiable (forward and reverse) w.r.t. every ``<id>.data``, ``<id>.opacities`` and
 ``<id>.sh_coeffs``, by replaying the traversal (radiative-backpropagation style).
@@ -98,6 +100,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         bg = cfg["background"]
         self.background = [0.0, 0.0, 0.0] if bg is None else [float(bg[i]) for i in range(3)]
         self.use_aovs = cfg["aovs"]
+        self.coherent = False  # measured: coherent Embree queries are slower here
         self._scene = None
         self._sensor = None
         self.last_overflows = None
@@ -273,7 +276,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
             # ----------------------------- next hull crossing
             r = mi.Ray3f(o + d * st.t_off, d)
-            pi = scene.ray_intersect_preliminary(r, coherent=False, active=st.active)
+            pi = scene.ray_intersect_preliminary(r, coherent=self.coherent, active=st.active)
             hit = st.active & pi.is_valid()
             t_hit = dr.select(hit, st.t_off + pi.t, INF)
             # ----------------------------- composite the earliest pending hit if it peaks before
