@@ -251,6 +251,28 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         return out
 
     # ---------------------------------------------------------------- loop
+    def _classify(self, pack, shapes, ptrs, pi, hit, o, d, t_hit):
+        """Map a hull hit to its Gaussian (global index), tell entries from exits, and evaluate
+        the Gaussian's peak along the ray from the hit point."""
+        is_g, e2 = mi.Bool(False), mi.Float(0.0)
+        g, face, two_sided = mi.UInt32(0), mi.UInt32(0), mi.Bool(False)
+        for v, ptr, base, extent in zip(shapes, ptrs, pack.offsets, pack.extents):
+            sel = pi.shape == ptr
+            is_g, e2 = is_g | sel, dr.select(sel, extent * extent, e2)
+            fpg = v.faces_per_gaussian
+            g = dr.select(sel, base + (pi.prim_index // fpg if fpg > 1 else pi.prim_index), g)
+            if v.two_sided:
+                face = dr.select(sel, pi.prim_index % fpg, face)
+                two_sided |= sel
+        is_g = is_g & hit
+        p_hit = o + d * t_hit
+        t_rel, m2, alpha, rt_d = splat.peak_eval(pack, g, dr.select(is_g, p_hit, o), d, is_g)
+        entry = is_g
+        if any(v.two_sided for v in shapes):  # our hulls: skip exits (n · d > 0)
+            # (never `&=` here: Dr.Jit's in-place operators would also change is_g)
+            entry = is_g & (~two_sided | splat.is_entry(pack, g, face, rt_d, is_g & two_sided))
+        return g, is_g, entry, e2, t_rel, m2, alpha
+
     def _trace(self, scene, pack, shapes, ray, mode, acc0, dvec, active):
         primal = mode == dr.ADMode.Primal
         k_buf = self.buffer_size
@@ -259,7 +281,6 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
         omax = dr.max(dr.abs(o))
         ptrs = [mi.ShapePtr(v.shape) for v in shapes]
-        ext2 = [e * e for e in pack.extents]
         st = SplatLoopState(
             t_off=mi.Float(0.0), prev_g=mi.UInt32(0xFFFFFFFF), T=mi.Float(1.0),
             acc=[mi.Float(a) for a in acc0],
@@ -281,24 +302,9 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             t_hit = dr.select(hit, st.t_off + pi.t, INF)
             # ----------------------------- composite the earliest pending hit if it peaks before
             self._pop_front(st, pack, o, d, t_hit, mode, lo_sum, n_shapes)
-            # ----------------------------- which Gaussian, entry or exit
-            off, is_g, e2 = mi.UInt32(0), mi.Bool(False), mi.Float(0.0)
-            g, face, two_sided = mi.UInt32(0), mi.UInt32(0), mi.Bool(False)
-            for v, ptr, base, x2 in zip(shapes, ptrs, pack.offsets, ext2):
-                sel = pi.shape == ptr
-                is_g, e2 = is_g | sel, dr.select(sel, x2, e2)
-                fpg = v.faces_per_gaussian
-                g = dr.select(sel, base + (pi.prim_index // fpg if fpg > 1 else pi.prim_index), g)
-                if v.two_sided:
-                    face = dr.select(sel, pi.prim_index % fpg, face)
-                    two_sided |= sel
-            is_g &= hit
-            p_hit = o + d * t_hit
-            t_rel, m2, alpha, rt_d = splat.peak_eval(pack, g, dr.select(is_g, p_hit, o), d, is_g)
-            entry = is_g
-            if any(v.two_sided for v in shapes):  # our hulls: skip exits (n · d > 0)
-                # (not `&=`: Dr.Jit's in-place operators would also change is_g)
-                entry = is_g & (~two_sided | splat.is_entry(pack, g, face, rt_d, is_g & two_sided))
+            # ----------------------------- which Gaussian, entry or exit, its peak
+            g, is_g, entry, e2, t_rel, m2, alpha = self._classify(pack, shapes, ptrs, pi, hit,
+                                                                  o, d, t_hit)
             accept = entry & (g != st.prev_g) & (m2 <= e2) & (alpha > 0)
             st.prev_g = dr.select(entry, g, st.prev_g)
             t_peak = t_hit + dr.maximum(t_rel, 0.0)
