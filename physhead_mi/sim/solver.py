@@ -107,6 +107,7 @@ def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) ->
             raise ValueError("effect 'collision' needs colliders (build them with colliders.build_colliders)")
         kw["thickness"], kw["friction"] = float(c.thickness), float(c.friction)
         kw["contact_every_iteration"], kw["ftl_contact_rounds"] = bool(c.every_iteration), int(c.rounds)
+        kw["sdf_linear_rounds"] = bool(c.linear_rounds)
         kw["spheres"] = tuple((tuple(map(float, ctr)), float(r)) for ctr, r in colliders.spheres)
         kw["capsules"] = tuple((tuple(map(float, a)), tuple(map(float, b_)), float(r)) for a, b_, r in colliders.capsules)
         if colliders.grid is not None:

@@ -146,6 +146,7 @@ class FrameConfig:
     ftl_damping: float = 1.0
     ftl_contact_rounds: int = 3
     contact_every_iteration: bool = False
+    sdf_linear_rounds: bool = False
     bend_compliance: float = 1e-3
     shape_compliance: tuple = ()  # per column (inf = no attraction)
     damping_rate: float = 0.0
@@ -317,11 +318,13 @@ def _grid_sample(B, cfg, values, q):
     return dist, B.vec(gx, gy, gz)
 
 
-def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass):
+def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None):
     """Point ``x`` pushed out of every head collider (head frame); Coulomb friction if asked.
 
     ``x_prev`` is the particle's position at the start of the substep (friction acts on the
-    motion relative to the head over the substep).
+    motion relative to the head over the substep). ``lin``: a dict; empty, it receives the SDF
+    sample (point, distance, normal) taken here; filled, the SDF is not sampled again but
+    linearised about that sample (d ≈ d₀ + n₀·(q − q₀): 8 gathers saved per later round).
     """
     q = to_head(B, Tc, x)
     hit, normal, depth = None, B.vec(0.0, 0.0, 0.0), 0.0 * q[0]
@@ -338,8 +341,14 @@ def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass):
         dist = _norm(B, d)
         q, normal, depth, hit = _push_out(B, q, normal, depth, hit, r + th - dist, d * (1.0 / B.maximum(dist, 1e-12)))
     if cfg.grid is not None:
-        dist, g = _grid_sample(B, cfg, arr.grid, q)
-        g = g * (1.0 / B.maximum(_norm(B, g), 1e-12))
+        if lin:
+            g = lin["g"]
+            dist = lin["d"] + B.dot(g, q - lin["q"])
+        else:
+            dist, g = _grid_sample(B, cfg, arr.grid, q)
+            g = g * (1.0 / B.maximum(_norm(B, g), 1e-12))
+            if lin is not None:
+                lin.update(q=q, d=dist, g=g)
         q, normal, depth, hit = _push_out(B, q, normal, depth, hit, th - dist, g)
     if friction_pass and cfg.friction > 0.0:
         disp = q - to_head(B, Tp, x_prev)
@@ -365,10 +374,10 @@ def _collide_body(B, cfg, x, x_prev, friction_pass):
     return q
 
 
-def _contacts(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass):
+def _contacts(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None):
     if _has_head_colliders(cfg):
         cfg.trace_log.append("collision")
-        x = _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass)
+        x = _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin)
     if "body" in cfg.terms:
         cfg.trace_log.append("body")
         x = _collide_body(B, cfg, x, x_prev, friction_pass)
@@ -397,9 +406,10 @@ def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
             continue
         L = arr.seg[j - 1]
         new = _rescale(B, p[j - 1], p[j], L)
+        lin = {} if cfg.sdf_linear_rounds else None  # later rounds reuse the first SDF sample
         for r in range(cfg.ftl_contact_rounds if contacts else 0):
             # contact, back onto the length sphere: penetration shrinks each round, length exact
-            new = _rescale(B, p[j - 1], _contacts(B, cfg, arr, new, xs[j], Tp, Tc, r == 0), L)
+            new = _rescale(B, p[j - 1], _contacts(B, cfg, arr, new, xs[j], Tp, Tc, r == 0, lin), L)
         p[j] = new if _is_const(arr.w[j], 1.0) else B.select(arr.w[j] == 0, p[j], new)
 
 
