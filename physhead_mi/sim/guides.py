@@ -113,8 +113,8 @@ class Propagator:
 
     ``guide_rest [G, n_g, 3]`` and ``dense_rest [M, n, 3]`` are head-frame rest poses. With
     ``world = R·head + t`` the dense particle is ``R·rest_ij + Σ_c w_ic (x_gj − R·rest_gj)``
-    (the weights sum to 1, so t cancels): three kernels per call — guide displacements laid
-    out by (column, guide), one thread per dense particle, the [M, n, 3] interleave.
+    (the weights sum to 1, so t cancels): two kernels per call — guide displacements laid out by
+    (column, guide), then one thread per dense strand looping over its particles.
     """
 
     def __init__(self, guide_rest: np.ndarray, dense_rest: np.ndarray, k: int = 10, power: float = 1.0):
@@ -172,14 +172,24 @@ def _propagation_kernel(k: int, G: int, shape):
             x = dr.select(col == j, dr.gather(mi.Vector3f, guide_x[j], g, col == j), x)
         E = x - rotate(R, arrays.guide_rest)
         dr.eval(E)
-        # 2. one thread per dense particle p = i·n + j
-        p = dr.arange(mi.UInt32, M * n)
-        i, j = p // n, p % n
-        acc = rotate(R, arrays.dense_rest)
-        for c in range(k):
-            gi = dr.gather(mi.UInt32, arrays.index, i * k + c)
-            acc += dr.gather(mi.Vector3f, E, j * G + gi) * dr.gather(mi.Float, arrays.weight, i * k + c)
-        # 3. interleave to [M, n, 3]
-        return dr.ravel(acc)
+        # 2. one thread per dense strand, neighbours and weights read once, a symbolic loop over
+        #    its particles scattering into the [M, n, 3] output (recorded once: one kernel;
+        #    measured 7.7 ms vs 16 ms for a thread per particle + interleave, 60k × 16, k = 10)
+        i = dr.arange(mi.UInt32, M)
+        gis = [dr.gather(mi.UInt32, arrays.index, i * k + c) for c in range(k)]
+        ws = [dr.gather(mi.Float, arrays.weight, i * k + c) for c in range(k)]
+        out = dr.empty(mi.Float, M * n * 3)
+        base = i * (3 * n)
+
+        def body(j):
+            acc = rotate(R, dr.gather(mi.Vector3f, arrays.dense_rest, i * n + j))
+            for c in range(k):
+                acc += dr.gather(mi.Vector3f, E, j * G + gis[c]) * ws[c]
+            for d in range(3):
+                dr.scatter(out, acc[d], base + 3 * j + d)
+            return (j + 1,)
+
+        dr.while_loop(state=(mi.UInt32(0),), cond=lambda j: j < n, body=body)
+        return out
 
     return kernel
