@@ -421,29 +421,28 @@ def _rescale(B, parent, x, L):
 # ---------------------------------------------------------------- the frame
 
 
-def substep(B, cfg: FrameConfig, arr: Arrays, xs: list, vs: list, Tp, Tc, wind, time, h):
-    """One semi-implicit Euler step of length h (s) from transform Tp to Tc; returns (xs, vs)."""
-    n, t = cfg.n, cfg.terms
-    p = list(xs)
-    new_v = list(vs)
-    for j in range(n):
-        target = None
-        if not _is_const(arr.w[j], 1.0):
-            target = to_world(B, Tc, arr.rest[j])  # pinned: follow the head
+def _predict(B, cfg, arr, xs, vs, Tp, Tc, wind, time, h):
+    """Predicted positions ``p`` and velocities after the forces; pinned particles on the head."""
+    p, new_v = list(xs), list(vs)
+    for j in range(cfg.n):
+        target = None if _is_const(arr.w[j], 1.0) else to_world(B, Tc, arr.rest[j])  # pinned
         if _is_const(arr.w[j], 0.0):
             p[j] = target
             continue
-        v = _predict_velocity(B, cfg, arr, j, xs[j], vs[j], Tp, Tc, wind, time, h)
-        new_v[j] = v
-        p[j] = xs[j] + v * h
+        new_v[j] = _predict_velocity(B, cfg, arr, j, xs[j], vs[j], Tp, Tc, wind, time, h)
+        p[j] = xs[j] + new_v[j] * h
         if target is not None:
             p[j] = B.select(arr.w[j] == 0, target, p[j])
+    return p, new_v
 
+
+def _sweeps(B, cfg, arr, p, xs, Tp, Tc, h, ftl: bool):
+    """``cfg.iterations`` Gauss-Seidel sweeps over the declared constraints (in place on p)."""
+    n, t = cfg.n, cfg.terms
     zero = 0.0 * xs[0][0]
     lam_s = [None if cfg.stretch_compliance == 0.0 else zero for _ in range(n - 1)]
     lam_b = [zero for _ in range(max(n - 2, 0))]
     lam_g = [B.vec(zero, zero, zero) for _ in range(len(cfg.shape_compliance))]
-    ftl = "stretch" in t and cfg.ftl
     contacts = _has_head_colliders(cfg) or "body" in t
     for it in range(cfg.iterations):
         last = it == cfg.iterations - 1
@@ -461,23 +460,36 @@ def substep(B, cfg: FrameConfig, arr: Arrays, xs: list, vs: list, Tp, Tc, wind, 
             for j in range(n):
                 if not _is_const(arr.w[j], 0.0):
                     p[j] = _contacts(B, cfg, arr, p[j], xs[j], Tp, Tc, last and not ftl)
+
+
+def _velocities(B, cfg, arr, p, xs, corr, h) -> list:
+    """v = (p − x)/h, minus DFTL's correction d_{j+1}/h, clamped to ``max_speed``."""
     inv_h = 1.0 / h
-    corr = [None] * (n + 1)
-    if ftl:  # DFTL velocity correction: v_j -= d_{j+1} / h, d = this pass's displacement
-        p_solved = list(p)
-        _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc)
-        for j in range(1, n):
-            if not _is_const(arr.w[j], 0.0):
-                corr[j] = p[j] - p_solved[j]
-    for j in range(n):
+    out = []
+    for j in range(cfg.n):
         v = (p[j] - xs[j]) * inv_h
         if corr[j + 1] is not None and not _is_const(arr.w[j], 0.0):
             v = v - corr[j + 1] * (cfg.ftl_damping * inv_h)
         if cfg.max_speed > 0.0:
             speed = _norm(B, v)
             v = B.select(speed > cfg.max_speed, v * (cfg.max_speed / B.maximum(speed, 1e-12)), v)
-        new_v[j] = v
-    return p, new_v
+        out.append(v)
+    return out
+
+
+def substep(B, cfg: FrameConfig, arr: Arrays, xs: list, vs: list, Tp, Tc, wind, time, h):
+    """One semi-implicit Euler step of length h (s) from transform Tp to Tc; returns (xs, vs)."""
+    p, _ = _predict(B, cfg, arr, xs, vs, Tp, Tc, wind, time, h)
+    ftl = "stretch" in cfg.terms and cfg.ftl
+    _sweeps(B, cfg, arr, p, xs, Tp, Tc, h, ftl)
+    corr = [None] * (cfg.n + 1)
+    if ftl:  # DFTL velocity correction: v_j -= d_{j+1} / h, d = this pass's displacement
+        p_solved = list(p)
+        _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc)
+        for j in range(1, cfg.n):
+            if not _is_const(arr.w[j], 0.0):
+                corr[j] = p[j] - p_solved[j]
+    return p, _velocities(B, cfg, arr, p, xs, corr, h)
 
 
 def frame(B, cfg: FrameConfig, arr: Arrays, xs: list, vs: list, rows: list, dt: float):
