@@ -447,3 +447,15 @@ def test24_lra_keeps_particles_within_reach_without_ftl():
     x2 = _run(SolverStrandXPBD(model, {**eff, "stretch": StretchConfig(compliance=1e-2, lra=False)},
                                SolverConfig(substeps=1, iterations=1)), 12, 1 / 24).positions()
     assert not _distance_from_root_ok(x2, model, tol=1e-3)  # guard: without LRA the strands overstretch
+
+
+def test25_axis_angle_closed_form_matches_scipy(rng):
+    from scipy.spatial.transform import Rotation
+
+    from physhead_mi.sim.model import _axis_angle
+
+    for angle in (0.0, 1e-9, 1e-4, 0.5, 2.9, 3.05, math.pi - 1e-6):
+        w = rng.normal(size=3)
+        w *= angle / np.linalg.norm(w)
+        got = _axis_angle(Rotation.from_rotvec(w).as_matrix())
+        assert np.allclose(Rotation.from_rotvec(got).as_matrix(), Rotation.from_rotvec(w).as_matrix(), atol=1e-9)

@@ -141,10 +141,17 @@ def _stack(cols: list) -> np.ndarray:
 
 
 def _axis_angle(R: np.ndarray) -> np.ndarray:
-    """Rotation vector of a rotation matrix (robust near 0 and π)."""
-    from scipy.spatial.transform import Rotation
+    """Rotation vector of a rotation matrix (closed form; SciPy near π where it is ill-posed)."""
+    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle > 3.0:  # near π the skew part vanishes
+        from scipy.spatial.transform import Rotation
 
-    return Rotation.from_matrix(R).as_rotvec()
+        return Rotation.from_matrix(R).as_rotvec()
+    skew = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    # angle / (2 sin angle) → 1/2 as angle → 0
+    scale = 0.5 if angle < 1e-8 else angle / (2.0 * np.sin(angle))
+    return skew * scale
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
