@@ -1,9 +1,10 @@
 """One simulation frame, written once for two array backends (Dr.Jit and NumPy).
 
 The frame is ``substeps`` semi-implicit Euler steps, each followed by ``iterations`` sweeps of
-XPBD constraint projection (Macklin et al. 2016), one strand per thread: every function below
-works on *columns* — particle ``j`` of all strands at once — so the particle loop is unrolled
-in Python and Dr.Jit traces the whole frame into one kernel (``dr.freeze`` replays it). The same
+XPBD constraint projection (Macklin et al. 2016) and a follow-the-leader pass, one strand per
+thread: every function below works on *columns* — particle ``j`` of all strands at once — so
+the particle loop is unrolled in Python and Dr.Jit traces a substep into one kernel (the
+solver runs the substeps in a symbolic loop; ``dr.freeze`` replays the frame). The same
 code with the :class:`NumpyBackend` (float64) is the NumPy peer of the benchmark and the
 reference the Dr.Jit kernel is tested against.
 
