@@ -363,7 +363,9 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         leaves = pack.leaves()
         leaf = [dr.detach(a) for a in leaves]
         with dr.resume_grad():  # enable_grad is a no-op while gradients are suspended
-            dr.enable_grad(leaf)
+            # only arrays that depend on a differentiated parameter: every enabled leaf costs a
+            # scatter-add per composited hit in the replay
+            dr.enable_grad([lf for lf, a in zip(leaf, leaves) if dr.grad_enabled(a)])
         if mode == dr.ADMode.Forward:
             with dr.resume_grad():  # grad_enabled() reads False while suspended
                 live = [i for i, a in enumerate(leaves) if dr.grad_enabled(a)]
