@@ -190,6 +190,7 @@ def test04_hair_roots_follow_the_skull(tiny):
 
 
 def test05_same_seed_gives_identical_files(tiny):
+    """Every file (PNG, EXR, masks, JSON, .npz) of a second capture is bit-identical."""
     tmp, out = tiny
     again = _capture(tmp, "b")
 
@@ -199,6 +200,7 @@ def test05_same_seed_gives_identical_files(tiny):
 
     a, b = digests(out), digests(again)
     assert len(a) > 40 and a.keys() == b.keys()
+    assert sum(k.endswith(".exr") for k in a) == 13  # 6 views x (image, bald) + the envmap
     assert [k for k in a if a[k] != b[k]] == []
 
 

@@ -107,6 +107,25 @@ def split_corners(faces: np.ndarray, f_uv: np.ndarray) -> CornerSplit:
     return CornerSplit(uniq[:, 0], uniq[:, 1], inv.reshape(faces.shape).astype(np.uint32))
 
 
+def vertex_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Angle-weighted vertex normals ``[V, 3]`` (as Mitsuba's), summed in a fixed order.
+
+    Mitsuba's own ``recompute_vertex_normals`` sums with parallel atomics, so normals (and the
+    renders) change in the last bits each time a scene is built; this keeps captures bit-exact.
+    """
+    v = np.asarray(v, np.float64)
+    p = v[faces]                                                    # [F, 3, 3]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    out = np.zeros_like(v)
+    for k in range(3):
+        e1 = p[:, (k + 1) % 3] - p[:, k]
+        e2 = p[:, (k + 2) % 3] - p[:, k]
+        cos = (e1 * e2).sum(1) / np.maximum(np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-30)
+        np.add.at(out, faces[:, k], n * np.arccos(np.clip(cos, -1.0, 1.0))[:, None])
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-30)
+
+
 def head_mesh(head: HeadAsset, vertices: np.ndarray, bsdf: dict, shape_id: str = "head"):
     """A Mitsuba mesh of ``head`` at ``vertices`` ``[V, 3]`` with ``bsdf`` (a load_dict entry)."""
     import mitsuba as mi
@@ -120,16 +139,22 @@ def head_mesh(head: HeadAsset, vertices: np.ndarray, bsdf: dict, shape_id: str =
     params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32)[split.vertex_of].ravel())
     params["vertex_texcoords"] = mi.Float(np.asarray(head.tex_uv, np.float32)[split.uv_of].ravel())
     params["faces"] = mi.UInt32(split.faces.ravel())
+    params["vertex_normals"] = mi.Float(vertex_normals(vertices, head.faces).astype(np.float32)
+                                        [split.vertex_of].ravel())
     params.update()
-    mesh.recompute_vertex_normals()
     return mesh
 
 
-def update_head_mesh(params, key_prefix: str, split: CornerSplit, vertices: np.ndarray) -> None:
-    """Move the mesh ``<key_prefix>`` in scene ``params`` to new FLAME ``vertices`` ``[V, 3]``."""
+def update_head_mesh(params, key_prefix: str, split: CornerSplit, vertices: np.ndarray,
+                     faces: np.ndarray) -> None:
+    """Move the mesh ``<key_prefix>`` in scene ``params`` to new FLAME ``vertices`` ``[V, 3]``
+    (``faces [F, 3]`` the FLAME triangles, for the normals)."""
     import mitsuba as mi
 
     params[f"{key_prefix}.vertex_positions"] = mi.Float(np.asarray(vertices, np.float32)[split.vertex_of].ravel())
+    # given with the positions, Mitsuba keeps them instead of recomputing (non-deterministically)
+    params[f"{key_prefix}.vertex_normals"] = mi.Float(
+        vertex_normals(vertices, faces).astype(np.float32)[split.vertex_of].ravel())
 
 
 # ---- hair curves ---------------------------------------------------------------------------

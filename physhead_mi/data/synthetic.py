@@ -349,10 +349,10 @@ def _render_view(cfg, scenes, sensor, face_tri, keys):
     return rgb[..., :3], bald[..., :3], masks
 
 
-def _pose_timestep(cfg, root: Path, ti: int, p: dict, v, s, scene_params, corners):
+def _pose_timestep(cfg, root: Path, ti: int, p: dict, v, s, scene_params, corners, head):
     """Move the head (both scenes) and the hair; write the timestep's FLAME and strand files."""
     for prm in scene_params:
-        update_head_mesh(prm, "head", corners, v)
+        update_head_mesh(prm, "head", corners, v, head.faces)
     if s is not None:
         update_hair_curves(scene_params[0], "hair", s, cfg.hair.radius)
     for prm in scene_params:
@@ -396,7 +396,7 @@ def write_sequence(cfg, root: Path, seq: _Sequence, head, scenes, scene_params, 
     records = []
     for t, (p, v, s) in enumerate(zip(seq.params, seq.verts, seq.strands)):
         ti = t + seq.timestep_offset
-        fp, sp = _pose_timestep(cfg, root, ti, p, v, s, scene_params, corners)
+        fp, sp = _pose_timestep(cfg, root, ti, p, v, s, scene_params, corners, head)
         for c, (cam, sensor) in enumerate(zip(seq.cameras, sensors)):
             rgb, bald, masks = _render_view(cfg, scenes, sensor, face_tri, (seq.tag, ti, c))
             paths = _write_view(cfg, root, f"{ti:05d}_{c:02d}", rgb, bald, masks)
