@@ -148,3 +148,24 @@ def test08_metrics_against_numpy_formulas(rng):
         rmse(a, b, np.zeros((16, 12)))
     with pytest.raises(ValueError, match="differ in shape"):
         rmse(a, b[:, :5])
+
+
+def test09_vertex_normals_match_mitsubas_and_are_deterministic():
+    """Our fixed-order normals equal Mitsuba's angle-weighted ones (whose parallel sums vary in
+    the last bits; bit-exactness itself is test_capture.py::test05)."""
+    import mitsuba as mi
+
+    from physhead_mi.data.subject import head_mesh, load_head, split_corners, vertex_normals
+
+    head = load_head()
+    mesh = head_mesh(head, head.v_rest, {"type": "diffuse"})
+    ours = vertex_normals(head.v_rest, head.faces)[split_corners(head.faces, head.f_uv).vertex_of]
+    assert np.allclose(np.linalg.norm(ours, axis=1), 1.0)
+    mesh.recompute_vertex_normals()
+    theirs = np.array(mi.traverse(mesh)["vertex_normals"]).reshape(-1, 3)
+    # UV-seam copies of a vertex get Mitsuba normals from their own (split) triangles only;
+    # compare where the corner split did not cut the vertex's fan
+    counts = np.bincount(split_corners(head.faces, head.f_uv).vertex_of)
+    whole = counts[split_corners(head.faces, head.f_uv).vertex_of] == 1
+    assert whole.mean() > 0.9
+    assert np.abs(ours[whole] - theirs[whole]).max() < 1e-4
