@@ -223,6 +223,8 @@ def print_hair(r):
 
 
 def bench_step(n, res, spp):
+    """Forward; render + backward with gradients on (data, opacities, sh_coeffs) and on sh_coeffs
+    only; and the proxy + BVH rebuild a geometry update costs (once per optimisation step)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -230,27 +232,38 @@ def bench_step(n, res, spp):
     sc = our_scene(g, res)
     integ = mi.load_dict({"type": "gaussian_splat"})
     params = mi.traverse(sc)
-    keys = ["g.data", "g.opacities", "g.sh_coeffs"]
 
-    def step():
+    def backward_with(keys):
         for k in keys:
             dr.enable_grad(params[k])
         params.update()
-        img = mi.render(sc, params, integrator=integ, spp=spp, seed=3)
-        loss = dr.mean(dr.square(img - 0.5), axis=None)
-        dr.backward(loss)
-        grads = [dr.grad(params[k]) for k in keys]
-        dr.eval(grads)
+
+        def step():
+            img = mi.render(sc, params, integrator=integ, spp=spp, seed=3)
+            dr.backward(dr.mean(dr.square(img - 0.5), axis=None))
+            grads = [dr.grad(params[k]) for k in keys]
+            dr.eval(grads)
+            for k in keys:
+                dr.clear_grad(params[k])
+            return grads[-1]
+
+        _, t = timed(step)
         for k in keys:
             dr.disable_grad(params[k])
-        return grads[2]
+        return t
 
-    def forward():
-        return mi.render(sc, integrator=integ, spp=spp, seed=3)
+    _, tf = timed(lambda: mi.render(sc, integrator=integ, spp=spp, seed=3))
+    t_all = backward_with(["g.data", "g.opacities", "g.sh_coeffs"])
+    t_sh = backward_with(["g.sh_coeffs"])
+    base = np.array(params["g.data"])
 
-    _, tf = timed(forward)
-    _, ts = timed(step)
-    return tf, ts
+    def rebuild():
+        params["g.data"] = mi.Float(base * np.float32(1 + 1e-6 * np.random.rand()))
+        params.update()
+        return params["g.data"]
+
+    _, tr = timed(rebuild, repeats=1)
+    return tf, t_all, t_sh, tr
 
 
 # ---------------------------------------------------------------------------------------- main
@@ -340,10 +353,13 @@ def main(argv=None) -> int:
 
     if step_n:
         print(f"\n3. forward + backward per step, N={step_n}, {step_res}², 1 spp")
-        tf, ts = bench_step(step_n, step_res, 1)
-        print(f"   forward : first {tf.first:.3f}  warm {tf.warm:.3f}")
-        print(f"   fwd+bwd : first {ts.first:.3f}  warm {ts.warm:.3f}  "
-              f"(backward ≈ {ts.warm - tf.warm:.3f} = {(ts.warm - tf.warm) / tf.warm:.2f}x forward)")
+        tf, t_all, t_sh, tr = bench_step(step_n, step_res, 1)
+        print(f"   forward                    : first {tf.first:.3f}  warm {tf.warm:.3f}")
+        for name, t in (("all (data, opac., SH)", t_all), ("SH only", t_sh)):
+            print(f"   fwd+bwd, {name:<18}: first {t.first:.3f}  warm {t.warm:.3f}  (backward "
+                  f"≈ {t.warm - tf.warm:.3f} = {(t.warm - tf.warm) / tf.warm:.2f}x forward)")
+        print(f"   geometry update (proxy + BVH rebuild, once per step that moves Gaussians): "
+              f"{tr.warm:.3f}")
 
     if args.plot:
         plot(rows, hair_rows, args.plot)
