@@ -385,11 +385,12 @@ def plot(rows, hair_rows, path):
     axes[0].set(xscale="log", yscale="log", xlabel="time per frame [s]", ylabel="RMSE",
                 title="surface scene")
     axes[0].legend(fontsize=8)
-    for key, marker in (("off", "o"), ("on", "s")):
-        sel = [r for r in hair_rows if r["filter"] == key]
-        if sel:
-            axes[1].plot([r["warm"] for r in sel], [r["rmse"] for r in sel], marker=marker,
-                         label=f"filter {key}")
+    for key, scale in sorted({(r["filter"], r["scale"]) for r in hair_rows}):
+        sel = [r for r in hair_rows if (r["filter"], r["scale"]) == (key, scale)]
+        label = "filter off" if key == "off" else f"filter on, {scale} px"
+        axes[1].plot([r["warm"] for r in sel], [r["rmse"] for r in sel], marker="o", label=label)
+        for r in sel:
+            axes[1].annotate(f"{r['spp']} spp", (r["warm"], r["rmse"]), fontsize=6)
     axes[1].set(xscale="log", yscale="log", xlabel="time per frame [s]", ylabel="RMSE",
                 title="thin hair")
     axes[1].legend(fontsize=8)
