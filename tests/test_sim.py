@@ -298,11 +298,11 @@ def test15_step_contains_only_the_declared_terms():
         SolverStrandXPBD(model, {"magnetism": GravityConfig()})
 
 
-def _kernel_ops(model, effects):
+def _kernel_ops(model, effects, solver_cfg=None, colliders=None):
     """Operation count of the frame's main kernel (Dr.Jit kernel history)."""
     import drjit as dr
 
-    solver = SolverStrandXPBD(model, effects)
+    solver = SolverStrandXPBD(model, effects, solver_cfg, colliders)
     st, spare = solver.state(), solver.state()
     dr.kernel_history()  # clear
     dr.set_flag(dr.JitFlag.KernelHistory, True)
@@ -363,6 +363,50 @@ def test18_deterministic():
     b = _run(SolverStrandXPBD(model, {**BASE, "wind": WindConfig()}), 4, 1 / 24).positions()
     assert np.array_equal(a, b)
 
+
+
+@pytest.mark.parametrize("every", [False, True])
+def test18b_symbolic_sweeps_match_numpy_without_ftl(every):
+    """Compliant stretch (multipliers carried through the symbolic sweep loop, LRA) and contacts
+    without the follow-the-leader pass: in the last sweep only (traced after the loop, with
+    friction) or in every sweep."""
+    model = build_model(_radial_strands(m=32))
+    effects = {**BASE, "stretch": StretchConfig(compliance=1e-7), "collision": CollisionConfig(every_iteration=every)}
+    col = Colliders(spheres=[(np.zeros(3), 0.1)])
+    motion = head_motion(MotionConfig(type="nod", amplitude=20, frequency=1.0, pivot=(0, 0, 0)))
+
+    def control(f):
+        (R0, t0), (R1, t1) = motion(f / 24), motion((f + 1) / 24)
+        return Control(R0, t0, R1, t1, time=f / 24)
+
+    cfg = SolverConfig(substeps=2, iterations=6)
+    solver = SolverStrandXPBD(model, effects, cfg, col)
+    assert not solver.config.ftl  # compliance > 0: no FTL pass
+    xj = _run(solver, 6, 1 / 24, control).positions()
+    xn = _run(SolverStrandXPBD(model, effects, cfg, col, backend="numpy"), 6, 1 / 24, control).positions()
+    assert np.abs(xn - model.rest).max() > 0.01  # moved
+    assert (np.linalg.norm(xn[:, 1:], axis=2) < 0.1 + 2e-3).sum() > 50  # contacts active (measured 140+)
+    diff = np.linalg.norm(xj - xn, axis=2)
+    # float32 vs float64; a few contact-edge particles flip (measured median 5e-8 / 2e-7, max 9e-6 / 2.2e-4)
+    assert np.median(diff) < 2e-6 and diff.max() < 1e-3
+
+
+def test18c_kernel_size_does_not_grow_with_iterations_or_substeps():
+    """Sweeps and substeps run in symbolic loops: the frame's kernel (and its compile time) is
+    the same for 2 and 8 iterations, 2 and 16 substeps (guard: an added effect does grow it)."""
+    import physhead_mi.sim.step as step
+
+    model = build_model(_radial_strands(m=8))
+    effects = {**BASE, "collision": CollisionConfig()}
+    col = Colliders(spheres=[(np.zeros(3), 0.1)])
+
+    def ops(substeps, iterations, eff=effects):
+        return _kernel_ops(model, eff, SolverConfig(substeps=substeps, iterations=iterations), col)
+
+    assert step.UNROLL_LOOPS < 2
+    n = ops(2, 2)
+    assert ops(2, 8) == n and ops(16, 2) == n and ops(16, 8) == n
+    assert ops(2, 8, {**effects, "wind": WindConfig()}) > n + 100
 
 # ---------------------------------------------------------------- propagation
 

@@ -22,9 +22,10 @@
    * - ``body``
      - push-out of a half-space (shoulders), friction
 
-The Dr.Jit backend traces one frame — one thread per strand, the particles and the iterations
-unrolled, the substeps in a symbolic loop — and replays it with ``dr.freeze``; the NumPy
-backend runs the same code in float64 (``step.py``).
+The Dr.Jit backend traces one frame — one thread per strand, the particles unrolled, the
+substeps and the constraint sweeps in nested symbolic loops (the kernel, hence its compile
+time, does not grow with either count) — and replays it with ``dr.freeze``; the NumPy backend
+runs the same code in float64 (``step.py``).
 """
 
 from __future__ import annotations

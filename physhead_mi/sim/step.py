@@ -4,7 +4,8 @@ The frame is ``substeps`` semi-implicit Euler steps, each followed by ``iteratio
 XPBD constraint projection (Macklin et al. 2016) and a follow-the-leader pass, one strand per
 thread: every function below works on *columns* — particle ``j`` of all strands at once — so
 the particle loop is unrolled in Python and Dr.Jit traces a substep into one kernel (the
-solver runs the substeps in a symbolic loop; ``dr.freeze`` replays the frame). The same
+solver runs the substeps in a symbolic loop, :func:`_sweeps` the constraint sweeps in a nested
+one via ``B.loop``; ``dr.freeze`` replays the frame). The same
 code with the :class:`NumpyBackend` (float64) is the NumPy peer of the benchmark and the
 reference the Dr.Jit kernel is tested against.
 
@@ -55,6 +56,13 @@ class NumpyBackend:
     def copy(x):
         return np.array(x, copy=True)
 
+    @staticmethod
+    def loop(count: int, state: tuple, body) -> tuple:
+        """``state = body(*state)`` ``count`` times."""
+        for _ in range(count):
+            state = body(*state)
+        return state
+
 
 class DrJitBackend:
     """Dr.Jit (the current Mitsuba variant); a vector is ``mi.Vector3f``."""
@@ -80,6 +88,25 @@ class DrJitBackend:
     @staticmethod
     def copy(x):
         return x
+
+    def loop(self, count: int, state: tuple, body) -> tuple:
+        """``state = body(*state)`` ``count`` times: unrolled up to ``UNROLL_LOOPS`` passes, else
+        a symbolic ``dr.while_loop`` (the body traced once: the kernel does not grow with count)."""
+        if count <= UNROLL_LOOPS:
+            for _ in range(count):
+                state = body(*state)
+            return state
+        mi = self.mi
+
+        def step(i, *rest):
+            return (i + 1, *body(*rest))
+
+        out = self.dr.while_loop(state=(mi.UInt32(0), *state), cond=lambda i, *rest: i < count, body=step)
+        return tuple(out[1:])
+
+
+#: Dr.Jit: loops of at most this many passes (constraint sweeps) are unrolled, longer ones symbolic
+UNROLL_LOOPS = 1
 
 
 def _norm(B, v):
@@ -437,30 +464,59 @@ def _predict(B, cfg, arr, xs, vs, Tp, Tc, wind, time, h):
     return p, new_v
 
 
+def _sweep(B, cfg, arr, p, lam_s, lam_b, lam_g, xs, Tp, Tc, h, ftl: bool, last: bool):
+    """One Gauss-Seidel sweep over the declared constraints (in place on p and the multipliers)."""
+    t = cfg.terms
+    if "stretch" in t:
+        _project_stretch(B, cfg, arr, p, lam_s, h)
+    if "bending" in t:
+        _project_bending(B, cfg, arr, p, lam_b, h)
+    if "shape" in t:
+        _project_shape(B, cfg, arr, p, lam_g, Tc, h)
+    if "stretch" in t and cfg.lra and not ftl:  # the FTL pass implies the LRA bound
+        _project_lra(B, cfg, arr, p)
+    # contacts in every sweep, or only where nothing resolves them later: the last sweep
+    # without a follow-the-leader pass (that pass resolves every particle's contacts)
+    contacts = _has_head_colliders(cfg) or "body" in t
+    if contacts and (cfg.contact_every_iteration or (last and not ftl)):
+        for j in range(cfg.n):
+            if not _is_const(arr.w[j], 0.0):
+                p[j] = _contacts(B, cfg, arr, p[j], xs[j], Tp, Tc, last and not ftl)
+
+
 def _sweeps(B, cfg, arr, p, xs, Tp, Tc, h, ftl: bool):
-    """``cfg.iterations`` Gauss-Seidel sweeps over the declared constraints (in place on p)."""
-    n, t = cfg.n, cfg.terms
+    """``cfg.iterations`` Gauss-Seidel sweeps over the declared constraints (in place on p).
+
+    The sweeps that are alike run in ``B.loop`` (a symbolic loop in Dr.Jit: one sweep traced
+    whatever the iteration count, so the kernel and its compile time do not grow with it); a
+    last sweep that differs (its contacts with friction, without a follow-the-leader pass) is
+    traced after the loop.
+    """
+    n = cfg.n
     zero = 0.0 * xs[0][0]
+    # multipliers: None for compliance 0 (plain PBD) — kept out of the loop state
     lam_s = [None if cfg.stretch_compliance == 0.0 else zero for _ in range(n - 1)]
     lam_b = [zero for _ in range(max(n - 2, 0))]
     lam_g = [B.vec(zero, zero, zero) for _ in range(len(cfg.shape_compliance))]
-    contacts = _has_head_colliders(cfg) or "body" in t
-    for it in range(cfg.iterations):
-        last = it == cfg.iterations - 1
-        if "stretch" in t:
-            _project_stretch(B, cfg, arr, p, lam_s, h)
-        if "bending" in t:
-            _project_bending(B, cfg, arr, p, lam_b, h)
-        if "shape" in t:
-            _project_shape(B, cfg, arr, p, lam_g, Tc, h)
-        if "stretch" in t and cfg.lra and not ftl:  # the FTL pass implies the LRA bound
-            _project_lra(B, cfg, arr, p)
-        # contacts in every sweep, or only where nothing resolves them later: the last sweep
-        # without a follow-the-leader pass (that pass resolves every particle's contacts)
-        if contacts and (cfg.contact_every_iteration or (last and not ftl)):
-            for j in range(n):
-                if not _is_const(arr.w[j], 0.0):
-                    p[j] = _contacts(B, cfg, arr, p[j], xs[j], Tp, Tc, last and not ftl)
+    contacts = _has_head_colliders(cfg) or "body" in cfg.terms
+    peel = contacts and not ftl  # the last sweep differs: its contacts apply friction
+    looped = cfg.iterations - 1 if peel else cfg.iterations
+    live = [j for j in range(n - 1) if lam_s[j] is not None]
+
+    def body(p_, ls, lb, lg):
+        p_, lb, lg = list(p_), list(lb), list(lg)
+        full = list(lam_s)
+        for k, j in enumerate(live):
+            full[j] = ls[k]
+        _sweep(B, cfg, arr, p_, full, lb, lg, xs, Tp, Tc, h, ftl, False)
+        return p_, [full[j] for j in live], lb, lg
+
+    p_new, ls, lam_b, lam_g = B.loop(looped, (list(p), [lam_s[j] for j in live], lam_b, lam_g), body)
+    p[:] = p_new
+    for k, j in enumerate(live):
+        lam_s[j] = ls[k]
+    if peel:
+        _sweep(B, cfg, arr, p, lam_s, lam_b, lam_g, xs, Tp, Tc, h, ftl, True)
 
 
 def _velocities(B, cfg, arr, p, xs, corr, h) -> list:
