@@ -199,3 +199,48 @@ def test11_strand_file_groom_drops_and_reports_one_point_strands(tmp_path):
     stats = json.loads((out / "stats.json").read_text())
     assert stats["dropped_strands"] == [7] and stats["strands"] == 30
     assert np.load(out / "frames" / "0001.npz")["positions"].shape == (30, 8, 3)
+
+
+CAPTURE_LIKE = """<simulation type="xpbd">
+    <float name="fps" value="6"/>
+    <integer name="substeps" value="16"/>
+    <integer name="iterations" value="8"/>
+    <head type="flame"/>
+    <groom type="procedural">
+        <integer name="count" value="40"/>
+        <integer name="points" value="16"/>
+        <float name="length" value="0.14"/>
+    </groom>
+    <guides type="all"><integer name="points" value="16"/></guides>
+    <effect type="gravity"/>
+    <effect type="stretch"/>
+    <effect type="bending"/>
+    <effect type="damping"/>
+    <effect type="collision"><collider type="sdf"/></effect>
+</simulation>
+"""
+
+
+def test12_motion_and_dt_arguments_and_capture_settings_match_numpy():
+    """The synthetic capture's settings (every strand simulated, 16 substeps × 8 iterations, SDF
+    head) with the motion and dt given to the constructor: Dr.Jit agrees with NumPy float64."""
+    from scipy.spatial.transform import Rotation
+
+    from physhead_mi.sim.run import Simulation
+
+    def motion(t):  # a head turning about y at 1.5 rad/s, rising 0.1 m/s
+        return Rotation.from_rotvec([0.0, 1.5 * t, 0.0]).as_matrix(), np.array([0.0, 0.1 * t, 0.0])
+
+    sc = parse_sim_string(CAPTURE_LIKE, "capture_like.xml")
+    sims = {b: Simulation(sc, backend=b, motion=motion, dt=0.125) for b in ("drjit", "numpy")}
+    sim = sims["drjit"]
+    assert sim.dt == 0.125 and sim.motion is motion
+    c = sim.control(2)
+    assert c.time == 0.25 and np.allclose(c.rotation_end, motion(0.375)[0]) and np.allclose(c.translation_end[1], 0.0375)
+    out = {b: [d for d, _ in s.run(3)] for b, s in sims.items()}
+    rest = sim.model.rest @ motion(0.375)[0].T + motion(0.375)[1]  # rigidly carried rest pose
+    assert np.abs(out["numpy"][-1] - rest).max() > 0.01  # the hair swung (relative to the head)
+    diff = np.linalg.norm(out["drjit"][-1] - out["numpy"][-1], axis=2)
+    assert np.median(diff) < 2e-6 and diff.max() < 1e-4  # float32 vs float64 (measured 1.8e-7, 6e-6)
+    with pytest.raises(ValueError, match="dt must be"):
+        Simulation(sc, backend="numpy", dt=0.0)

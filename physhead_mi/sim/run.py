@@ -65,9 +65,20 @@ def strand_stats(model: Model, x: np.ndarray, v: np.ndarray, colliders: Collider
 
 
 class Simulation:
-    """Everything one scene declares, ready to run (see the module docstring)."""
+    """Everything one scene declares, ready to run (see the module docstring).
 
-    def __init__(self, scene: SimScene, backend: str = "drjit", dense: np.ndarray | None = None):
+    ``backend``: ``"drjit"`` or ``"numpy"``; ``dense [M, n, 3]`` (head frame, m): strands to use
+    instead of the scene's groom; ``motion``: a callable ``time (s) -> (R [3, 3], t [3] m)``
+    (the head's world transform) instead of the scene's ``<motion>``; ``dt``: seconds per
+    frame instead of 1 / fps. The attributes ``motion`` and ``dt`` may also be set later.
+    """
+
+    def __init__(self, scene: SimScene, backend: str = "drjit", dense: np.ndarray | None = None,
+                 motion=None, dt: float | None = None):
+        if motion is not None and not callable(motion):
+            raise TypeError(f"motion must be a callable time -> (R, t), got {type(motion).__name__}")
+        if dt is not None and not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {dt}")
         self.scene = scene
         self.head: HeadGeometry = load_head(scene.head)
         self.dropped_input = np.zeros(0, np.int64)  # input strands with < 2 points (file grooms)
@@ -89,8 +100,8 @@ class Simulation:
         self.propagator = None
         if g.type != "all" and backend == "drjit":
             self.propagator = Propagator(self.model.rest, self.dense_rest, g.k, g.power)
-        self.motion = head_motion(scene.motion, self.head, scene.solver.fps)
-        self.dt = 1.0 / scene.solver.fps
+        self.motion = motion if motion is not None else head_motion(scene.motion, self.head, scene.solver.fps)
+        self.dt = float(dt) if dt is not None else 1.0 / scene.solver.fps
         if scene.groom.settle > 0:
             self._settle(scene.groom.settle, backend)
 
