@@ -336,3 +336,80 @@ def test14_proxy_grows_for_a_closer_sensor_footprint():
     assert float(np.array(shape.proxy_footprint)[0]) > 3.5 * first  # 4x coarser pixels
     # with the grown hull the needle's (now wider) filtered image is found by the rays
     assert img.mean() > 0
+
+
+@pytest.mark.parametrize("distance", [0.3, 1.0, 5.0])
+def test15_camera_culled_hull_is_complete_for_rays_from_its_centre(rng, distance):
+    """Hulls culled for a point c (faces c cannot see dropped): rays fanning out from c through
+    stacks of thin, tilted discs and needles still composite every Gaussian once, in peak order,
+    and no longer spend iterations on exits (one crossing per Gaussian instead of two)."""
+    rgbs, refs = [], []
+    c = np.zeros(3)
+    for thick in (1e-5, 1e-4, 1e-3, 1e-2):
+        n = 6
+        spacing = max(4 * thick, 2e-3)
+        z = distance + spacing * np.arange(n)
+        tilt = rng.uniform(0.0, 1.2, n)
+        axis = rng.normal(size=(n, 3))
+        axis[:, 2] = 0
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        quats = np.concatenate([np.cos(tilt / 2)[:, None], np.sin(tilt / 2)[:, None] * axis], 1)
+        long = 0.01 * distance
+        scales = np.stack([np.full(n, long), np.where(np.arange(n) % 2, long * 0.2, long),
+                           np.full(n, thick / 6)], axis=1)
+        g = gset(np.stack([np.zeros(n), np.zeros(n), z], 1), scales, quats, np.full(n, 0.5),
+                 random_colours(rng, n))
+        m = 24
+        aim = np.concatenate([rng.uniform(-0.15, 0.15, (m, 2)) * long, np.full((m, 1), distance)], 1)
+        dirs = aim / np.linalg.norm(aim, axis=1, keepdims=True)
+        origins = np.tile(c, (m, 1))
+        crossings = {}
+        for cull in (False, True):
+            sc = scene_of(g, proxy="hull")
+            i = integ(min_transmittance=0.0)
+            i._cull_origin = tuple(c) if cull else None  # what render() sets for a pinhole sensor
+            rgb, _ = trace(sc, i, origins, dirs)
+            assert sc.shapes()[0].cull_origin == (tuple(c) if cull else None)
+            crossings[cull] = np.array(i.last_iterations)
+            if cull:
+                rgbs.append(rgb)
+        ref = [composite_ray(g, o, d, min_transmittance=0.0) for o, d in zip(origins, dirs)]
+        assert all(len(r[3]) == n for r in ref)
+        refs.append(np.array([r[0] for r in ref]))
+        # unculled: in and out of each of the six; culled: in only (+1: the final miss; a ray
+        # through a shared edge may cross twice, the re-hit being skipped)
+        assert (crossings[True] <= crossings[False] - n).all()
+        assert np.median(crossings[True]) == n + 1 and np.median(crossings[False]) == 2 * n + 1
+    rgbs, refs = np.concatenate(rgbs), np.concatenate(refs)
+    assert np.abs(rgbs - refs).max() < 2e-4
+
+
+def test16_render_culls_hulls_for_pinhole_sensors_only_while_rendering(rng):
+    """mi.render through a perspective sensor culls the filtered hair hulls for its centre: the
+    image is the one of the unculled hulls (same hits, same order) with about half the loop
+    iterations; a direct sample() on arbitrary rays afterwards un-culls them."""
+    n = 150
+    t = rng.normal(size=(n, 3))
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    x = np.array([1.0, 0, 0])
+    ax = np.cross(x, t)
+    ang = np.arctan2(np.linalg.norm(ax, axis=1), t @ x)
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    quats = np.concatenate([np.cos(ang / 2)[:, None], np.sin(ang / 2)[:, None] * ax], 1)
+    means = rng.uniform(-0.02, 0.02, (n, 3)) + [0, 0, 0.5]
+    g = gset(means, np.tile([0.01, 1e-4, 1e-4], (n, 1)), quats, np.full(n, 0.9),
+             0.4 / SH_C0 + 0.3 * random_colours(rng, n))  # bright: the image shows the hair
+    sensor = perspective([0, 0, 0], [0, 0, 1], res=32, fov=8)
+    out = {}
+    for cull in (False, True):
+        sc = scene_of(g, sensor, footprint_filter=True, footprint_scale=0.5, camera_cull=cull)
+        i = integ()
+        img = np.array(mi.render(sc, integrator=i, spp=4, seed=7))
+        out[cull] = (img, np.array(i.last_iterations), np.array(i.last_overflows))
+        assert sc.shapes()[0].cull_origin == ((0.0, 0.0, 0.0) if cull else None)
+    (img0, it0, ov0), (img1, it1, ov1) = out[False], out[True]
+    assert img0.mean() > 0.05 and (img0.max(axis=2) > 0.02).mean() > 0.4 and ov0.sum() == 0 and ov1.sum() == 0  # not vacuous, exact order
+    assert np.abs(img1 - img0).max() < 1e-6
+    assert it1.mean() < 0.6 * it0.mean() and it0.mean() > 4
+    trace(sc, i, [[0.001, 0, 0]], [[0, 0, 1]])  # arbitrary rays: the hulls are whole again
+    assert sc.shapes()[0].cull_origin is None

@@ -9,7 +9,11 @@ affine image of the ball, so every ray through the ellipsoid crosses the hull. T
 robustly at any thickness (Mitsuba's analytic ``ellipsoids`` are not, see the notes).
 
 Faces are oriented outwards; the integrator keeps entry hits (``n · d < 0``) and skips exits using
-:func:`face_normals_local` (in the hull's unit-template frame).
+:func:`face_normals_local` (in the hull's unit-template frame). Mitsuba meshes are two-sided, so
+every exit costs the integrator a loop iteration; when all rays come from one point (the centre
+of a pinhole ``perspective`` sensor), ``cull_origin`` drops the faces that point cannot see: a
+ray from it can only leave the (convex) hull through them. They become degenerate triangles
+(three equal indices), which ray tracers never hit, so the mesh keeps its size.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import numpy as np
 FACES_PER_GAUSSIAN = 20
 VERTS_PER_GAUSSIAN = 12
 HULL_MARGIN = 1.01  # float32 vertices and Embree's watertight test need a little slack
+CULL_SLACK = 1e-3  # faces seen edge-on (within this, template units) stay: an exit kept is harmless
 
 
 def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
@@ -60,11 +65,13 @@ def face_normals_local() -> np.ndarray:
     return (n / np.linalg.norm(n, axis=1, keepdims=True)).astype(np.float32)
 
 
-def hull_buffers(data, extent: float, footprint=None):
+def hull_buffers(data, extent: float, footprint=None, cull_origin=None):
     """Vertex positions ``[N·12·3]`` and faces ``[N·20·3]`` (flat Dr.Jit arrays) for the hulls.
 
     ``data``: flat ``mi.Float`` in Mitsuba's ellipsoid layout ``[N·10]`` (centre, scale, quat xyzw);
-    ``footprint``: ``mi.Float [N]`` metres the hull must also cover (σ → sqrt(σ² + s²)), or None.
+    ``footprint``: ``mi.Float [N]`` metres the hull must also cover (σ → sqrt(σ² + s²)), or None;
+    ``cull_origin``: a point (metres, 3 floats) all rays will start from or pass through, or None:
+    faces facing away from it (never entered by such rays) are made degenerate.
     Quaternions are normalised here (optimizers let them drift).
     """
     import drjit as dr
@@ -88,10 +95,22 @@ def hull_buffers(data, extent: float, footprint=None):
         base = (idx * VERTS_PER_GAUSSIAN + k) * 3
         for c in range(3):
             dr.scatter(vertices, p[c], base + c)
+    c_t = None
+    if cull_origin is not None:  # the origin in each hull's template frame: diag(1/h) Rᵀ (c − μ)
+        c = mi.Point3f(*[float(v) for v in cull_origin])
+        c_t = (rot.T @ (c - centre)) / h
+    normals = face_normals_local()
     faces = dr.empty(mi.UInt32, n * FACES_PER_GAUSSIAN * 3)
     for k in range(FACES_PER_GAUSSIAN):
         base = (idx * FACES_PER_GAUSSIAN + k) * 3
-        for c in range(3):
-            dr.scatter(faces, idx * VERTS_PER_GAUSSIAN + int(TEMPLATE_FACES[k, c]), base + c)
+        first = idx * VERTS_PER_GAUSSIAN + int(TEMPLATE_FACES[k, 0])
+        keep = mi.Bool(True)
+        if c_t is not None:  # visible from c: c lies on the outer side of the face's plane
+            nk = mi.Vector3f(*[float(v) for v in normals[k]])
+            plane = float(np.dot(normals[k], TEMPLATE_VERTICES[TEMPLATE_FACES[k, 0]]))
+            keep = dr.dot(nk, c_t) > plane - CULL_SLACK
+        for j in range(3):
+            vert = idx * VERTS_PER_GAUSSIAN + int(TEMPLATE_FACES[k, j])
+            dr.scatter(faces, dr.select(keep, vert, first), base + j)
     dr.eval(vertices, faces)
     return vertices, faces

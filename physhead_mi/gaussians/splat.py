@@ -148,7 +148,14 @@ def shape_view(shape) -> ShapeView:
                      FACES_PER_GAUSSIAN if mesh else 1, False)
 
 
-def _shape_arrays(v: ShapeView, sensor, k_max: int):
+def pinhole_origin(sensor):
+    """The centre every ray of ``sensor`` passes through (a ``perspective`` sensor), else None."""
+    if sensor is None or sensor.class_name() != "PerspectiveCamera":
+        return None  # thinlens, orthographic, ... : rays do not share a point
+    return tuple(float(c) for c in sensor_origin(sensor))
+
+
+def _shape_arrays(v: ShapeView, sensor, k_max: int, cull_origin=None):
     import drjit as dr
     import mitsuba as mi
 
@@ -176,6 +183,8 @@ def _shape_arrays(v: ShapeView, sensor, k_max: int):
     k = (v.sh_degree + 1) ** 2
     sh = [col(v.sh_coeffs, 3 * k, j) for j in range(3 * k)]
     sh += [dr.zeros(mi.Float, n) for _ in range(3 * (k_max - k))]
+    if v.two_sided and v.shape.ensure_cull_origin(cull_origin):
+        v.shape._hulls_changed = True
     if v.two_sided:
         sd = [dr.detach(c) for c in s]
         if fp is not None:
@@ -187,9 +196,14 @@ def _shape_arrays(v: ShapeView, sensor, k_max: int):
                 opacity=opacity, sh=sh, inv_h=inv_h)
 
 
-def build_pack(scene, sensor, views=None) -> SplatPack:
+def build_pack(scene, sensor, views=None, cull_origin=None) -> SplatPack:
     """One :class:`SplatPack` for every Gaussian shape of ``scene`` (differentiable where
-    gradients are enabled on the shapes' parameters and not suspended)."""
+    gradients are enabled on the shapes' parameters and not suspended).
+
+    ``cull_origin``: a point every ray of the coming traversal passes through (the centre of a
+    pinhole sensor, see :func:`pinhole_origin`) or None; ``hull`` shapes are culled for it (or
+    un-culled for None), rebuilding the BVH when that changes their faces.
+    """
     import drjit as dr
 
     views = views if views is not None else [shape_view(s) for s in gaussian_shapes(scene)]
@@ -197,7 +211,7 @@ def build_pack(scene, sensor, views=None) -> SplatPack:
         raise SplatSceneError("gaussian_splat: the scene holds no Gaussian shape ('gaussians', "
                               "'ellipsoidsmesh' or 'ellipsoids')")
     k_max = max((v.sh_degree + 1) ** 2 for v in views)
-    per = [_shape_arrays(v, sensor, k_max) for v in views]
+    per = [_shape_arrays(v, sensor, k_max, cull_origin) for v in views]
     grown = [v.shape for v in views if getattr(v.shape, "_hulls_changed", False)]
     if grown:
         scene.parameters_changed([])  # hulls grew for this sensor's footprint: rebuild the BVH

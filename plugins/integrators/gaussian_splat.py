@@ -103,6 +103,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         self.coherent = False  # measured: coherent Embree queries are slower here
         self._scene = None
         self._sensor = None
+        self._cull_origin = None  # set only while render*() traces the sensor's own rays
         self.last_overflows = None
         self.last_iterations = None
 
@@ -111,17 +112,28 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         self._scene = scene
         self._sensor = scene.sensors()[sensor] if isinstance(sensor, int) else sensor
 
+    def _sensor_rays(self, fn, *args):
+        """Run a render pass whose rays all come from ``self._sensor``: hull proxies may then be
+        culled for its centre (pinhole sensors). ``sample()`` called directly (arbitrary rays)
+        sees no cull origin and un-culls them."""
+        outer, self._cull_origin = self._cull_origin, splat.pinhole_origin(self._sensor)
+        try:
+            return fn(*args)
+        finally:
+            self._cull_origin = outer
+
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         self._remember(scene, sensor)
-        return super().render(scene, sensor, seed, spp, develop, evaluate)
+        return self._sensor_rays(super().render, scene, sensor, seed, spp, develop, evaluate)
 
     def render_forward(self, scene, params, sensor=0, seed=0, spp=0):
         self._remember(scene, sensor)
-        return super().render_forward(scene, params, sensor, seed, spp)
+        return self._sensor_rays(super().render_forward, scene, params, sensor, seed, spp)
 
     def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0):
         self._remember(scene, sensor)
-        return super().render_backward(scene, params, grad_in, sensor, seed, spp)
+        return self._sensor_rays(super().render_backward, scene, params, grad_in, sensor, seed,
+                                 spp)
 
     def aov_names(self):
         if not self.use_aovs:
@@ -345,7 +357,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         shapes = [splat.shape_view(s) for s in splat.gaussian_shapes(scene)]
         srgb = self._srgb(shapes)
         with dr.resume_grad(when=not primal):
-            pack = splat.build_pack(scene, self._sensor, shapes)
+            pack = splat.build_pack(scene, self._sensor, shapes, self._cull_origin)
         n_shapes = len(shapes)
         n_ch = 5 + (n_shapes if (n_shapes > 1 or self.use_aovs) else 0)
         bg = self._background(scene, ray, srgb)

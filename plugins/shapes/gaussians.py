@@ -38,6 +38,12 @@ Gaussians (:monosp:`gaussians`)
    - |int|
    - Points per strand when the Gaussians are strand segments (strand-major order), 0 otherwise.
      (Default: 0)
+ * - camera_cull
+   - |bool|
+   - ``hull`` proxy only: while ``gaussian_splat`` renders through a pinhole ``perspective``
+     sensor, drop the hull faces its centre cannot see (rays from it only leave through them),
+     halving the loop iterations; the hulls are rebuilt when the camera centre changes.
+     (Default: true)
  * - proxy
    - |string|
    - Hit proxy: ``ellipsoidsmesh`` (Mitsuba's, 20 entry-only triangles per Gaussian; the shape
@@ -78,6 +84,7 @@ PARAMS = (
     Param("footprint_scale", 0.5, "footprint std (pixels)", low=0.0, high=8.0, convert=float),
     Param("srgb", False, "SH colours are sRGB", convert=bool),
     Param("strand_points", 0, "points per strand (0: not strands)", low=0, convert=int),
+    Param("camera_cull", True, "hull: cull faces the camera centre cannot see", convert=bool),
     Param("proxy", "auto", "hit proxy", choices=("auto", "ellipsoidsmesh", "hull"), convert=str),
 )
 
@@ -136,11 +143,14 @@ class GaussianShape(mi.Mesh):
         self.opacities = mi.Float(g.opacities.reshape(-1))
         self.sh_coeffs = mi.Float(g.sh.reshape(-1))
         self.proxy_footprint = dr.zeros(mi.Float, n) if self.footprint_filter else None
+        self.camera_cull = cfg["camera_cull"]
+        self.cull_origin = None  # tuple (metres) the current hulls are culled for, or None
         self._rebuild_hulls()
 
     # ---------------------------------------------------------------- proxy
     def _rebuild_hulls(self):
-        vertices, faces = proxy.hull_buffers(self.data, self.extent, self.proxy_footprint)
+        vertices, faces = proxy.hull_buffers(self.data, self.extent, self.proxy_footprint,
+                                             self.cull_origin)
         params = mi.traverse(self)
         params["vertex_positions"] = vertices
         params["faces"] = faces
@@ -158,6 +168,20 @@ class GaussianShape(mi.Mesh):
             self.proxy_footprint
         self.proxy_footprint = dr.maximum(current, needed * FOOTPRINT_GROWTH)
         dr.eval(self.proxy_footprint)
+        self._rebuild_hulls()
+        return True
+
+    def ensure_cull_origin(self, origin) -> bool:
+        """Cull the hulls for rays through ``origin`` (3 floats, metres; None: no culling).
+
+        Ignored (None) unless ``camera_cull``. Returns True when the hulls were rebuilt (the
+        caller must then rebuild the scene's BVH).
+        """
+        origin = tuple(float(v) for v in origin) if origin is not None and self.camera_cull \
+            else None
+        if origin == self.cull_origin:
+            return False
+        self.cull_origin = origin
         self._rebuild_hulls()
         return True
 
@@ -190,7 +214,7 @@ class GaussianShape(mi.Mesh):
     def to_string(self):
         return (f"GaussianShape[id={self.id()!r}, count={self.count}, sh_degree={self.sh_degree}, "
                 f"extent={self.extent}, footprint_filter={self.footprint_filter}, "
-                f"srgb={self.srgb}]")
+                f"srgb={self.srgb}, camera_cull={self.camera_cull}]")
 
 
 def resolve_proxy(cfg: dict) -> str:
