@@ -31,16 +31,13 @@ naming the file, the line, the element and what is allowed. :func:`strip_simulat
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
-import re
 import xml.etree.ElementTree as ET
-import xml.parsers.expat
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from ..scene import SceneError
+from ..xmlsyntax import VALUE_TAGS, Node, Reader, field_kind, parse_xml
 
 __all__ = [
     "SimSceneError", "SimScene", "SolverConfig", "HeadConfig", "MotionConfig", "GroomSpec",
@@ -253,151 +250,24 @@ class SimScene:
 # ---------------------------------------------------------------- XML reading
 
 
-@dataclass
-class _Node:
-    tag: str
-    attrs: dict
-    line: int
-    children: list
+_VALUE_TAGS = tuple(t for t in VALUE_TAGS if t != "rgb")  # no <rgb>: vectors here are positions
 
 
-def _parse_xml(text: str, path: str) -> _Node:
-    """XML → a tree of :class:`_Node` with line numbers (expat, the parser behind xml.etree)."""
-    parser = xml.parsers.expat.ParserCreate()
-    stack: list[_Node] = []
-    root: list[_Node] = []
-
-    def start(tag, attrs):
-        node = _Node(tag, dict(attrs), parser.CurrentLineNumber, [])
-        (stack[-1].children if stack else root).append(node)
-        stack.append(node)
-
-    parser.StartElementHandler = start
-    parser.EndElementHandler = lambda tag: stack.pop()
-    try:
-        parser.Parse(text, True)
-    except xml.parsers.expat.ExpatError as e:
-        raise SimSceneError(f"{path}, line {e.lineno}: malformed XML: {xml.parsers.expat.ErrorString(e.code)}") from None
-    return root[0]
+def _reader(path: str) -> Reader:
+    """The shared reader with this file's rules: ``$`` + an identifier (``$1`` stays as written),
+    ``Vec3`` fields exactly three numbers (or ``x= y= z=``)."""
+    return Reader(path, SimSceneError, name_pattern=r"[A-Za-z_]\w*")
 
 
-_VALUE_TAGS = {"float", "integer", "boolean", "string", "vector", "point"}
+def _fill(reader: Reader, node: Node, cls, allowed: tuple | None = None, skip=()) -> dict:
+    """Keyword arguments for ``cls`` from the value children of ``node`` (``<default>`` skipped;
+    ``type``, ``colliders`` and ``params`` are not values)."""
+    names = [f.name for f in dataclasses.fields(cls)
+             if f.name not in ("type", "colliders", "params") and (allowed is None or f.name in allowed)]
+    return reader.fill(node, cls, names, skip=("default", *skip))
 
 
-class _Reader:
-    """Reads one XML document with Mitsuba's ``<default>`` / ``$name`` rules."""
-
-    def __init__(self, path: str, defines: dict):
-        self.path = path
-        self.defines = {k: str(v) for k, v in defines.items()}
-
-    def where(self, node: _Node) -> str:
-        return f"{self.path}, line {node.line}, <{node.tag}{' type=' + repr(node.attrs['type']) if 'type' in node.attrs else ''}>"
-
-    def fail(self, node: _Node, msg: str):
-        raise SimSceneError(f"{self.where(node)}: {msg}")
-
-    def attr(self, node: _Node, key: str, default=None) -> str | None:
-        raw = node.attrs.get(key, default)
-        if raw is None:
-            return None
-
-        def sub(m):
-            name = m.group(1)
-            if name not in self.defines:
-                self.fail(node, f"${name} is not defined (add <default name=\"{name}\" value=\"...\"/> "
-                                f"or pass it as -D {name}=...)")
-            return self.defines[name]
-
-        return re.sub(r"\$([A-Za-z_]\w*)", sub, raw)
-
-    # -- values
-    def value(self, node: _Node, kind: str, meta: dict):
-        tag = node.tag
-        name = node.attrs.get("name", "?")
-        try:
-            if kind == "vec":
-                if tag not in ("vector", "point"):
-                    raise TypeError
-                if "value" in node.attrs:
-                    parts = [float(s) for s in re.split(r"[,\s]+", self.attr(node, "value").strip()) if s]
-                    if len(parts) == 1:
-                        parts = parts * 3
-                else:
-                    parts = [float(self.attr(node, c, "0")) for c in "xyz"]
-                if len(parts) != 3:
-                    raise ValueError
-                out = tuple(parts)
-                if not all(math.isfinite(x) for x in out):
-                    self.fail(node, f"{name} must be finite, got {out}")
-                return out
-            raw = self.attr(node, "value")
-            if raw is None:
-                self.fail(node, "missing value=\"...\"")
-            if kind == "float":
-                if tag not in ("float", "integer"):
-                    raise TypeError
-                out = float(raw)
-                if not math.isfinite(out):
-                    self.fail(node, f"{name}={raw!r} is not a finite number")
-            elif kind == "int":
-                if tag != "integer":
-                    raise TypeError
-                out = int(raw)
-            elif kind == "bool":
-                if tag != "boolean" or raw.lower() not in ("true", "false", "1", "0"):
-                    raise TypeError
-                out = raw.lower() in ("true", "1")
-            else:
-                if tag != "string":
-                    raise TypeError
-                out = raw
-        except SimSceneError:
-            raise
-        except TypeError:
-            want = {"vec": "<vector>/<point>", "float": "<float>", "int": "<integer>",
-                    "bool": "<boolean> (true/false)", "str": "<string>"}[kind]
-            self.fail(node, f"parameter {name!r} must be given as {want}, not <{tag}>")
-        except ValueError:
-            self.fail(node, f"parameter {name!r}: cannot read {node.attrs} as a {kind}")
-        low, high = meta.get("low"), meta.get("high")
-        if isinstance(out, (int, float)) and not isinstance(out, bool):
-            if (low is not None and out < low) or (high is not None and out > high):
-                self.fail(node, f"{name}={out!r} is out of range [{'-inf' if low is None else low}, "
-                                f"{'inf' if high is None else high}] ({meta.get('doc', '')})")
-        if meta.get("choices") and out not in meta["choices"]:
-            self.fail(node, f"{name}={out!r}; choose one of {', '.join(map(repr, meta['choices']))}")
-        return out
-
-    def fill(self, node: _Node, cls, allowed: tuple | None = None, skip_children=()) -> Any:
-        """Build dataclass ``cls`` from the value children of ``node``."""
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        names = [n for n in fields if n not in ("type", "colliders", "params") and (allowed is None or n in allowed)]
-        kw = {}
-        for child in node.children:
-            if child.tag in skip_children:
-                continue
-            if child.tag == "default":
-                continue
-            if child.tag not in _VALUE_TAGS:
-                self.fail(child, f"unexpected element <{child.tag}> inside <{node.tag}>")
-            name = child.attrs.get("name")
-            if name not in names:
-                self.fail(child, f"unknown parameter {name!r} of <{node.tag}"
-                                 f"{' type=' + repr(node.attrs.get('type')) if 'type' in node.attrs else ''}>; "
-                                 f"allowed: {', '.join(sorted(names)) or '(none)'}")
-            if name in kw:
-                self.fail(child, f"parameter {name!r} given twice")
-            kw[name] = self.value(child, _kind(fields[name]), dict(fields[name].metadata))
-        return kw
-
-
-def _kind(f: dataclasses.Field) -> str:
-    t = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-    return {"float": "float", "int": "int", "bool": "bool", "str": "str", "Vec3": "vec"}.get(t, "str")
-
-
-def _find_simulation(reader: _Reader, root: _Node) -> _Node:
+def _find_simulation(reader: Reader, root: Node) -> Node:
     if root.tag == "simulation":
         return root
     if root.tag != "scene":
@@ -408,20 +278,15 @@ def _find_simulation(reader: _Reader, root: _Node) -> _Node:
     return sims[0]
 
 
-def _read_defaults(reader: _Reader, root: _Node, overrides: dict):
+def _read_defaults(reader: Reader, root: Node, overrides: dict):
     nodes = [c for c in root.children if c.tag == "default"]
     sim = [c for c in root.children if c.tag == "simulation"]
     if sim:
         nodes += [c for c in sim[0].children if c.tag == "default"]
-    for d in nodes:
-        name = d.attrs.get("name")
-        if not name or "value" not in d.attrs:
-            reader.fail(d, "<default> needs name=\"...\" and value=\"...\"")
-        reader.defines.setdefault(name, d.attrs["value"])
-    reader.defines.update({k: str(v) for k, v in overrides.items()})
+    reader.read_defaults(nodes, overrides, first_wins=True)
 
 
-def _typed(reader: _Reader, node: _Node, choices) -> str:
+def _typed(reader: Reader, node: Node, choices) -> str:
     t = reader.attr(node, "type")
     if t is None:
         reader.fail(node, f"<{node.tag}> needs type=\"...\"; one of {', '.join(map(repr, choices))}")
@@ -430,10 +295,10 @@ def _typed(reader: _Reader, node: _Node, choices) -> str:
     return t
 
 
-def _read_effect(reader: _Reader, node: _Node):
+def _read_effect(reader: Reader, node: Node):
     t = _typed(reader, node, list(EFFECTS))
     cls = EFFECTS[t]
-    kw = reader.fill(node, cls, skip_children=("collider",) if t == "collision" else ())
+    kw = _fill(reader, node, cls, skip=("collider",) if t == "collision" else ())
     cfg = cls(**kw)
     if t == "collision":
         for c in node.children:
@@ -448,14 +313,14 @@ def _read_effect(reader: _Reader, node: _Node):
                 if v.tag not in _VALUE_TAGS or name not in allowed:
                     reader.fail(v, f"unknown parameter {name!r} of <collider type={ct!r}>; allowed: "
                                    f"{', '.join(sorted(allowed))}")
-                ckw[name] = reader.value(v, _kind(spec_fields[name]), allowed[name])
+                ckw[name] = reader.value(v, field_kind(spec_fields[name]), allowed[name])
             cfg.colliders.append(ColliderSpec(type=ct, **ckw))
         if not cfg.colliders:
             cfg.colliders.append(ColliderSpec(type="sdf"))
     return t, cfg
 
 
-def _read_groom(reader: _Reader, node: _Node) -> GroomSpec:
+def _read_groom(reader: Reader, node: Node) -> GroomSpec:
     from ..hair.groom import GroomConfig
 
     t = _typed(reader, node, ["procedural", "file"])
@@ -474,7 +339,7 @@ def _read_groom(reader: _Reader, node: _Node) -> GroomSpec:
         elif name == "settle":
             spec.settle = reader.value(v, "float", own["settle"])
         else:
-            spec.params[name] = reader.value(v, _kind(gfields[name]), dict(gfields[name].metadata))
+            spec.params[name] = reader.value(v, field_kind(gfields[name]), dict(gfields[name].metadata))
     if t == "file":
         if not spec.filename:
             reader.fail(node, "<groom type=\"file\"> needs <string name=\"filename\" value=\"...\"/>")
@@ -487,13 +352,13 @@ def _read_groom(reader: _Reader, node: _Node) -> GroomSpec:
 
 def parse_sim_string(text: str, path: str = "<string>", **defines) -> SimScene:
     """Parse scene XML text (see the module docstring) into a :class:`SimScene`."""
-    reader = _Reader(path, {})
-    root = _parse_xml(text, path)
+    reader = _reader(path)
+    root = parse_xml(text, path, SimSceneError)
     _read_defaults(reader, root, defines)
     sim = _find_simulation(reader, root)
     _typed(reader, sim, ["xpbd"])
-    values_only = _Node(sim.tag, sim.attrs, sim.line, [c for c in sim.children if c.tag in _VALUE_TAGS])
-    solver = SolverConfig(**reader.fill(values_only, SolverConfig))
+    values_only = Node(sim.tag, sim.attrs, sim.line, [c for c in sim.children if c.tag in _VALUE_TAGS])
+    solver = SolverConfig(**_fill(reader, values_only, SolverConfig))
     head, motion, groom, guides, effects = HeadConfig(), MotionConfig(), GroomSpec(), GuidesConfig(), {}
     seen = set()
     for c in sim.children:
@@ -503,13 +368,13 @@ def parse_sim_string(text: str, path: str = "<string>", **defines) -> SimScene:
             seen.add(c.tag)
         if c.tag == "head":
             t = _typed(reader, c, list(HEAD_PARAMS))
-            head = HeadConfig(type=t, **reader.fill(c, HeadConfig, HEAD_PARAMS[t]))
+            head = HeadConfig(type=t, **_fill(reader, c, HeadConfig, HEAD_PARAMS[t]))
         elif c.tag == "motion":
             t = _typed(reader, c, list(MOTION_PARAMS))
-            motion = MotionConfig(type=t, **reader.fill(c, MotionConfig, MOTION_PARAMS[t]))
+            motion = MotionConfig(type=t, **_fill(reader, c, MotionConfig, MOTION_PARAMS[t]))
         elif c.tag == "guides":
             t = _typed(reader, c, list(GUIDES_PARAMS))
-            guides = GuidesConfig(type=t, **reader.fill(c, GuidesConfig, GUIDES_PARAMS[t]))
+            guides = GuidesConfig(type=t, **_fill(reader, c, GuidesConfig, GUIDES_PARAMS[t]))
         elif c.tag == "groom":
             groom = _read_groom(reader, c)
         elif c.tag == "effect":
