@@ -22,9 +22,9 @@ kind       elements                          ``value="..."``
                                              ``x= y= z=`` attributes (missing ones are 0)
 =========  ================================  =====================================================
 
-``Reader(..., rgb=True)`` also accepts ``<rgb>`` for the vector kinds. A field's metadata may give
-an inclusive range (``low``, ``high``), allowed values (``choices``) and ``doc`` (quoted in the
-range error). Every error is raised as the caller's exception class (a subclass of
+``Reader(..., rgb=True)`` also accepts ``<rgb>`` for the vector kinds. A field's metadata
+(:func:`meta`) may give an inclusive range (``low``, ``high``), allowed values (``choices``) and
+``doc`` (quoted in the range error). Every error is raised as the caller's exception class (a subclass of
 :class:`physhead_mi.scene.SceneError`) and names the file, the line, the element and what is
 allowed.
 """
@@ -37,7 +37,7 @@ import re
 import xml.parsers.expat
 from dataclasses import dataclass, field
 
-__all__ = ["Node", "parse_xml", "Reader", "field_kind", "VALUE_TAGS"]
+__all__ = ["Node", "parse_xml", "Reader", "field_kind", "meta", "VALUE_TAGS"]
 
 #: Value elements understood by :class:`Reader` (``<rgb>`` only with ``rgb=True``).
 VALUE_TAGS = ("boolean", "float", "integer", "point", "rgb", "string", "vector")
@@ -79,9 +79,15 @@ def parse_xml(text: str, path: str, error: type[Exception]) -> Node:
     return root[0]
 
 
+def meta(doc: str, low: float | None = None, high: float | None = None, choices=None) -> dict:
+    """Field metadata :meth:`Reader.value` checks: documentation, inclusive range, allowed values.
+    Use as ``x: float = field(default=1.0, metadata=meta("metres", 0.0, 2.0))``."""
+    return {"doc": doc, "low": low, "high": high, "choices": choices}
+
+
 def field_kind(f: dataclasses.Field) -> str:
-    """The value kind of a dataclass field: ``int``/``float``/``bool``/``str`` by name,
-    ``vec3`` for ``Vec3`` / ``tuple[float, float, float]``, ``vector`` for anything else."""
+    """The value kind of a dataclass field: ``int``/``float``/``bool``/``str`` by name, ``vec3``
+    for ``Vec3`` / ``tuple[float, float, float]``, ``vector`` (any length) for anything else."""
     t = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
     if t in _SCALARS:
         return _SCALARS[t]

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import pytest
 
 from physhead_mi.scene import SceneError
-from physhead_mi.xmlsyntax import Reader, field_kind, parse_xml
+from physhead_mi.xmlsyntax import Reader, field_kind, meta, parse_xml
 
 
 class DocError(SceneError):
@@ -21,8 +21,8 @@ Vec3 = tuple[float, float, float]
 @dataclass
 class Demo:
     count: int = 1
-    scale: float = field(default=1.0, metadata={"doc": "metres", "low": 0.0, "high": 2.0})
-    mode: str = field(default="a", metadata={"choices": ("a", "b")})
+    scale: float = field(default=1.0, metadata=meta("metres", 0.0, 2.0))
+    mode: str = field(default="a", metadata=meta("letter", choices=("a", "b")))
     on: bool = False
     where: Vec3 = (0.0, 0.0, 0.0)
     spread: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -165,8 +165,13 @@ def test09_range_and_choices_from_metadata():
         _value('<string name="mode" value="c"/>', "str", {"choices": ("a", "b")})
 
 
-def test10_field_kind_from_the_field_type():
+def test10_field_kind_and_metadata_from_the_field():
     import dataclasses
+
+    assert meta("metres", 0.0, 2.0) == {"doc": "metres", "low": 0.0, "high": 2.0, "choices": None}
+    # real type objects (no postponed annotations) map the same way as their names
+    plain = dataclasses.make_dataclass("Plain", [("n", int), ("v", tuple[float, float, float]), ("t", tuple)])
+    assert [field_kind(f) for f in dataclasses.fields(plain)] == ["int", "vec3", "vector"]
 
     kinds = {f.name: field_kind(f) for f in dataclasses.fields(Demo)}
     assert kinds == {"count": "int", "scale": "float", "mode": "str", "on": "bool", "where": "vec3",

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..scene import SceneError
-from ..xmlsyntax import VALUE_TAGS, Node, Reader, field_kind, parse_xml
+from ..xmlsyntax import VALUE_TAGS, Node, Reader, field_kind, meta, parse_xml
 
 __all__ = [
     "SimSceneError", "SimScene", "SolverConfig", "HeadConfig", "MotionConfig", "GroomSpec",
@@ -49,9 +49,7 @@ class SimSceneError(SceneError):
     """A simulation scene that cannot be used; the message names file, line and element."""
 
 
-def _p(doc: str, low: float | None = None, high: float | None = None, choices=None):
-    """Field metadata: documentation, inclusive range, allowed values (used by the parser)."""
-    return {"doc": doc, "low": low, "high": high, "choices": choices}
+_p = meta  # field metadata: documentation, inclusive range, allowed values (checked on reading)
 
 
 Vec3 = tuple[float, float, float]
