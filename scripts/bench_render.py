@@ -6,14 +6,17 @@ at ``--ref-spp``; ours is exact per ray, so that reference is the true image):
 
 1. surface scene (flat Gaussians on a sphere, 0.25 m, camera 1 m): time and RMSE per
    (N, resolution, spp) for ours and volprim_rf_basic (``ellipsoids`` shape, its usual input);
-2. thin hair (procedural strands, thin axes 1e-4 m, camera 0.6 m): RMSE and time vs spp with
-   the footprint filter off and on;
+2. thin hair (procedural strands, thin axes 1e-4 m, camera 0.6 m): RMSE, time and loop
+   iterations per ray vs spp with the footprint filter off and on (``on``: hull proxies culled
+   for the camera centre, the default; ``on-2s``: the two-sided hulls, ``camera_cull=false``);
 3. forward + backward time per step (gradients on data, opacities, sh_coeffs).
 
 First (compiling) calls are reported separately from warm ones. ``--quick`` runs small sizes in
-well under a minute; ``--plot FILE.png`` saves error-vs-time plots.
+well under a minute; ``--plot FILE.png`` saves error-vs-time plots; ``--only-hair`` runs
+table 2 alone.
 
     python scripts/bench_render.py --quick
+    python scripts/bench_render.py --only-hair --hair-scales 0.25 --hair-ref-spp 64
     python scripts/bench_render.py --sizes 10000,100000 --res 256,512 --plot bench.png
 """
 
@@ -194,6 +197,13 @@ def print_row(r):
 def bench_hair(strands, segments, res, spps_off, spps_on, ref_spp, scales):
     import mitsuba as mi
 
+    def row(kind, scale, spp, sc):
+        img, t = timed(lambda: mi.render(sc, integrator=integ, spp=spp, seed=1), repeats=1)
+        iters = float(np.mean(np.array(integ.last_iterations)))  # per ray (one per sample)
+        return dict(filter=kind, scale=scale, spp=spp, first=t.first, warm=t.warm,
+                    rmse=rmse(img, ref), rel=rmse(img, ref) / max(float(ref.mean()), 1e-9),
+                    coverage=float(img.mean() / ref.mean()), iters=iters)
+
     g = hair_gaussians(strands, segments)
     cam = ([0, 0.0, 0.6], [0, -0.03, 0], 30.0)
     integ = mi.load_dict({"type": "gaussian_splat"})
@@ -201,25 +211,29 @@ def bench_hair(strands, segments, res, spps_off, spps_on, ref_spp, scales):
     ref = np.array(mi.render(sc_off, integrator=integ, spp=ref_spp, seed=999))
     rows = []
     for spp in spps_off:
-        img, t = timed(lambda: mi.render(sc_off, integrator=integ, spp=spp, seed=1), repeats=1)
-        rows.append(dict(filter="off", scale=0.0, spp=spp, first=t.first, warm=t.warm,
-                         rmse=rmse(img, ref), rel=rmse(img, ref) / max(float(ref.mean()), 1e-9),
-                         coverage=float(img.mean() / ref.mean())))
+        rows.append(row("off", 0.0, spp, sc_off))
         print_hair(rows[-1])
     for scale in scales:
-        sc_on = our_scene(g, res, camera=cam, footprint_filter=True, footprint_scale=scale)
-        for spp in spps_on:
-            img, t = timed(lambda: mi.render(sc_on, integrator=integ, spp=spp, seed=1), repeats=1)
-            rows.append(dict(filter="on", scale=scale, spp=spp, first=t.first, warm=t.warm,
-                             rmse=rmse(img, ref), rel=rmse(img, ref) / max(float(ref.mean()), 1e-9),
-                             coverage=float(img.mean() / ref.mean())))
-            print_hair(rows[-1])
+        for kind, cull in (("on", True), ("on-2s", False)):
+            sc_on = our_scene(g, res, camera=cam, footprint_filter=True, footprint_scale=scale,
+                              camera_cull=cull)
+            for spp in spps_on:
+                rows.append(row(kind, scale, spp, sc_on))
+                print_hair(rows[-1])
+            del sc_on
+    for r in rows:  # culled vs two-sided hulls, same scale and spp
+        peer = [p for p in rows if p["filter"] == "on-2s" and (p["scale"], p["spp"]) ==
+                (r["scale"], r["spp"])]
+        if r["filter"] == "on" and peer:
+            print(f"   scale {r['scale']}, {r['spp']} spp: culled hulls {peer[0]['warm'] / r['warm']:.2f}x "
+                  f"faster than two-sided ({r['iters']:.1f} vs {peer[0]['iters']:.1f} iterations/ray), "
+                  f"RMSE {r['rmse']:.5f} vs {peer[0]['rmse']:.5f}")
     return rows, g.count
 
 
 def print_hair(r):
     print(f"{r['filter']:>6} {r['scale']:>5.2f} {r['spp']:>4} {r['first']:8.3f} {r['warm']:8.3f} "
-          f"{r['rmse']:9.5f} {r['rel']:7.3f} {r['coverage']:8.3f}", flush=True)
+          f"{r['rmse']:9.5f} {r['rel']:7.3f} {r['coverage']:8.3f} {r['iters']:7.1f}", flush=True)
 
 
 def bench_step(n, res, spp):
@@ -280,6 +294,7 @@ def main(argv=None) -> int:
     ap.add_argument("--hair-scales", default="0.25,0.5", help="footprint_scale values (pixels)")
     ap.add_argument("--step-size", type=int, default=100000, help="N of the fwd+bwd step (0: skip)")
     ap.add_argument("--plot", default=None, help="save error-vs-time plots to this PNG")
+    ap.add_argument("--only-hair", action="store_true", help="run the thin-hair table alone")
     ap.add_argument("--variant", default=None)
     args = ap.parse_args(argv)
 
@@ -302,56 +317,58 @@ def main(argv=None) -> int:
 
     print(f"variant {mi.variant()}; times in seconds (first call compiles; warm = median of "
           f"repeats); RMSE against gaussian_splat at {ref_spp} spp")
-    print("\n1. surface scene: ours vs volprim_rf_basic")
-    print(f"{'N':>8} {'res':>5} {'spp':>4} {'method':<26} {'first':>8} {'warm':>8} {'RMSE':>9} "
-          f"{'mean':>7} {'ref':>7} {'load':>7}")
-    rows = bench_surface(sizes, res, spps, ref_spp, args.mesh)
-    print("\n   speed-up (volprim ellipsoids warm / ours warm) and error ratio (theirs / ours)")
-    for r in rows:
-        if r["method"] != "gaussian_splat":
-            continue
-        vp = [v for v in rows if v["method"] == "volprim (ellipsoids)" and
-              (v["n"], v["res"], v["spp"]) == (r["n"], r["res"], r["spp"])]
-        if vp:
-            print(f"   N={r['n']:>8} {r['res']}² {r['spp']} spp: speed-up {vp[0]['warm'] / r['warm']:5.2f}x,"
-                  f" RMSE ratio {vp[0]['rmse'] / max(r['rmse'], 1e-12):6.2f}")
+    rows = []
+    if not args.only_hair:
+        print("\n1. surface scene: ours vs volprim_rf_basic")
+        print(f"{'N':>8} {'res':>5} {'spp':>4} {'method':<26} {'first':>8} {'warm':>8} {'RMSE':>9} "
+              f"{'mean':>7} {'ref':>7} {'load':>7}")
+        rows = bench_surface(sizes, res, spps, ref_spp, args.mesh)
+        print("\n   speed-up (volprim ellipsoids warm / ours warm) and error ratio (theirs / ours)")
+        for r in rows:
+            if r["method"] != "gaussian_splat":
+                continue
+            vp = [v for v in rows if v["method"] == "volprim (ellipsoids)" and
+                  (v["n"], v["res"], v["spp"]) == (r["n"], r["res"], r["spp"])]
+            if vp:
+                print(f"   N={r['n']:>8} {r['res']}² {r['spp']} spp: speed-up {vp[0]['warm'] / r['warm']:5.2f}x,"
+                      f" RMSE ratio {vp[0]['rmse'] / max(r['rmse'], 1e-12):6.2f}")
 
-    print("\n   at equal or lower error: cheapest ours with RMSE <= volprim's, time ratio")
-    for v in rows:
-        if v["method"] != "volprim (ellipsoids)":
-            continue
-        ok = [r for r in rows if r["method"] == "gaussian_splat" and r["n"] == v["n"]
-              and r["res"] == v["res"] and r["rmse"] <= v["rmse"]]
-        if ok:
-            best = min(ok, key=lambda r: r["warm"])
-            print(f"   N={v['n']:>8} {v['res']}² volprim {v['spp']} spp (RMSE {v['rmse']:.4f}, "
-                  f"{v['warm']:.3f} s) vs ours {best['spp']} spp (RMSE {best['rmse']:.4f}, "
-                  f"{best['warm']:.3f} s): {v['warm'] / best['warm']:.2f}x faster")
-        else:
-            print(f"   N={v['n']:>8} {v['res']}² volprim {v['spp']} spp: no ours setting as accurate")
+        print("\n   at equal or lower error: cheapest ours with RMSE <= volprim's, time ratio")
+        for v in rows:
+            if v["method"] != "volprim (ellipsoids)":
+                continue
+            ok = [r for r in rows if r["method"] == "gaussian_splat" and r["n"] == v["n"]
+                  and r["res"] == v["res"] and r["rmse"] <= v["rmse"]]
+            if ok:
+                best = min(ok, key=lambda r: r["warm"])
+                print(f"   N={v['n']:>8} {v['res']}² volprim {v['spp']} spp (RMSE {v['rmse']:.4f}, "
+                      f"{v['warm']:.3f} s) vs ours {best['spp']} spp (RMSE {best['rmse']:.4f}, "
+                      f"{best['warm']:.3f} s): {v['warm'] / best['warm']:.2f}x faster")
+            else:
+                print(f"   N={v['n']:>8} {v['res']}² volprim {v['spp']} spp: no ours setting as accurate")
 
     hair_rows = []
     if hair:
         print(f"\n2. thin hair, {hair[0]} strands x {hair[1]} segments, thin axes 1e-4 m, camera "
               f"0.6 m, {hair_res}²; reference: unfiltered at {ref_hair} spp")
         print(f"{'filter':>6} {'scale':>5} {'spp':>4} {'first':>8} {'warm':>8} {'RMSE':>9} "
-              f"{'relRMSE':>7} {'coverage':>8}")
+              f"{'relRMSE':>7} {'coverage':>8} {'iter/ray':>7}")
         hair_rows, n_hair = bench_hair(*hair, hair_res, hair_spp_off, hair_spp_on, ref_hair,
                                        [float(v) for v in args.hair_scales.split(",")])
         off16 = [r for r in hair_rows if r["filter"] == "off" and r["spp"] == 16]
         if off16:
             target = off16[0]
-            ok = [r for r in hair_rows if r["filter"] == "on" and r["rmse"] <= target["rmse"]]
+            ok = [r for r in hair_rows if r["filter"] != "off" and r["rmse"] <= target["rmse"]]
             best = min(ok, key=lambda r: r["warm"]) if ok else None
             if best:
-                print(f"   filtered {best['spp']} spp (scale {best['scale']}) reaches RMSE "
+                print(f"   filtered ({best['filter']}) {best['spp']} spp (scale {best['scale']}) reaches RMSE "
                       f"{best['rmse']:.4f} <= {target['rmse']:.4f} (unfiltered 16 spp) in "
                       f"{best['warm']:.3f} s = {best['warm'] / target['warm']:.3f} of its time "
                       f"{target['warm']:.3f} s")
             else:
                 print("   no filtered setting reached the unfiltered 16 spp error")
 
-    if step_n:
+    if step_n and not args.only_hair:
         print(f"\n3. forward + backward per step, N={step_n}, {step_res}², 1 spp")
         tf, t_all, t_sh, tr = bench_step(step_n, step_res, 1)
         print(f"   forward                    : first {tf.first:.3f}  warm {tf.warm:.3f}")
@@ -387,7 +404,7 @@ def plot(rows, hair_rows, path):
     axes[0].legend(fontsize=8)
     for key, scale in sorted({(r["filter"], r["scale"]) for r in hair_rows}):
         sel = [r for r in hair_rows if (r["filter"], r["scale"]) == (key, scale)]
-        label = "filter off" if key == "off" else f"filter on, {scale} px"
+        label = "filter off" if key == "off" else f"filter {key}, {scale} px"
         axes[1].plot([r["warm"] for r in sel], [r["rmse"] for r in sel], marker="o", label=label)
         for r in sel:
             axes[1].annotate(f"{r['spp']} spp", (r["warm"], r["rmse"]), fontsize=6)

@@ -9,8 +9,9 @@ Gaussian splatting (:monosp:`gaussian_splat`)
 
  * - max_hits
    - |int|
-   - Most proxy crossings (loop iterations) per ray: entries for ``ellipsoidsmesh`` proxies,
-     entries and exits for ``hull`` proxies. (Default: 512)
+   - Most proxy crossings (loop iterations) per ray: entries for ``ellipsoidsmesh`` proxies and
+     camera-culled ``hull`` proxies, entries and exits for two-sided ``hull`` proxies.
+     (Default: 512)
  * - min_transmittance
    - |float|
    - A ray stops once its transmittance falls below this. (Default: 1e-3)
@@ -33,7 +34,8 @@ hull-entry order; a buffer of K pending hits sorted by peak t composites the ear
 next hull entry lies beyond its peak (no later hit can peak earlier), so the order is exact while
 the buffer does not overflow (per ray of the last primal pass: ``self.last_overflows``; loop
 iterations: ``self.last_iterations``). Rays continue from a few ulps past the hit, skipping a
-re-hit of the Gaussian just entered and the exits of two-sided hulls. Colours: SH degree 0–3
+re-hit of the Gaussian just entered and the exits of two-sided hulls (``render*()`` through a
+pinhole sensor culls ``hull`` proxies for its centre first, so that exits are not hit at all). Colours: SH degree 0–3
 (3DGS convention); shapes with ``srgb=true`` are composited in sRGB and converted to linear
 (differentiated through). Other shapes are opaque black occluders. See docs/rendering.md.
 
