@@ -225,9 +225,10 @@ def bench_hair(strands, segments, res, spps_off, spps_on, ref_spp, scales):
         peer = [p for p in rows if p["filter"] == "on-2s" and (p["scale"], p["spp"]) ==
                 (r["scale"], r["spp"])]
         if r["filter"] == "on" and peer:
-            print(f"   scale {r['scale']}, {r['spp']} spp: culled hulls {peer[0]['warm'] / r['warm']:.2f}x "
-                  f"faster than two-sided ({r['iters']:.1f} vs {peer[0]['iters']:.1f} iterations/ray), "
-                  f"RMSE {r['rmse']:.5f} vs {peer[0]['rmse']:.5f}")
+            p = peer[0]
+            print(f"   scale {r['scale']}, {r['spp']} spp: culled hulls {p['warm'] / r['warm']:.2f}x "
+                  f"faster than two-sided ({r['iters']:.1f} vs {p['iters']:.1f} iterations/ray), "
+                  f"RMSE {r['rmse']:.5f} vs {p['rmse']:.5f}")
     return rows, g.count
 
 
@@ -361,7 +362,8 @@ def main(argv=None) -> int:
             ok = [r for r in hair_rows if r["filter"] != "off" and r["rmse"] <= target["rmse"]]
             best = min(ok, key=lambda r: r["warm"]) if ok else None
             if best:
-                print(f"   filtered ({best['filter']}) {best['spp']} spp (scale {best['scale']}) reaches RMSE "
+                print(f"   filtered ({best['filter']}) {best['spp']} spp (scale {best['scale']}) "
+                      f"reaches RMSE "
                       f"{best['rmse']:.4f} <= {target['rmse']:.4f} (unfiltered 16 spp) in "
                       f"{best['warm']:.3f} s = {best['warm'] / target['warm']:.3f} of its time "
                       f"{target['warm']:.3f} s")

@@ -29,14 +29,14 @@ Gaussian splatting (:monosp:`gaussian_splat`)
 Renders the scene's Gaussian shapes (``gaussians``, or Mitsuba's ``ellipsoidsmesh`` /
 ``ellipsoids``). Per ray, hits are found through each shape's triangle hull proxy; each hull entry
 gives one Gaussian, evaluated exactly at its peak response along the ray from the shape's own
-parameters (``physhead_mi.gaussians.splat``), α = min(opacity·G, 0.99). Hits arrive in
-hull-entry order; a buffer of K pending hits sorted by peak t composites the earliest once the
-next hull entry lies beyond its peak (no later hit can peak earlier), so the order is exact while
-the buffer does not overflow (per ray of the last primal pass: ``self.last_overflows``; loop
-iterations: ``self.last_iterations``). Rays continue from a few ulps past the hit, skipping a
-re-hit of the Gaussian just entered and the exits of two-sided hulls (``render*()`` through a
-pinhole sensor culls ``hull`` proxies for its centre first, so that exits are not hit at all). Colours: SH degree 0–3
-(3DGS convention); shapes with ``srgb=true`` are composited in sRGB and converted to linear
+parameters (``physhead_mi.gaussians.splat``), α = min(opacity·G, 0.99). Hits arrive in hull-entry
+order; a buffer of K pending hits sorted by peak t composites the earliest once the next hull
+entry lies beyond its peak (no later hit can peak earlier), so the order is exact while the buffer
+does not overflow (per ray of the last primal pass: ``self.last_overflows``; loop iterations:
+``self.last_iterations``). Rays continue from a few ulps past the hit, skipping a re-hit of the
+Gaussian just entered and the exits of two-sided hulls (``render*()`` through a pinhole sensor
+culls ``hull`` proxies for its centre first, so that exits are not hit at all). Colours: SH degree
+0–3 (3DGS convention); shapes with ``srgb=true`` are composited in sRGB and converted to linear
 (differentiated through). Other shapes are opaque black occluders. See docs/rendering.md.
 
 Differentiable (forward and reverse) w.r.t. every ``<id>.data``, ``<id>.opacities`` and
