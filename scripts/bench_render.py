@@ -402,8 +402,9 @@ def plot(rows, hair_rows, path):
                 axes[0].annotate(f"{r['n'] // 1000}k {r['res']} {r['spp']}", (r["warm"], r["rmse"]),
                                  fontsize=6)
     axes[0].set(xscale="log", yscale="log", xlabel="time per frame [s]", ylabel="RMSE",
-                title="surface scene")
-    axes[0].legend(fontsize=8)
+                title="surface scene" if rows else "surface scene (not run)")
+    if rows:
+        axes[0].legend(fontsize=8)
     for key, scale in sorted({(r["filter"], r["scale"]) for r in hair_rows}):
         sel = [r for r in hair_rows if (r["filter"], r["scale"]) == (key, scale)]
         label = "filter off" if key == "off" else f"filter {key}, {scale} px"
