@@ -118,22 +118,62 @@ def build_model(strands, *, pinned: np.ndarray | None = None, points: int | None
                  kept=kept, dropped=dropped)
 
 
-@dataclass
 class State:
     """Positions ``x[j]`` and velocities ``v[j]`` by particle column (world frame, m and m/s).
 
-    Each entry is a vector over the m strands: ``mi.Vector3f`` (Dr.Jit) or ``[3, m]`` (NumPy).
-    A dataclass, hence a Dr.Jit PyTree (``dr.freeze`` traverses it).
+    Each column is a vector over the m strands: ``mi.Vector3f`` (Dr.Jit) or ``[3, m]`` (NumPy).
+    A Dr.Jit state is held *packed*: one flat ``mi.Float`` ``[2, n, 3, m]`` (x then v, by
+    particle, component, strand), the frozen frame's single input and output — a frozen call
+    costs ≈1 µs per input/output variable, and 2·3·n columns of 300 strands cost more than the
+    kernel itself. ``x`` / ``v`` unpack it on demand (for NumPy states they are plain lists).
     """
-    x: list
-    v: list
+
+    def __init__(self, x: list | None = None, v: list | None = None, packed=None, n: int | None = None):
+        if packed is None and (x is None or v is None):
+            raise ValueError("State: give x and v (columns) or packed (flat Dr.Jit array) and n")
+        self._x, self._v, self.packed, self.n = x, v, packed, n if n is not None else len(x)
+
+    def set_packed(self, packed) -> None:
+        """Replace the contents by a packed Dr.Jit array ``[2, n, 3, m]``."""
+        self.packed, self._x, self._v = packed, None, None
+
+    def set_columns(self, x: list, v: list) -> None:
+        self.packed, self._x, self._v = None, list(x), list(v)
+
+    def _unpack(self, which: int) -> list:
+        import drjit as dr
+        import mitsuba as mi
+
+        m = dr.width(self.packed) // (6 * self.n)
+        i = dr.arange(mi.UInt32, m)
+        off = which * 3 * self.n
+        return [mi.Vector3f(*(dr.gather(mi.Float, self.packed, (off + 3 * j + c) * m + i) for c in range(3)))
+                for j in range(self.n)]
+
+    @property
+    def x(self) -> list:
+        if self._x is None:
+            self._x = self._unpack(0)
+        return self._x
+
+    @property
+    def v(self) -> list:
+        if self._v is None:
+            self._v = self._unpack(1)
+        return self._v
+
+    def _array(self, which: int) -> np.ndarray:
+        if self.packed is not None:
+            a = np.asarray(self.packed, dtype=np.float64).reshape(2, self.n, 3, -1)[which]
+            return a.transpose(2, 0, 1).copy()
+        return _stack(self.x if which == 0 else self.v)
 
     def positions(self) -> np.ndarray:
         """``[m, n, 3]`` float64 positions."""
-        return _stack(self.x)
+        return self._array(0)
 
     def velocities(self) -> np.ndarray:
-        return _stack(self.v)
+        return self._array(1)
 
 
 def _stack(cols: list) -> np.ndarray:

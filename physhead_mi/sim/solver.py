@@ -127,33 +127,87 @@ def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) ->
 UNROLL_SUBSTEPS = 1
 
 
-def _frozen_frame(B, cfg: _step.FrameConfig):
-    """The frame as a frozen Dr.Jit function of (arrays, x, v, rows, dt)."""
+def _static_rows(n: int) -> int:
+    """Rows of the packed static array: rest (3n), seg (n-1), bend (n-2), arc (n)."""
+    return 3 * n + (n - 1) + max(n - 2, 0) + n
+
+
+def _unpack_arrays(B, n: int, static, w_pattern: list, w_arrays: list, grid) -> _step.Arrays:
+    """``Arrays`` (columns) from the packed static array ``[rows, m]`` (inside the frozen frame)."""
     dr, mi = B.dr, B.mi
-    S = cfg.substeps
+    m = dr.width(static) // _static_rows(n)
+    i = dr.arange(mi.UInt32, m)
+    col = [dr.gather(mi.Float, static, k * m + i) for k in range(_static_rows(n))]
+    rest = [mi.Vector3f(col[3 * j], col[3 * j + 1], col[3 * j + 2]) for j in range(n)]
+    o = 3 * n
+    seg, o = col[o:o + n - 1], o + n - 1
+    bend, o = col[o:o + max(n - 2, 0)], o + max(n - 2, 0)
+    arc = col[o:o + n]
+    it = iter(w_arrays)
+    w = [next(it) if c is None else c for c in w_pattern]
+    return _step.Arrays(rest=rest, seg=seg, bend=bend, arc=arc, w=w, grid=grid)
 
-    def row(rows, s):
-        val = [dr.gather(mi.Float, rows, s * 16 + k) for k in range(16)]
-        R = [[val[3 * i + k] for k in range(3)] for i in range(3)]
-        return (R, mi.Vector3f(val[9], val[10], val[11])), mi.Vector3f(val[12], val[13], val[14]), val[15]
 
-    def frame(arrays, x, v, rows, dt):
-        if S <= UNROLL_SUBSTEPS:
-            parsed = [row(rows, mi.UInt32(s)) for s in range(S + 1)]
-            return _step.frame(B, cfg, arrays, list(x), list(v), parsed, dt)
+def _row(B, rows, s):
+    """Substep boundary ``s`` of the control rows: ((R, t), wind, time)."""
+    dr, mi = B.dr, B.mi
+    val = [dr.gather(mi.Float, rows, s * 16 + k) for k in range(16)]
+    R = [[val[3 * i + k] for k in range(3)] for i in range(3)]
+    return (R, mi.Vector3f(val[9], val[10], val[11])), mi.Vector3f(val[12], val[13], val[14]), val[15]
+
+
+def _frame_body(ctx, static, w_arrays, grid, packed, rows, dt):
+    """The traced frame: unpack, ``substeps`` substeps (a symbolic loop), pack (one kernel)."""
+    B, cfg = ctx.B, ctx.cfg
+    dr, mi = B.dr, B.mi
+    S, n = cfg.substeps, cfg.n
+    arrays = _unpack_arrays(B, n, static, ctx.w_pattern, w_arrays, grid)
+    m = dr.width(packed) // (6 * n)
+    i = dr.arange(mi.UInt32, m)
+    cols = [mi.Vector3f(*(dr.gather(mi.Float, packed, (3 * k + c) * m + i) for c in range(3)))
+            for k in range(2 * n)]
+    x, v = cols[:n], cols[n:]
+    if S <= UNROLL_SUBSTEPS:
+        parsed = [_row(B, rows, mi.UInt32(s)) for s in range(S + 1)]
+        xs, vs = _step.frame(B, cfg, arrays, list(x), list(v), parsed, dt)
+    else:
         h = dt / S
 
-        def body(i, xs, vs):
-            Tp = row(rows, i)[0]
-            Tc, wind, time = row(rows, i + 1)
+        def body(k, xs, vs):
+            Tp = _row(B, rows, k)[0]
+            Tc, wind, time = _row(B, rows, k + 1)
             xs, vs = _step.substep(B, cfg, arrays, list(xs), list(vs), Tp, Tc, wind, time, h)
-            return i + 1, xs, vs
+            return k + 1, xs, vs
 
         _, xs, vs = dr.while_loop(state=(mi.UInt32(0), list(x), list(v)),
-                                  cond=lambda i, xs, vs: i < S, body=body)
-        return xs, vs
+                                  cond=lambda k, xs, vs: k < S, body=body)
+    # Permute: the scatters do not overlap, so they fuse into the frame's kernel (a plain
+    # scatter launched one kernel per column: 96 a frame)
+    out = dr.empty(mi.Float, 6 * n * m)
+    for k, vec in enumerate(list(xs) + list(vs)):
+        for c in range(3):
+            dr.scatter(out, vec[c], (3 * k + c) * m + i, mode=dr.ReduceMode.Permute)
+    return out
 
-    return dr.freeze(frame)
+
+def _frozen_frame(B, cfg: _step.FrameConfig, w_pattern: list):
+    """The frame as a frozen Dr.Jit function of (static, w arrays, grid, packed state, rows, dt).
+
+    Call overhead is what limits a small frame (300 guides: ≈0.4 ms kernel): ``dr.freeze``
+    traverses every input and output variable (≈1 µs each: the state as 2·3·n columns and the
+    static arrays by column were ≈290 variables, 0.31 ms a call) and, on every call, every
+    global and closure variable the function names (≈50 µs for one Python object). Hence few,
+    packed inputs, one packed output, and a function without globals or closure: the static
+    context arrives as a default argument, which ``dr.freeze`` does not see.
+    """
+    import types
+
+    ctx = types.SimpleNamespace(B=B, cfg=cfg, w_pattern=w_pattern, body=_frame_body)
+
+    def frame(static, w_arrays, grid, packed, rows, dt, ctx=ctx):
+        return ctx.body(ctx, static, w_arrays, grid, packed, rows, dt)
+
+    return B.dr.freeze(frame)
 
 
 class SolverStrandXPBD:
@@ -189,7 +243,10 @@ class SolverStrandXPBD:
         # no reference to self inside the frozen function: a reference cycle would leave the
         # solver to the cyclic GC, which may free its arrays while another frozen function is
         # being recorded (Dr.Jit aborts: "enqueue_host_func(): this function cannot be recorded")
-        self._frozen = _frozen_frame(self.B, self.config) if backend == "drjit" else None
+        self._frozen = None
+        if backend == "drjit":
+            pattern = [None if not isinstance(w, float) else w for w in self.arrays.w]
+            self._frozen = _frozen_frame(self.B, self.config, pattern)
 
     # -- what the step contains
     @property
@@ -217,6 +274,8 @@ class SolverStrandXPBD:
         return owned(np.ascontiguousarray(a, dtype=np.float32), mi.Float)
 
     def _arrays(self, colliders) -> _step.Arrays:
+        """Static arrays: by column (NumPy), or packed (Dr.Jit: ``static [rows, m]`` in ``rest``,
+        the other lists empty; the frozen frame unpacks them, see :func:`_unpack_arrays`)."""
         m = self.model
         w = []
         for j in range(m.point_count):
@@ -227,15 +286,18 @@ class SolverStrandXPBD:
         if colliders is not None and colliders.grid is not None and "collision" in self.config.terms:
             flat = colliders.grid.values.reshape(-1)
             grid = flat.copy() if self.backend == "numpy" else self._column(flat)
-        arrays = _step.Arrays(
-            rest=[self._column(m.rest[:, j]) for j in range(m.point_count)],
-            seg=[self._column(m.seg_length[:, j]) for j in range(m.point_count - 1)],
-            bend=[self._column(m.bend_length[:, j]) for j in range(max(m.point_count - 2, 0))],
-            arc=[self._column(arc[:, j]) for j in range(m.point_count)], w=w, grid=grid)
-        if self.backend == "drjit":
-            self.B.dr.make_opaque(arrays.rest, arrays.seg, arrays.bend, arrays.arc, arrays.grid,
-                                  [x for x in w if not isinstance(x, float)])
-        return arrays
+        if self.backend == "numpy":
+            return _step.Arrays(
+                rest=[self._column(m.rest[:, j]) for j in range(m.point_count)],
+                seg=[self._column(m.seg_length[:, j]) for j in range(m.point_count - 1)],
+                bend=[self._column(m.bend_length[:, j]) for j in range(max(m.point_count - 2, 0))],
+                arc=[self._column(arc[:, j]) for j in range(m.point_count)], w=w, grid=grid)
+        rows = np.concatenate([m.rest.transpose(1, 2, 0).reshape(-1, m.strand_count), m.seg_length.T,
+                               m.bend_length.T, arc.T])
+        assert len(rows) == _static_rows(m.point_count)
+        static = self._column(rows.reshape(-1))
+        self.B.dr.make_opaque(static, grid, [x for x in w if not isinstance(x, float)])
+        return _step.Arrays(rest=static, seg=[], bend=[], arc=[], w=w, grid=grid)
 
     # -- states
     def state(self, positions: np.ndarray | None = None, velocities: np.ndarray | None = None) -> State:
@@ -245,11 +307,12 @@ class SolverStrandXPBD:
         v = np.zeros_like(x) if velocities is None else check_finite("velocities", velocities)
         if x.shape != m.rest.shape or v.shape != m.rest.shape:
             raise ValueError(f"state: expected shape {m.rest.shape}, got {x.shape} / {v.shape}")
-        s = State(x=[self._column(x[:, j]) for j in range(m.point_count)],
-                  v=[self._column(v[:, j]) for j in range(m.point_count)])
-        if self.backend == "drjit":  # opaque: a literal zero would make the frozen frame recompile
-            self.B.dr.make_opaque(s.x, s.v)
-        return s
+        if self.backend == "numpy":
+            return State(x=[self._column(x[:, j]) for j in range(m.point_count)],
+                         v=[self._column(v[:, j]) for j in range(m.point_count)])
+        packed = self._column(np.stack([x, v]).transpose(0, 2, 3, 1).reshape(-1))  # [2, n, 3, m]
+        self.B.dr.make_opaque(packed)  # opaque: a literal zero would make the frozen frame recompile
+        return State(packed=packed, n=m.point_count)
 
     # -- the step
     def _rows_numpy(self, rows: np.ndarray) -> list:
@@ -267,17 +330,21 @@ class SolverStrandXPBD:
         if self.backend == "numpy":
             xs, vs = _step.frame(self.B, self.config, self.arrays, list(state_in.x), list(state_in.v),
                                  self._rows_numpy(rows), float(dt))
+            state_out.set_columns(xs, vs)
         else:
-            dr, mi = self.B.dr, self.B.mi
             from .guides import owned
 
-            buf = owned(rows.reshape(-1).astype(np.float32), mi.Float)
-            xs, vs = self._frozen(self.arrays, state_in.x, state_in.v, buf, float(dt))
-        state_out.x, state_out.v = list(xs), list(vs)
+            packed = state_in.packed
+            if packed is None:  # a state given by columns: pack it
+                packed = self.state(state_in.positions(), state_in.velocities()).packed
+            buf = owned(rows.reshape(-1).astype(np.float32), self.B.mi.Float)
+            a = self.arrays
+            state_out.set_packed(self._frozen(a.rest, [w for w in a.w if not isinstance(w, float)], a.grid,
+                                              packed, buf, float(dt)))
         return state_out
 
     def sync(self, state: State) -> None:
         """Evaluate a Dr.Jit state (for timing; a no-op in NumPy)."""
         if self.backend == "drjit":
-            self.B.dr.eval(state.x, state.v)
+            self.B.dr.eval(state.packed if state.packed is not None else (state.x, state.v))
             self.B.dr.sync_thread()
