@@ -3,6 +3,8 @@
     python scripts/bench_sim.py [--quick] [--plot FILE.png] [--variant llvm_ad_rgb]
 
 Prints, in one run:
+0. first call s: the cold first call (trace + compile, empty kernel cache, a fresh process) at
+   the synthetic capture's settings (all strands, 16 substeps × 8 iterations, SDF head);
 1. ms per frame (first call = tracing + compiling, then the warm median) for 100 / 300 / 1000
    guides and all strands (10k, 60k × 16), full effect set, with the NumPy float64 peer running
    the same step (and Numba / Warp when installed: neither is required);
@@ -245,6 +247,52 @@ def section_guides_vs_all(args, col, dense, out):
         print(f"{G:>6} | {np.sqrt(np.mean(err ** 2)):>11.2e} {err.max():>11.2e} | {ms:.2f}")
 
 
+_COLD_FIRST_CALL = """
+import sys, time
+import numpy as np
+sys.path.insert(0, {root!r})
+import physhead_mi; physhead_mi.set_variant({variant!r})
+from physhead_mi.sim.run import Simulation
+from physhead_mi.sim.scene import load_sim_scene
+sim = Simulation(load_sim_scene({scene!r}, strands={strands}), backend="drjit")
+st, spare = sim.solver.state(sim._posed_rest(0)), sim.solver.state(sim._posed_rest(0))
+ts = []
+for f in range(6):
+    c = sim.control(f)
+    t = time.perf_counter()
+    st, spare = sim.solver.step(st, spare, c, sim.dt), st
+    sim.solver.sync(st)
+    ts.append(time.perf_counter() - t)
+print("RESULT", ts[0], float(np.median(ts[1:])) * 1e3)
+"""
+
+
+def section_first_call(args, out):
+    """Cold first call (trace + LLVM compile, empty kernel cache) at the synthetic capture's
+    settings: every strand simulated, 16 substeps × 8 iterations, SDF head (a fresh process
+    with its own HOME, so Dr.Jit's kernel cache starts empty)."""
+    import subprocess
+    import tempfile
+
+    root = str(Path(__file__).resolve().parents[1])
+    scene = str(Path(root) / "scenes" / "synthetic" / "default.xml")
+    print("\n## 0. first call s (cold kernel cache), capture settings: all strands, 16 × 8, SDF head")
+    print(f"{'strands':>8} | {'first call s':>12} | {'warm ms/frame':>13}")
+    out["first_call"] = {}
+    for strands in ([500] if args.quick else [500, 2000]):
+        code = _COLD_FIRST_CALL.format(root=root, variant=args.variant or "llvm_ad_rgb", scene=scene, strands=strands)
+        with tempfile.TemporaryDirectory() as home:
+            res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                 env={**os.environ, "HOME": home}, timeout=1200)
+        line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT")]
+        if res.returncode != 0 or not line:
+            print(f"{strands:>8} | failed: {res.stderr.strip().splitlines()[-1:]}")
+            continue
+        first, warm = map(float, line[0].split()[1:])
+        out["first_call"][strands] = (first, warm)
+        print(f"{strands:>8} | {first:>12.2f} | {warm:>13.2f}")
+
+
 def report_targets(out):
     print("\n## targets (issue 4)")
     s = out.get("sizes", {})
@@ -281,6 +329,7 @@ def main(argv=None):
     variant = physhead_mi.set_variant(args.variant)
     print(f"# bench_sim — variant {variant}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
     out = {}
+    section_first_call(args, out)
     head, col, dense = section_sizes(args, out)
     section_effects(args, col, dense, out)
     section_propagation(args, dense if not args.quick else dense, out)
