@@ -142,11 +142,15 @@ class Propagator:
     def __call__(self, guide_x: list, R=np.eye(3), t=np.zeros(3)):
         """Dense positions, flat ``mi.Float`` of ``M·n·3`` (strand-major [M, n, 3]), world frame.
 
-        ``guide_x``: the guides' State.x (list of n Vector3f of width G, world frame).
+        ``guide_x``: the guides' State (its packed Dr.Jit array is read directly) or a list of
+        n Vector3f of width G (world frame).
         """
         mi = self.mi
         tr = np.concatenate([check_finite("R", R).reshape(-1), check_finite("t", t)]).astype(np.float32)
-        return self._frozen(self.arrays, list(guide_x), owned(tr, mi.Float))
+        packed = getattr(guide_x, "packed", None)
+        if packed is None:
+            packed = list(guide_x.x if hasattr(guide_x, "x") else guide_x)
+        return self._frozen(self.arrays, packed, owned(tr, mi.Float))
 
     def numpy(self, flat) -> np.ndarray:
         return np.asarray(flat, np.float64).reshape(self.dense_rest.shape)
@@ -167,9 +171,12 @@ def _propagation_kernel(k: int, G: int, shape):
         # 1. E[j·G + g] = x_gj − R·rest_gj (width n·G: small); column j read by masked gathers
         q = dr.arange(mi.UInt32, n * G)
         col, g = q // G, q % G
-        x = mi.Vector3f(0.0)
-        for j in range(n):
-            x = dr.select(col == j, dr.gather(mi.Vector3f, guide_x[j], g, col == j), x)
+        if isinstance(guide_x, mi.Float):  # a packed state [2, n, 3, G]: x of column j at (3j + c)·G
+            x = mi.Vector3f(*(dr.gather(mi.Float, guide_x, (col * 3 + c) * G + g) for c in range(3)))
+        else:
+            x = mi.Vector3f(0.0)
+            for j in range(n):
+                x = dr.select(col == j, dr.gather(mi.Vector3f, guide_x[j], g, col == j), x)
         E = x - rotate(R, arrays.guide_rest)
         dr.eval(E)
         # 2. one thread per dense strand, neighbours and weights read once, a symbolic loop over

@@ -175,7 +175,7 @@ class Simulation:
         if self.scene.guides.type == "all":
             return state.positions()
         if self.propagator is not None:
-            return self.propagator.numpy(self.propagator(state.x, R, t))
+            return self.propagator.numpy(self.propagator(state, R, t))
         from .guides import knn_weights, propagate_numpy
 
         if not hasattr(self, "_knn"):
