@@ -503,3 +503,22 @@ def test25_axis_angle_closed_form_matches_scipy(rng):
         w *= angle / np.linalg.norm(w)
         got = _axis_angle(Rotation.from_rotvec(w).as_matrix())
         assert np.allclose(Rotation.from_rotvec(got).as_matrix(), Rotation.from_rotvec(w).as_matrix(), atol=1e-9)
+
+
+def test26_packed_state_unpacks_to_its_columns(rng):
+    """A Dr.Jit state is one packed array [2, n, 3, m]; its columns, positions and velocities
+    are the values it was built from, and a state given by columns steps like the packed one."""
+    from physhead_mi.sim.model import State
+
+    model = build_model(_radial_strands(m=8, n=6))
+    solver = SolverStrandXPBD(model, BASE)
+    x = model.rest + rng.normal(scale=0.01, size=model.rest.shape)
+    v = rng.normal(size=model.rest.shape)
+    st = solver.state(x, v)
+    assert np.abs(st.positions() - x).max() < 1e-6 and np.abs(st.velocities() - v).max() < 1e-6
+    cols = np.stack([np.asarray(c).T for c in st.x], axis=1)  # [m, n, 3] from the columns
+    assert np.abs(cols - x).max() < 1e-6 and np.abs(np.asarray(st.v[3]).T - v[:, 3]).max() < 1e-6
+    by_cols = State(x=st.x, v=st.v)
+    a = solver.step(st, solver.state(), Control(), 1 / 24).positions()
+    b = solver.step(by_cols, solver.state(), Control(), 1 / 24).positions()
+    assert np.abs(a - x).max() > 1e-3 and np.array_equal(a, b)
