@@ -209,7 +209,7 @@ def slerp_rotations(R0: np.ndarray, R1: np.ndarray, u: np.ndarray) -> np.ndarray
     """``[K, 3, 3]``: R0 · exp(u · log(R0ᵀ R1)) for fractions ``u [K]`` (the slerp); fast path
     without SciPy when the frame's rotation is the identity (a still head)."""
     rel = R0.T @ R1
-    if np.allclose(rel, np.eye(3), atol=0, rtol=0):
+    if np.array_equal(rel, np.eye(3)):  # exact test (allclose with zero tolerances, 10× cheaper)
         return np.broadcast_to(R0, (len(u), 3, 3)).copy()
     w = _axis_angle(rel)
     return R0[None] @ _rodrigues(np.outer(u, w))
