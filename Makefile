@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-all bench clean
+.PHONY: setup demo test test-all bench bench-full clean
 
 setup:
 	@bash scripts/setup.sh
@@ -27,7 +27,11 @@ test: setup
 test-all: setup
 	@$(PY) -m pytest -q $(PYTEST_ARGS); rc=$$?; [ $$rc -eq 5 ] && rc=0; exit $$rc
 
+# benchmarks print error-vs-time tables; `make bench` runs the small sizes, `make bench-full` the defaults
 bench: setup
+	@for b in scripts/bench_*.py; do echo "== $$b --quick"; $(PY) $$b --quick || exit 1; done
+
+bench-full: setup
 	@for b in scripts/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
