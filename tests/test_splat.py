@@ -142,6 +142,24 @@ def volprim_shape(g, extent=5.0):
             "sh_coeffs": mi.TensorXf(np.asarray(g.sh, np.float32).reshape(n, -1))}
 
 
+def thin_stack(rng, distance, thick, n=6):
+    """n discs and needles (alternating) on the z axis from ``distance`` on, tilted up to 1.2 rad,
+    full 3σ thickness ``thick``, opacity 0.5, distinct colours; returns (gaussians, n, long axis σ)."""
+    spacing = max(4 * thick, 2e-3)
+    z = distance + spacing * np.arange(n)
+    tilt = rng.uniform(0.0, 1.2, n)
+    axis = rng.normal(size=(n, 3))
+    axis[:, 2] = 0
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    quats = np.concatenate([np.cos(tilt / 2)[:, None], np.sin(tilt / 2)[:, None] * axis], 1)
+    long = 0.01 * distance
+    scales = np.stack([np.full(n, long), np.where(np.arange(n) % 2, long * 0.2, long),
+                       np.full(n, thick / 6)], axis=1)  # full 3σ thickness = thick
+    g = gset(np.stack([np.zeros(n), np.zeros(n), z], 1), scales, quats, np.full(n, 0.5),
+             random_colours(rng, n))
+    return g, n, long
+
+
 @pytest.mark.parametrize("proxy", ["ellipsoidsmesh", "hull"])
 @pytest.mark.parametrize("distance", [0.3, 1.0, 5.0])
 def test04_hit_completeness_thin_flat_tilted_stacks(rng, distance, proxy):
@@ -149,19 +167,7 @@ def test04_hit_completeness_thin_flat_tilted_stacks(rng, distance, proxy):
     composited exactly once, in peak order (distinct colours make order and count visible)."""
     rgbs, refs = [], []
     for thick in (1e-5, 1e-4, 1e-3, 1e-2):
-        n = 6
-        spacing = max(4 * thick, 2e-3)
-        z = distance + spacing * np.arange(n)
-        tilt = rng.uniform(0.0, 1.2, n)
-        axis = rng.normal(size=(n, 3))
-        axis[:, 2] = 0
-        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-        quats = np.concatenate([np.cos(tilt / 2)[:, None], np.sin(tilt / 2)[:, None] * axis], 1)
-        long = 0.01 * distance
-        scales = np.stack([np.full(n, long), np.where(np.arange(n) % 2, long * 0.2, long),
-                           np.full(n, thick / 6)], axis=1)  # full 3σ thickness = thick
-        g = gset(np.stack([np.zeros(n), np.zeros(n), z], 1), scales, quats, np.full(n, 0.5),
-                 random_colours(rng, n))
+        g, n, long = thin_stack(rng, distance, thick)
         sc = scene_of(g, proxy=proxy)
         m = 24
         offs = rng.uniform(-0.15, 0.15, (m, 2)) * long
@@ -346,19 +352,7 @@ def test15_camera_culled_hull_is_complete_for_rays_from_its_centre(rng, distance
     rgbs, refs = [], []
     c = np.zeros(3)
     for thick in (1e-5, 1e-4, 1e-3, 1e-2):
-        n = 6
-        spacing = max(4 * thick, 2e-3)
-        z = distance + spacing * np.arange(n)
-        tilt = rng.uniform(0.0, 1.2, n)
-        axis = rng.normal(size=(n, 3))
-        axis[:, 2] = 0
-        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-        quats = np.concatenate([np.cos(tilt / 2)[:, None], np.sin(tilt / 2)[:, None] * axis], 1)
-        long = 0.01 * distance
-        scales = np.stack([np.full(n, long), np.where(np.arange(n) % 2, long * 0.2, long),
-                           np.full(n, thick / 6)], axis=1)
-        g = gset(np.stack([np.zeros(n), np.zeros(n), z], 1), scales, quats, np.full(n, 0.5),
-                 random_colours(rng, n))
+        g, n, long = thin_stack(rng, distance, thick)
         m = 24
         aim = np.concatenate([rng.uniform(-0.15, 0.15, (m, 2)) * long, np.full((m, 1), distance)], 1)
         dirs = aim / np.linalg.norm(aim, axis=1, keepdims=True)

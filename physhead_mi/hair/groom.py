@@ -18,11 +18,9 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from ..xmlsyntax import meta as _m  # field metadata the scene reader checks
+
 __all__ = ["GroomConfig", "generate_groom", "sample_scalp"]
-
-
-def _m(doc, low=None, high=None):
-    return {"doc": doc, "low": low, "high": high}
 
 
 @dataclass
