@@ -52,8 +52,8 @@ def timed(f, *a, **kw):
 def run_size(m: int, points: int, frame: str, frames: int, folder: Path) -> dict:
     import drjit as dr
 
-    from physhead_mi.gaussians.strands import (owned_float, quat_to_matrix_numpy,
-                                               strand_gaussians, strand_geometry,
+    from physhead_mi.gaussians.quaternion import quat_to_matrix_numpy
+    from physhead_mi.gaussians.strands import (owned_float, strand_gaussians, strand_geometry,
                                                strand_geometry_numpy)
     from physhead_mi.hair.clean import clean_strands
     from physhead_mi.hair.io import read_strands

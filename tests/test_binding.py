@@ -11,7 +11,8 @@ from physhead_mi.flame.lbs import flame_vertices
 from physhead_mi.gaussians.binding import (TriangleBinding, binding_table, bound_gaussians,
                                            bound_gaussians_numpy, densify_clone, densify_split,
                                            ellipsoid_data, init_per_triangle, prune,
-                                           quat_to_matrix_numpy, triangle_frames_numpy)
+                                           triangle_frames_numpy)
+from physhead_mi.gaussians.quaternion import quat_to_matrix_numpy
 
 
 @pytest.fixture(scope="module")

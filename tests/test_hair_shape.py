@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from physhead_mi.gaussians.strands import SH_C0, quat_to_matrix_numpy, strand_geometry_numpy
+from physhead_mi.gaussians.quaternion import quat_to_matrix_numpy
+from physhead_mi.gaussians.strands import SH_C0, strand_geometry_numpy
 from physhead_mi.hair.curves import HairBSDF, curve_shape_dict, read_curve_file, write_curve_file
 from physhead_mi.hair.io import write_strands
 from physhead_mi.hair.resample import resample_arclength

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
+from physhead_mi.gaussians.quaternion import matrix_to_quat_numpy, quat_to_matrix_numpy
 from physhead_mi.gaussians.strands import (
-    SH_C0, quat_from_matrix_numpy, quat_to_matrix_numpy, segment_colors, strand_gaussians,
-    strand_geometry, strand_geometry_numpy, _frozen_geometry)
+    SH_C0, segment_colors, strand_gaussians, strand_geometry, strand_geometry_numpy,
+    _frozen_geometry)
 
 
 def _strands(rng, m=40, n=16):
@@ -55,7 +56,7 @@ def test03_quaternion_conversion_round_trip(rng):
     q = rng.normal(size=(500, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q *= np.sign(q[:, :1])
-    np.testing.assert_allclose(quat_from_matrix_numpy(quat_to_matrix_numpy(q)), q, atol=1e-12)
+    np.testing.assert_allclose(matrix_to_quat_numpy(quat_to_matrix_numpy(q)), q, atol=1e-12)
     # the branch-free Dr.Jit version on frames near each of the four Shepperd cases
     import mitsuba as mi
     from physhead_mi.gaussians.strands import _quat_from_columns

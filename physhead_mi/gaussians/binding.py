@@ -26,6 +26,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .core import GaussianSet
+from .quaternion import matrix_to_quat_numpy, quat_multiply_numpy, quat_to_matrix_numpy
 
 SH_C0 = 0.28209479177387814
 
@@ -111,46 +112,6 @@ def triangle_frames_numpy(vertices: np.ndarray, faces: np.ndarray):
     R = np.stack([a0, a1, a2], axis=-1)
     k = 0.5 * (np.linalg.norm(v1 - v0, axis=-1) + np.abs(np.sum(a2 * (v2 - v0), axis=-1)))
     return R, k, (v0 + v1 + v2) / 3.0
-
-
-def quat_to_matrix_numpy(q: np.ndarray) -> np.ndarray:
-    """Unit-normalized w-first quaternions [N,4] → rotation matrices [N,3,3]."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
-
-
-def matrix_to_quat_numpy(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices [N,3,3] → w-first unit quaternions [N,4] (Shepperd's method, w ≥ 0)."""
-    R = np.asarray(R, dtype=np.float64)
-    m = R.reshape(-1, 9)
-    t = np.stack([1 + m[:, 0] + m[:, 4] + m[:, 8], 1 + m[:, 0] - m[:, 4] - m[:, 8],
-                  1 - m[:, 0] + m[:, 4] - m[:, 8], 1 - m[:, 0] - m[:, 4] + m[:, 8]], -1)
-    i = np.argmax(t, axis=1)
-    s = np.sqrt(np.maximum(t[np.arange(len(m)), i], 1e-300)) * 2
-    q = np.empty((len(m), 4))
-    c = [(m[:, 7] - m[:, 5]), (m[:, 2] - m[:, 6]), (m[:, 3] - m[:, 1])]      # 4·w·(x, y, z)
-    p = [(m[:, 1] + m[:, 3]), (m[:, 2] + m[:, 6]), (m[:, 5] + m[:, 7])]      # 4·(xy, xz, yz)
-    cand = {
-        0: np.stack([s / 4, c[0] / s, c[1] / s, c[2] / s], -1),
-        1: np.stack([c[0] / s, s / 4, p[0] / s, p[1] / s], -1),
-        2: np.stack([c[1] / s, p[0] / s, s / 4, p[2] / s], -1),
-        3: np.stack([c[2] / s, p[1] / s, p[2] / s, s / 4], -1),
-    }
-    for j, qj in cand.items():
-        q[i == j] = qj[i == j]
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def quat_multiply_numpy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a ⊗ b of w-first quaternions [N,4]."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
 
 
 def bound_gaussians_numpy(binding: TriangleBinding, vertices: np.ndarray, faces: np.ndarray) -> GaussianSet:

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .core import GaussianSet
+from .quaternion import matrix_to_quat_numpy
 
 
 
@@ -476,34 +477,4 @@ def strand_geometry_numpy(strands: np.ndarray, frame: str = "rmf",
     scales = np.empty((len(length), 3))
     scales[:, 0] = np.maximum(long_axis_factor * length, thickness)
     scales[:, 1:] = thickness
-    return means, scales, quat_from_matrix_numpy(f)
-
-
-def quat_from_matrix_numpy(r: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``[N, 3, 3]`` → unit quaternions ``[N, 4]`` (w, x, y, z), w >= 0."""
-    r = np.asarray(r, np.float64)
-    tr = np.trace(r, axis1=1, axis2=2)
-    d = np.stack([1 + tr, 1 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2],
-                  1 - r[:, 0, 0] + r[:, 1, 1] - r[:, 2, 2], 1 - r[:, 0, 0] - r[:, 1, 1] + r[:, 2, 2]], 1)
-    k = np.argmax(d, axis=1)
-    sq = 2 * np.sqrt(np.maximum(d[np.arange(len(r)), k], 1e-300))
-    q = np.empty((len(r), 4))
-    a21, a02, a10 = r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]
-    s01, s02, s12 = r[:, 0, 1] + r[:, 1, 0], r[:, 0, 2] + r[:, 2, 0], r[:, 1, 2] + r[:, 2, 1]
-    table = [np.stack([sq / 4, a21 / sq, a02 / sq, a10 / sq], 1),
-             np.stack([a21 / sq, sq / 4, s01 / sq, s02 / sq], 1),
-             np.stack([a02 / sq, s01 / sq, sq / 4, s12 / sq], 1),
-             np.stack([a10 / sq, s02 / sq, s12 / sq, sq / 4], 1)]
-    for i in range(4):
-        q[k == i] = table[i][k == i]
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
-def quat_to_matrix_numpy(q: np.ndarray) -> np.ndarray:
-    """Unit quaternions ``[N, 4]`` (w, x, y, z) → rotation matrices ``[N, 3, 3]``."""
-    w, x, y, z = np.asarray(q, np.float64).T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], 1)
+    return means, scales, matrix_to_quat_numpy(f)

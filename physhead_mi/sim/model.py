@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..flame.lbs_reference import rodrigues
+
 __all__ = ["Model", "State", "Control", "build_model", "check_finite", "HAIR_LINEAR_DENSITY"]
 
 #: kg/m of a 70 µm hair (π·35e-6² m² · 1300 kg/m³)
@@ -194,17 +196,6 @@ def _axis_angle(R: np.ndarray) -> np.ndarray:
     return skew * scale
 
 
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``[K, 3, 3]`` of rotation vectors ``[K, 3]``."""
-    theta = np.linalg.norm(w, axis=1)
-    k = w / np.maximum(theta, 1e-300)[:, None]
-    K = np.zeros((len(w), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
-    return np.eye(3)[None] + s * K + (1 - c) * (K @ K)
-
-
 def slerp_rotations(R0: np.ndarray, R1: np.ndarray, u: np.ndarray) -> np.ndarray:
     """``[K, 3, 3]``: R0 · exp(u · log(R0ᵀ R1)) for fractions ``u [K]`` (the slerp); fast path
     without SciPy when the frame's rotation is the identity (a still head)."""
@@ -212,7 +203,7 @@ def slerp_rotations(R0: np.ndarray, R1: np.ndarray, u: np.ndarray) -> np.ndarray
     if np.array_equal(rel, np.eye(3)):  # exact test (allclose with zero tolerances, 10× cheaper)
         return np.broadcast_to(R0, (len(u), 3, 3)).copy()
     w = _axis_angle(rel)
-    return R0[None] @ _rodrigues(np.outer(u, w))
+    return R0[None] @ rodrigues(np.outer(u, w))
 
 
 @dataclass
