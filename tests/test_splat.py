@@ -334,7 +334,7 @@ def test14_proxy_grows_for_a_closer_sensor_footprint():
     g = gset([[0, 0, 1.0]], [[0.02, 1e-4, 1e-4]], opacities=[0.5])
     sc = scene_of(g, perspective([0, 0, 0], [0, 0, 1], res=8, fov=30), footprint_filter=True)
     shape = sc.shapes()[0]
-    i = integ()
+    i = integ(tile_size=0)  # the BVH path (tile lists need no proxy)
     mi.render(sc, integrator=i)
     first = float(np.array(shape.proxy_footprint)[0])
     coarse = mi.load_dict(perspective([0, 0, 0], [0, 0, 1], res=2, fov=30))  # 4x the footprint
@@ -397,7 +397,7 @@ def test16_render_culls_hulls_for_pinhole_sensors_only_while_rendering(rng):
     out = {}
     for cull in (False, True):
         sc = scene_of(g, sensor, footprint_filter=True, footprint_scale=0.5, camera_cull=cull)
-        i = integ()
+        i = integ(tile_size=0)  # the BVH path (tile lists need no proxy)
         img = np.array(mi.render(sc, integrator=i, spp=4, seed=7))
         out[cull] = (img, np.array(i.last_iterations), np.array(i.last_overflows))
         assert sc.shapes()[0].cull_origin == ((0.0, 0.0, 0.0) if cull else None)

@@ -155,7 +155,7 @@ def pinhole_origin(sensor):
     return tuple(float(c) for c in sensor_origin(sensor))
 
 
-def _shape_arrays(v: ShapeView, sensor, k_max: int, cull_origin=None):
+def _shape_arrays(v: ShapeView, sensor, k_max: int, cull_origin=None, proxies=True):
     import drjit as dr
     import mitsuba as mi
 
@@ -173,7 +173,7 @@ def _shape_arrays(v: ShapeView, sensor, k_max: int, cull_origin=None):
         o = sensor_origin(sensor)
         dist = dr.detach(dr.sqrt(sum(dr.square(mu[j] - o[j]) for j in range(3))))
         s_px = v.footprint_scale * pixel_angle(sensor) * dist
-        if v.shape.ensure_footprint(s_px):
+        if proxies and v.shape.ensure_footprint(s_px):
             v.shape._hulls_changed = True
         sf = [dr.sqrt(dr.square(c) + dr.square(s_px)) for c in s]
         opacity = opacity * (s[0] / sf[0]) * (s[1] / sf[1]) * (s[2] / sf[2])
@@ -183,7 +183,7 @@ def _shape_arrays(v: ShapeView, sensor, k_max: int, cull_origin=None):
     k = (v.sh_degree + 1) ** 2
     sh = [col(v.sh_coeffs, 3 * k, j) for j in range(3 * k)]
     sh += [dr.zeros(mi.Float, n) for _ in range(3 * (k_max - k))]
-    if v.two_sided and v.shape.ensure_cull_origin(cull_origin):
+    if proxies and v.two_sided and v.shape.ensure_cull_origin(cull_origin):
         v.shape._hulls_changed = True
     if v.two_sided:
         sd = [dr.detach(c) for c in s]
@@ -196,13 +196,15 @@ def _shape_arrays(v: ShapeView, sensor, k_max: int, cull_origin=None):
                 opacity=opacity, sh=sh, inv_h=inv_h)
 
 
-def build_pack(scene, sensor, views=None, cull_origin=None) -> SplatPack:
+def build_pack(scene, sensor, views=None, cull_origin=None, proxies=True) -> SplatPack:
     """One :class:`SplatPack` for every Gaussian shape of ``scene`` (differentiable where
     gradients are enabled on the shapes' parameters and not suspended).
 
     ``cull_origin``: a point every ray of the coming traversal passes through (the centre of a
     pinhole sensor, see :func:`pinhole_origin`) or None; ``hull`` shapes are culled for it (or
     un-culled for None), rebuilding the BVH when that changes their faces.
+    ``proxies=False``: the traversal will not use the hit proxies (tile lists): leave them as
+    they are (no footprint growth, no culling).
     """
     import drjit as dr
 
@@ -211,7 +213,7 @@ def build_pack(scene, sensor, views=None, cull_origin=None) -> SplatPack:
         raise SplatSceneError("gaussian_splat: the scene holds no Gaussian shape ('gaussians', "
                               "'ellipsoidsmesh' or 'ellipsoids')")
     k_max = max((v.sh_degree + 1) ** 2 for v in views)
-    per = [_shape_arrays(v, sensor, k_max, cull_origin) for v in views]
+    per = [_shape_arrays(v, sensor, k_max, cull_origin, proxies) for v in views]
     grown = [v.shape for v in views if getattr(v.shape, "_hulls_changed", False)]
     if grown:
         scene.parameters_changed([])  # hulls grew for this sensor's footprint: rebuild the BVH
@@ -310,3 +312,77 @@ def shape_index(pack: SplatPack, g):
         out = dr.select(g >= off, mi.UInt32(k), out)
     return out
 
+
+
+# ------------------------------------------------------------ primal evaluation records
+RECORD_FLOATS = 16  # one 4×4 block (64 bytes) per Gaussian, two with the footprint filter
+
+
+def eval_records(pack: SplatPack):
+    """Per-Gaussian records for fast primal evaluation along many candidate rays (tile lists):
+    one gather of a 64-byte block instead of eleven scattered ones and no quaternion algebra.
+
+    Block 0 rows: ``(M row i, μ_i)`` for i = 0..2 with ``M = diag(1/σ′) Rᵀ``, then
+    ``(opacity·Πσ/σ′, extent², 0, 0)``; with the footprint filter block 1 holds the rows of
+    ``diag(1/σ) Rᵀ`` (for κ). Detached: the replay differentiates through :func:`peak_eval`.
+    Returns ``(records mi.Float [N·16·blocks], blocks)``.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    n = dr.width(pack.opacity)
+    idx = dr.arange(mi.UInt32, n)
+    q = mi.Quaternion4f(*[dr.detach(a) for a in pack.q])
+    rt = dr.quat_to_matrix(mi.Matrix3f, q).T
+    inv_sf = [dr.detach(a) for a in pack.inv_sf]
+    e2 = mi.Float(pack.extents[0] ** 2)
+    for off, extent in zip(pack.offsets[1:], pack.extents[1:]):
+        e2 = dr.select(idx >= off, extent * extent, e2)
+    blocks = 2 if pack.filtered else 1
+    rec = dr.zeros(mi.Float, n * RECORD_FLOATS * blocks)
+    base = idx * (RECORD_FLOATS * blocks)
+    for i in range(3):
+        for j in range(3):
+            dr.scatter(rec, rt[i][j] * inv_sf[i], base + 4 * i + j)
+        dr.scatter(rec, dr.detach(pack.mu[i]), base + 4 * i + 3)
+    dr.scatter(rec, dr.detach(pack.opacity), base + 12)
+    dr.scatter(rec, e2, base + 13)
+    if pack.filtered:
+        inv_s = [dr.detach(a) for a in pack.inv_s]
+        for i in range(3):
+            for j in range(3):
+                dr.scatter(rec, rt[i][j] * inv_s[i], base + RECORD_FLOATS + 4 * i + j)
+    dr.eval(rec)
+    return rec, blocks
+
+
+def _rows_dot(m, v, row_offset=0):
+    import mitsuba as mi
+
+    return mi.Vector3f(*[m[i][0] * v.x + m[i][1] * v.y + m[i][2] * v.z for i in range(3)])
+
+
+def peak_eval_record(records, blocks: int, g, o, d, active):
+    """Primal :func:`peak_eval` from :func:`eval_records`, evaluated from the point of the ray
+    nearest the centre (float32 accuracy for thin Gaussians far away).
+
+    Returns ``(t_peak, m2, alpha, extent²)``, ``t_peak`` relative to ``o`` (metres).
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    m = dr.gather(mi.Matrix4f, records, g * blocks, active)
+    mu = mi.Point3f(m[0][3], m[1][3], m[2][3])
+    tc = dr.dot(mu - o, d)
+    rel = o + d * tc - mu
+    ol, dl = _rows_dot(m, rel), _rows_dot(m, d)
+    dd = dr.dot(dl, dl)
+    t = -dr.dot(ol, dl) / dd
+    pl = dr.fma(dl, t, ol)
+    m2 = dr.dot(pl, pl)
+    opacity = m[3][0]
+    if blocks == 2:
+        du = _rows_dot(dr.gather(mi.Matrix4f, records, g * blocks + 1, active), d)
+        opacity = opacity * dr.sqrt(dr.dot(du, du) / dd)
+    alpha = dr.minimum(opacity * dr.exp(-0.5 * m2), ALPHA_MAX)
+    return tc + t, m2, alpha, m[3][1]

@@ -50,7 +50,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from physhead_mi.gaussians import splat
+from physhead_mi.gaussians import splat, tiles
 from physhead_mi.props import Param, read_props
 
 PLUGIN_NAME = "gaussian_splat"
@@ -62,6 +62,8 @@ PARAMS = (
     Param("buffer_size", 8, "pending hits per ray", low=1, high=16, convert=int),
     Param("background", None, "linear RGB background"),
     Param("aovs", False, "alpha, depth, per-shape coverage AOVs", convert=bool),
+    Param("tile_size", 8, "pixels per candidate-list tile (0: always the BVH)", low=0, high=256,
+          convert=int),
 )
 
 
@@ -70,6 +72,8 @@ class SplatLoopState:
     """What flows through the traversal loop (one lane per ray)."""
 
     t_off: mi.Float = None      # distance of the traversal origin from the camera along d
+    cur: mi.UInt32 = None       # tile lists: next candidate entry
+    end: mi.UInt32 = None       # tile lists: one past the tile's last entry
     prev_g: mi.UInt32 = None    # Gaussian entered last (a re-hit of it is skipped)
     T: mi.Float = None          # transmittance
     acc: list = None            # channel accumulators (primal) / remaining radiance (replay)
@@ -77,17 +81,34 @@ class SplatLoopState:
     slot_t: list = None         # K pending peaks (global t, +inf = empty), sorted
     slot_g: list = None         # K pending Gaussians
     slot_a: list = None         # K pending alphas
+    slot_i: list = None         # tile lists: K pending list entries (for a restart)
+    t_last: mi.Float = None     # tile lists: peak composited last (a restart accepts only later)
+    g_last: mi.UInt32 = None    # ... and its Gaussian: hits are ordered by (peak, index)
+    t_drop: mi.Float = None     # tile lists: earliest peak dropped from a full buffer this pass
+    g_drop: mi.UInt32 = None    # ... and its Gaussian
+    i_min: mi.UInt32 = None     # tile lists: first entry dropped this pass (the restart point)
     n_iter: mi.UInt32 = None
     n_overflow: mi.UInt32 = None
+    n_hits: mi.UInt32 = None    # tile lists: hits composited (what max_hits bounds there)
     active: mi.Bool = None
 
-    DRJIT_STRUCT = {"t_off": mi.Float, "prev_g": mi.UInt32, "T": mi.Float, "acc": list,
+    DRJIT_STRUCT = {"t_off": mi.Float, "cur": mi.UInt32, "end": mi.UInt32, "prev_g": mi.UInt32, "T": mi.Float, "acc": list,
                     "dacc": list, "slot_t": list, "slot_g": list, "slot_a": list,
-                    "n_iter": mi.UInt32, "n_overflow": mi.UInt32, "active": mi.Bool}
+                    "slot_i": list, "t_last": mi.Float, "g_last": mi.UInt32,
+                    "t_drop": mi.Float, "g_drop": mi.UInt32, "i_min": mi.UInt32,
+                    "n_iter": mi.UInt32, "n_overflow": mi.UInt32,
+                    "n_hits": mi.UInt32, "active": mi.Bool}
 
 
 INF = float("inf")
 NUDGE = 2.0 ** -22  # relative: a few ulps of the coordinates, not a metric offset
+NONE = 0xFFFFFFFF
+
+
+def _before(t_a, g_a, t_b, g_b):
+    """(t_a, g_a) < (t_b, g_b): hits are ordered by peak, then by Gaussian (float32 peaks of
+    different Gaussians can be equal; a restart must neither skip nor repeat one)."""
+    return (t_a < t_b) | ((t_a == t_b) & (g_a < g_b))
 
 
 class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
@@ -102,10 +123,14 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         bg = cfg["background"]
         self.background = [0.0, 0.0, 0.0] if bg is None else [float(bg[i]) for i in range(3)]
         self.use_aovs = cfg["aovs"]
+        self.tile_size = cfg["tile_size"]
         self.coherent = False  # measured: coherent Embree queries are slower here
         self._scene = None
         self._sensor = None
         self._cull_origin = None  # set only while render*() traces the sensor's own rays
+        self._tile_camera = None  # likewise: the pinhole camera the tile lists are built for
+        self._tile_cache = None   # (key, arrays kept alive so that the key stays unique, lists)
+        self.last_tiles = None    # the TileLists of the last render through tile lists
         self.last_overflows = None
         self.last_iterations = None
 
@@ -118,11 +143,13 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         """Run a render pass whose rays all come from ``self._sensor``: hull proxies may then be
         culled for its centre (pinhole sensors). ``sample()`` called directly (arbitrary rays)
         sees no cull origin and un-culls them."""
-        outer, self._cull_origin = self._cull_origin, splat.pinhole_origin(self._sensor)
+        outer = self._cull_origin, self._tile_camera
+        self._cull_origin = splat.pinhole_origin(self._sensor)
+        self._tile_camera = tiles.pinhole_camera(self._sensor) if self.tile_size else None
         try:
             return fn(*args)
         finally:
-            self._cull_origin = outer
+            self._cull_origin, self._tile_camera = outer
 
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         self._remember(scene, sensor)
@@ -205,6 +232,8 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         st.slot_t = [dr.select(mask, nxt(st.slot_t, INF, i), st.slot_t[i]) for i in range(k_buf)]
         st.slot_g = [dr.select(mask, nxt(st.slot_g, 0, i), st.slot_g[i]) for i in range(k_buf)]
         st.slot_a = [dr.select(mask, nxt(st.slot_a, 0.0, i), st.slot_a[i]) for i in range(k_buf)]
+        if st.slot_i:
+            st.slot_i = [dr.select(mask, nxt(st.slot_i, 0, i), st.slot_i[i]) for i in range(k_buf)]
 
     def _pop_front(self, st, pack, o, d, t_limit, mode, lo_sum, n_shapes):
         """Composite the earliest pending hit if its peak ≤ ``t_limit`` (the next hull entry).
@@ -247,6 +276,37 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             out_a.append(dr.select(here, a_new, dr.select(after, sl_a[i - 1] if i else 0.0, sl_a[i])))
         st.slot_t, st.slot_g, st.slot_a = out_t, out_g, out_a
 
+    def _insert_or_drop(self, st, t_new, g_new, a_new, i_new, accept):
+        """Tile lists: insert a hit into the sorted buffer; when it is full, drop the latest of
+        (buffer, new hit) instead of compositing out of order, and remember it: this pass then
+        composites only peaks before it, and the next pass restarts at the first dropped entry."""
+        k_buf = self.buffer_size
+        last = k_buf - 1
+        full = accept & (st.slot_t[last] < INF)
+        drop_new = full & _before(st.slot_t[last], st.slot_g[last], t_new, g_new)
+        drop_last = full & ~drop_new
+        t_dropped = dr.select(drop_new, t_new, st.slot_t[last])
+        g_dropped = dr.select(drop_new, g_new, st.slot_g[last])
+        i_dropped = dr.select(drop_new, i_new, st.slot_i[last])
+        lower = full & _before(t_dropped, g_dropped, st.t_drop, st.g_drop)  # accept: never equal
+        st.t_drop = dr.select(lower, t_dropped, st.t_drop)
+        st.g_drop = dr.select(lower, g_dropped, st.g_drop)
+        st.i_min = dr.select(full, dr.minimum(st.i_min, i_dropped), st.i_min)
+        ins = accept & ~drop_new
+        st.slot_t[last] = dr.select(drop_last, INF, st.slot_t[last])  # the dropped one leaves
+        pos = mi.UInt32(0)
+        for i in range(k_buf):
+            pos += dr.select(_before(st.slot_t[i], st.slot_g[i], t_new, g_new), 1, 0)
+        old = (st.slot_t, st.slot_g, st.slot_a, st.slot_i)
+        new = (t_new, g_new, a_new, i_new)
+        empty = (INF, 0, 0.0, 0)
+        out = ([], [], [], [])
+        for i in range(k_buf):
+            here, after = ins & (pos == i), ins & (pos < i)
+            for arr, o_, n_, e_ in zip(out, old, new, empty):
+                arr.append(dr.select(here, n_, dr.select(after, o_[i - 1] if i else e_, o_[i])))
+        st.slot_t, st.slot_g, st.slot_a, st.slot_i = (list(a) for a in out)
+
     def _emit(self, mode, lo_sum, dvec):
         """Replay: push one iteration's differentiable contributions."""
         if mode == dr.ADMode.Backward:
@@ -287,7 +347,34 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             entry = is_g & (~two_sided | splat.is_entry(pack, g, face, rt_d, is_g & two_sided))
         return g, is_g, entry, e2, t_rel, m2, alpha
 
-    def _trace(self, scene, pack, shapes, ray, mode, acc0, dvec, active):
+    def _tile_start(self, tl, o, d, active):
+        """First and one-past-last list entries of each ray's tile, and the distance ``t0`` of
+        the ray origin from the camera centre (keys are distances from the centre)."""
+        cam, (nx, ny, ts) = tl["camera"], tl["grid"]
+        r = cam.rows
+        comp = [r[i][0] * d.x + r[i][1] * d.y + r[i][2] * d.z for i in range(3)]
+        front = active & (comp[2] > 0)
+        inv_z = dr.rcp(dr.select(front, comp[2], 1.0))
+        tx = mi.Int32(dr.floor((comp[0] * inv_z + cam.margin) * (1.0 / ts)))
+        ty = mi.Int32(dr.floor((comp[1] * inv_z + cam.margin) * (1.0 / ts)))
+        tx = mi.UInt32(dr.clip(tx, 0, nx - 1))
+        ty = mi.UInt32(dr.clip(ty, 0, ny - 1))
+        tile = ty * nx + tx
+        cur = dr.gather(mi.UInt32, tl["start"], tile, front)
+        end = dr.select(front, dr.gather(mi.UInt32, tl["start"], tile + 1, front), cur)
+        t0 = dr.dot(o - mi.Point3f(*cam.centre), d)
+        return cur, end, t0
+
+    def _extent2(self, pack, g):
+        """Squared truncation radius of global Gaussians ``g`` (their shape's extent)."""
+        e2 = mi.Float(pack.extents[0] ** 2)
+        for off, extent in zip(pack.offsets[1:], pack.extents[1:]):
+            e2 = dr.select(g >= off, extent * extent, e2)
+        return e2
+
+    def _trace(self, scene, pack, shapes, ray, mode, acc0, dvec, active, tl=None):
+        """The traversal: candidates from the BVH of the hit proxies, or (``tl``) from the ray's
+        tile list; both feed the same sorted buffer."""
         primal = mode == dr.ADMode.Primal
         k_buf = self.buffer_size
         n_shapes = len(shapes)
@@ -295,17 +382,69 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
         omax = dr.max(dr.abs(o))
         ptrs = [mi.ShapePtr(v.shape) for v in shapes]
+        active = mi.Bool(active)
+        cur, end, t0 = mi.UInt32(0), mi.UInt32(0), mi.Float(0.0)
+        if tl is not None:
+            cur, end, t0 = self._tile_start(tl, o, d, active)
+            active &= cur < end
         st = SplatLoopState(
-            t_off=mi.Float(0.0), prev_g=mi.UInt32(0xFFFFFFFF), T=mi.Float(1.0),
+            t_off=mi.Float(0.0), cur=cur, end=end, prev_g=mi.UInt32(0xFFFFFFFF), T=mi.Float(1.0),
             acc=[mi.Float(a) for a in acc0],
             dacc=[mi.Float(0.0) for _ in range(n_ch)] if mode == dr.ADMode.Forward else [],
             slot_t=[mi.Float(INF) for _ in range(k_buf)],
             slot_g=[mi.UInt32(0) for _ in range(k_buf)],
             slot_a=[mi.Float(0.0) for _ in range(k_buf)],
-            n_iter=mi.UInt32(0), n_overflow=mi.UInt32(0), active=mi.Bool(active))
+            slot_i=[mi.UInt32(0) for _ in range(k_buf)] if tl is not None else [],
+            t_last=mi.Float(-INF), g_last=mi.UInt32(0), t_drop=mi.Float(INF),
+            g_drop=mi.UInt32(0), i_min=mi.UInt32(NONE),
+            n_iter=mi.UInt32(0), n_overflow=mi.UInt32(0), n_hits=mi.UInt32(0), active=active)
 
         def cond(st):
             return st.active
+
+        def emit(st, lo_sum):
+            if not primal:  # replay: push gradients of this iteration
+                with dr.resume_grad():
+                    res = self._emit(mode, lo_sum, dvec)
+                if res is not None:
+                    st.dacc = [a + r_ for a, r_ in zip(st.dacc, res)]
+
+        def body_tiles(st):
+            lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
+            left = st.active & (st.cur < st.end)
+            t_lim = dr.gather(mi.Float, tl["key"], st.cur, left) - t0
+            # a pass scans the list while a candidate can still peak before what was dropped
+            scan = left & (t_lim < st.t_drop)
+            # ----------------------------- composite the earliest pending hit if it peaks
+            # before the candidate's key (no later candidate can peak earlier); flush otherwise
+            ready = st.active & (st.slot_t[0] < INF) & \
+                (st.slot_t[0] <= dr.select(scan, t_lim, INF))
+            st.t_last = dr.select(ready, st.slot_t[0], st.t_last)
+            st.g_last = dr.select(ready, st.slot_g[0], st.g_last)
+            st.n_hits += dr.select(ready, 1, 0)
+            self._composite(st, pack, o, d, st.slot_t[0], st.slot_g[0], st.slot_a[0], ready,
+                            mode, lo_sum, n_shapes)
+            self._shift(st, ready)
+            # ----------------------------- the candidate's peak, evaluated near its centre
+            g = dr.gather(mi.UInt32, tl["gaussian"], st.cur, scan)
+            t_peak, m2, alpha, e2 = splat.peak_eval_record(tl["records"], tl["blocks"], g, o, d,
+                                                           scan)
+            accept = scan & (m2 <= e2) & (alpha > 0) & (t_peak >= 0) & \
+                _before(st.t_last, st.g_last, t_peak, g) & _before(t_peak, g, st.t_drop, st.g_drop)
+            self._insert_or_drop(st, t_peak, g, alpha, st.cur, accept)
+            st.cur = dr.select(scan, st.cur + 1, st.cur)
+            # ----------------------------- pass over, buffer empty: restart where it dropped
+            idle = st.active & ~scan & (st.slot_t[0] == INF)
+            restart = idle & (st.i_min != NONE)
+            st.n_overflow += dr.select(restart, 1, 0)
+            st.cur = dr.select(restart, st.i_min, st.cur)
+            st.t_drop = dr.select(restart, INF, st.t_drop)
+            st.i_min = dr.select(restart, NONE, st.i_min)
+            emit(st, lo_sum)
+            st.n_iter += 1
+            st.active = st.active & ~(idle & ~restart) & (st.T >= self.min_transmittance) & \
+                (st.n_hits < self.max_hits)
+            return (st,)
 
         def body(st):
             lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
@@ -325,29 +464,20 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             self._insert(st, pack, o, d, t_hit, t_peak, g, alpha, accept, mode, lo_sum, n_shapes)
             # ----------------------------- other shapes are opaque occluders
             st.T = dr.select(hit & ~is_g, 0.0, st.T)
-            # ----------------------------- replay: push gradients of this iteration
-            if not primal:
-                with dr.resume_grad():
-                    res = self._emit(mode, lo_sum, dvec)
-                if res is not None:
-                    st.dacc = [a + r_ for a, r_ in zip(st.dacc, res)]
+            emit(st, lo_sum)
             # ----------------------------- continue just past the hit
             st.t_off = dr.select(hit, t_hit + NUDGE * (omax + t_hit), st.t_off)
             st.n_iter += 1
             st.active = hit & (st.T >= self.min_transmittance) & (st.n_iter < self.max_hits)
             return (st,)
 
-        (st,) = dr.while_loop(state=(st,), cond=cond, body=body,
+        (st,) = dr.while_loop(state=(st,), cond=cond, body=body if tl is None else body_tiles,
                               max_iterations=-1,  # replay: the loop state carries no AD
                               label=f"gaussian_splat ({mode.name})")
         # ----------------------------- flush what is left, in order
         lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
         self._flush_all(st, pack, o, d, mode, lo_sum, n_shapes)
-        if not primal:
-            with dr.resume_grad():
-                res = self._emit(mode, lo_sum, dvec)
-            if res is not None:
-                st.dacc = [a + r_ for a, r_ in zip(st.dacc, res)]
+        emit(st, lo_sum)
         return st
 
     # -------------------------------------------------------------- sample
@@ -358,14 +488,18 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         active = mi.Bool(active)
         shapes = [splat.shape_view(s) for s in splat.gaussian_shapes(scene)]
         srgb = self._srgb(shapes)
+        use_tiles = self._tile_camera is not None and \
+            len(scene.shapes()) == len(shapes)  # other shapes (occluders) need the BVH
         with dr.resume_grad(when=not primal):
-            pack = splat.build_pack(scene, self._sensor, shapes, self._cull_origin)
+            pack = splat.build_pack(scene, self._sensor, shapes, self._cull_origin,
+                                    proxies=not use_tiles)
+        tl = self._tile_lists(pack, shapes) if use_tiles else None
         n_shapes = len(shapes)
         n_ch = 5 + (n_shapes if (n_shapes > 1 or self.use_aovs) else 0)
         bg = self._background(scene, ray, srgb)
 
         if primal:
-            st = self._trace(scene, pack, shapes, ray, mode, [0.0] * n_ch, None, active)
+            st = self._trace(scene, pack, shapes, ray, mode, [0.0] * n_ch, None, active, tl)
             self.last_overflows = st.n_overflow  # per ray; dr.sum() for the total
             self.last_iterations = st.n_iter     # hull crossings per ray (the cost)
             acc = list(st.acc)
@@ -393,7 +527,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         dvec = None
         if mode == dr.ADMode.Backward:
             dvec = self._adjoint(δL, δaovs, acc0, srgb, n_ch, n_shapes)
-        st = self._trace(scene, lpack, shapes, ray, mode, acc0, dvec, active)
+        st = self._trace(scene, lpack, shapes, ray, mode, acc0, dvec, active, tl)
         if mode == dr.ADMode.Backward:
             dr.eval()
             with dr.resume_grad():  # dr.grad reads zero while gradients are suspended
@@ -406,6 +540,39 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             return mi.Spectrum(0.0), True, [mi.Float(0.0)] * len(self.aov_names()), None
         δ = self._tangent_outputs(st.dacc, acc0, srgb, n_shapes)
         return δ[0], True, δ[1], None
+
+    def _tile_lists(self, pack, shapes):
+        """The candidate lists for ``self._tile_camera`` (cached while neither the camera nor
+        any shape's parameters change: the key holds the Dr.Jit variable ids of the parameter
+        arrays, kept alive by the cache so that an id cannot be reused)."""
+        cam = self._tile_camera
+        alive = [a for v in shapes for a in (v.data, v.opacities)]
+        key = (cam.key(), self.tile_size,
+               tuple((a.index, dr.width(a)) for a in alive),
+               tuple((v.extent, v.footprint_filter, v.footprint_scale) for v in shapes))
+        if self._tile_cache is not None and self._tile_cache[0] == key:
+            self.last_tiles = self._tile_cache[2]["lists"]
+            return self._tile_cache[2]
+        records, blocks = splat.eval_records(pack)
+        import numpy as np
+
+        mu = np.stack([np.asarray(dr.detach(a), np.float64) for a in pack.mu], 1)
+        q = np.stack([np.asarray(dr.detach(a), np.float64) for a in pack.q], 1)  # x y z w
+        sig = np.stack([1.0 / np.asarray(dr.detach(a), np.float64) for a in pack.inv_sf], 1)
+        ext = np.repeat(np.asarray(pack.extents, np.float64), pack.counts)
+        from physhead_mi.gaussians.quaternion import quat_to_matrix_numpy
+
+        rot = quat_to_matrix_numpy(q[:, [3, 0, 1, 2]])
+        lists = tiles.build_tile_lists(cam, mu, rot, sig * ext[:, None], self.tile_size)
+        tl = {"camera": cam, "grid": (lists.nx, lists.ny, lists.tile_size),
+              "start": mi.UInt32(lists.start),
+              # one sentinel entry: gathers never read from an empty array
+              "gaussian": mi.UInt32(np.append(lists.gaussian, np.uint32(0))),
+              "key": mi.Float(np.append(lists.key, np.float32(np.inf))), "lists": lists,
+              "records": records, "blocks": blocks}
+        self._tile_cache = (key, alive, tl)
+        self.last_tiles = lists
+        return tl
 
     # ----------------------------------------------------- output channels
     def _outputs(self, acc, srgb, n_shapes):

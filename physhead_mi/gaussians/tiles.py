@@ -1,0 +1,165 @@
+"""Per-tile candidate lists: the hit finder of ``gaussian_splat`` for the rays of a pinhole camera.
+
+Every ray of a pinhole ``perspective`` sensor passes through its centre ``c``, so the Gaussians a
+ray can cross are known before tracing: those whose ``extent``-σ ellipsoid projects onto the
+ray's image position. :func:`build_tile_lists` bins each Gaussian into the screen tiles its
+**exact** projected silhouette bounding box overlaps (the dual quadric ``C* = P Q* Pᵀ`` of the
+ellipsoid under the camera's projective map, in float64), and sorts each tile's list by a lower
+bound of the distance from ``c`` to any point of the ellipsoid,
+
+    key = |μ − c| − |diag(h) Rᵀ u|,   u = (μ − c)/|μ − c|,   h = extent · σ′
+
+(the distance of ``c`` from the ellipsoid's support plane facing it). An accepted hit peaks
+inside its ellipsoid, so its distance from ``c`` is ≥ its key: the integrator's sorted buffer
+composites a pending hit once the next candidate's key lies beyond its peak, exactly as it does
+with the next proxy entry of a BVH traversal, and the order stays exact.
+
+No BVH query is made: a loop iteration is a gather of one candidate and the exact peak
+evaluation, which costs a fraction of a ray-triangle BVH query on the CPU. Rays outside every
+bounding box of their tile are rejected by the evaluation itself (``m² > extent²``).
+
+A ray finds its tile from its direction alone (:class:`PinholeCamera`), whatever the sampler,
+reconstruction filter or principal-point offset: the camera's projective map is measured from
+the sensor's own ``sample_ray``. The grid covers the crop window plus the reconstruction filter's
+radius (+1 pixel) on each side.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+BOX_SLACK = 1e-3  # pixels added to each silhouette box (float32 ray → tile mapping)
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """The projective map of a pinhole sensor, in pixels of its crop window.
+
+    A world direction ``d`` from the centre lands on pixel
+    ``(rows[0]·d / rows[2]·d, rows[1]·d / rows[2]·d)``; ``rows[2]·d > 0`` in front.
+    """
+
+    centre: tuple          # (x, y, z) metres
+    rows: tuple            # 3 × 3 floats (row-major)
+    width: int             # crop window, pixels
+    height: int
+    margin: float          # pixels of grid beyond each side of the crop window
+
+    def key(self) -> tuple:
+        return (self.centre, self.rows, self.width, self.height, self.margin)
+
+
+def pinhole_camera(sensor) -> PinholeCamera | None:
+    """The :class:`PinholeCamera` of a ``perspective`` sensor, else None (thin lens, orthographic,
+    ... : rays do not share a point)."""
+    import mitsuba as mi
+
+    if sensor is None or sensor.class_name() != "PerspectiveCamera":
+        return None
+    m = np.asarray(sensor.world_transform().matrix.numpy(), np.float64).reshape(-1, 4, 4)[0]
+    c, rot = m[:3, 3], m[:3, :3]
+    film = sensor.film()
+    w, h = int(film.crop_size()[0]), int(film.crop_size()[1])
+    # measure sample = A · (x/z, y/z) + b in camera space from three of the sensor's own rays
+    pos = np.array([[0.25, 0.25], [0.75, 0.25], [0.25, 0.75]])
+    ray, _ = sensor.sample_ray(0.0, 0.0, mi.Point2f(pos[:, 0], pos[:, 1]), mi.Point2f(0.5, 0.5))
+    d = np.stack([np.asarray(ray.d[k], np.float64) for k in range(3)], 1)   # [3, 3] world
+    dc = d @ np.linalg.inv(rot).T                                            # camera frame
+    if np.any(dc[:, 2] <= 0):
+        return None
+    xy = dc[:, :2] / dc[:, 2:3]
+    lhs = np.concatenate([xy, np.ones((3, 1))], 1)                           # [3, 3]
+    coef = np.linalg.solve(lhs, pos)                                         # [3, 2]: A^T; b
+    # pixel_x = W · (A00 x/z + A01 y/z + b0)  →  row · d_cam / z_cam, then to world
+    inv_rot = np.linalg.inv(rot)
+    rx = w * (coef[0, 0] * inv_rot[0] + coef[1, 0] * inv_rot[1] + coef[2, 0] * inv_rot[2])
+    ry = h * (coef[0, 1] * inv_rot[0] + coef[1, 1] * inv_rot[1] + coef[2, 1] * inv_rot[2])
+    rz = inv_rot[2]
+    rows = tuple(tuple(float(v) for v in r) for r in (rx, ry, rz))
+    margin = float(film.rfilter().radius()) + 1.0
+    return PinholeCamera(tuple(float(v) for v in c), rows, w, h, margin)
+
+
+@dataclass
+class TileLists:
+    """Candidate lists, one per tile, each sorted by key (NumPy; the integrator uploads them)."""
+
+    tile_size: int
+    nx: int
+    ny: int
+    start: np.ndarray      # [nx·ny + 1] uint32: tile t holds entries start[t] .. start[t+1]-1
+    gaussian: np.ndarray   # [P] uint32 global Gaussian index
+    key: np.ndarray        # [P] float32 lower bound of the distance from the centre (metres)
+
+    @property
+    def pairs(self) -> int:
+        return int(self.gaussian.size)
+
+
+def silhouette_boxes(cam: PinholeCamera, mu, rot, h):
+    """Pixel bounding boxes of the ellipsoids ``{μ + R diag(h) x : |x| ≤ 1}`` seen from ``cam``.
+
+    ``mu`` ``[N, 3]``, ``rot`` ``[N, 3, 3]`` (local → world), ``h`` ``[N, 3]`` half-axes (metres).
+    Returns ``(x0, x1, y0, y1, state)``: ``state`` is 1 in front of the camera (the box is the
+    exact silhouette's), 0 straddling the camera plane (box = everything), -1 behind (no box).
+    """
+    c = np.asarray(cam.centre, np.float64)
+    rows = np.asarray(cam.rows, np.float64)                # [3, 3]; rows · (X − c)
+    rel = mu - c
+    e = rel @ rows.T                                       # [N, 3] homogeneous image of μ
+    u = np.einsum("ij,njk->nik", rows, rot) * h[:, None, :]   # [N, 3, 3]: (R diag h)ᵀ row_i
+    uu = np.einsum("nik,njk->nij", u, u)
+    C = uu - e[:, :, None] * e[:, None, :]                  # dual conic, [N, 3, 3]
+    half_z = np.sqrt(uu[:, 2, 2])
+    state = np.where(e[:, 2] > half_z, 1, np.where(e[:, 2] < -half_z, -1, 0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c22 = C[:, 2, 2]
+        out = []
+        for i in (0, 1):
+            disc = np.sqrt(np.maximum(C[:, i, 2] ** 2 - C[:, i, i] * c22, 0.0))
+            r0, r1 = (C[:, i, 2] - disc) / c22, (C[:, i, 2] + disc) / c22
+            out += [np.minimum(r0, r1) - BOX_SLACK, np.maximum(r0, r1) + BOX_SLACK]
+    return out[0], out[1], out[2], out[3], state
+
+
+def distance_keys(cam: PinholeCamera, mu, rot, h):
+    """Lower bound ``[N]`` of the distance from the camera centre to each ellipsoid (metres)."""
+    rel = mu - np.asarray(cam.centre, np.float64)
+    dist = np.linalg.norm(rel, axis=1)
+    u = rel / np.maximum(dist, 1e-30)[:, None]
+    local = np.einsum("nji,nj->ni", rot, u) * h           # diag(h) Rᵀ u
+    return dist - np.linalg.norm(local, axis=1)
+
+
+def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size: int = 8) -> TileLists:
+    """Bin ellipsoids (see :func:`silhouette_boxes`) into ``tile_size``-pixel tiles, each list
+    sorted by :func:`distance_keys`. Arrays as in :func:`silhouette_boxes` (float64)."""
+    mu, rot, h = (np.asarray(a, np.float64) for a in (mu, rot, h))
+    ts, m = int(tile_size), cam.margin
+    nx = int(np.ceil((cam.width + 2 * m) / ts))
+    ny = int(np.ceil((cam.height + 2 * m) / ts))
+    x0, x1, y0, y1, state = silhouette_boxes(cam, mu, rot, h)
+    whole = state == 0
+    tx0 = np.where(whole, 0, np.floor((x0 + m) / ts))
+    tx1 = np.where(whole, nx - 1, np.floor((x1 + m) / ts))
+    ty0 = np.where(whole, 0, np.floor((y0 + m) / ts))
+    ty1 = np.where(whole, ny - 1, np.floor((y1 + m) / ts))
+    seen = (state >= 0) & (tx1 >= 0) & (tx0 <= nx - 1) & (ty1 >= 0) & (ty0 <= ny - 1)
+    tx0, tx1 = np.clip(tx0, 0, nx - 1).astype(np.int64), np.clip(tx1, 0, nx - 1).astype(np.int64)
+    ty0, ty1 = np.clip(ty0, 0, ny - 1).astype(np.int64), np.clip(ty1, 0, ny - 1).astype(np.int64)
+    key = distance_keys(cam, mu, rot, h)
+    g = np.nonzero(seen)[0]
+    g = g[np.argsort(key[g], kind="stable")]               # emitted in key order ...
+    wx, wy = tx1[g] - tx0[g] + 1, ty1[g] - ty0[g] + 1
+    count = wx * wy
+    total = int(count.sum())
+    rep = np.repeat(np.arange(g.size), count)
+    local = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+    tile = (ty0[g][rep] + local // wx[rep]) * nx + tx0[g][rep] + local % wx[rep]
+    order = np.argsort(tile, kind="stable")                # ... so each tile stays in key order
+    tile = tile[order]
+    start = np.searchsorted(tile, np.arange(nx * ny + 1)).astype(np.uint32)
+    gl = g[rep[order]]
+    return TileLists(ts, nx, ny, start, gl.astype(np.uint32), key[gl].astype(np.float32))
