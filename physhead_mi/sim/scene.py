@@ -144,7 +144,9 @@ class CollisionConfig:
     every_iteration: bool = field(default=False, metadata=_p(
         "resolve contacts in every constraint sweep (default: in the final follow-the-leader pass, "
         "or the last sweep without it)"))
-    rounds: int = field(default=3, metadata=_p("contact / length rounds per particle in the follow-the-leader pass", 1, 16))
+    rounds: int = field(default=2, metadata=_p(
+        "contact rounds per particle in the follow-the-leader pass (each: SDF sample, projection onto the "
+        "segment-length sphere inside the contact plane)", 1, 16))
     linear_rounds: bool = field(default=False, metadata=_p(
         "rounds after the first reuse its SDF sample, linearised (≈20 % faster frame, more penetration in concave spots)"))
     colliders: list = field(default_factory=list)

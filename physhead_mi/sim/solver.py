@@ -284,7 +284,7 @@ class SolverStrandXPBD:
         arc = m.arc_length
         grid = None
         if colliders is not None and colliders.grid is not None and "collision" in self.config.terms:
-            flat = colliders.grid.values.reshape(-1)
+            flat = _step.grid_corners(colliders.grid.values)  # one packet load per SDF sample
             grid = flat.copy() if self.backend == "numpy" else self._column(flat)
         if self.backend == "numpy":
             return _step.Arrays(

@@ -43,8 +43,17 @@ class NumpyBackend:
     sin = staticmethod(np.sin)
 
     @staticmethod
+    def rsqrt(x):
+        return 1.0 / np.sqrt(x)
+
+    @staticmethod
     def gather(values, index):
         return values[index]
+
+    @staticmethod
+    def gather_packet(values, index, size: int) -> list:
+        """``size`` consecutive values from ``values[size·index]``: a list of ``size`` arrays."""
+        return list(values.reshape(-1, size)[index].T)
 
     @staticmethod
     def to_int(x):
@@ -75,12 +84,20 @@ class DrJitBackend:
         self.dr, self.mi = dr, mi
         self.select, self.maximum, self.minimum = dr.select, dr.maximum, dr.minimum
         self.sqrt, self.sin, self.floor, self.dot = dr.sqrt, dr.sin, dr.floor, dr.dot
+        # rsqrt: one approximate reciprocal square root + a Newton step on AVX-512 (relative
+        # error 1.3e-7), where sqrt then a division cost ≈5× more (both unpipelined)
+        self.rsqrt = dr.rsqrt
 
     def vec(self, x, y, z):
         return self.mi.Vector3f(x, y, z)
 
     def gather(self, values, index):
         return self.dr.gather(self.mi.Float, values, index)
+
+    def gather_packet(self, values, index, size: int) -> list:
+        """One packet load of ``size`` consecutive floats per lane (``JitFlag.PacketOps``)."""
+        out = self.dr.gather(self.mi.ArrayXf, values, index, shape=(size, self.dr.width(index)))
+        return [out[k] for k in range(size)]
 
     def to_int(self, x):
         return self.mi.UInt32(x)
@@ -111,6 +128,13 @@ UNROLL_LOOPS = 1
 
 def _norm(B, v):
     return B.sqrt(B.dot(v, v))
+
+
+def _norm_inv(B, v):
+    """(|v|, 1/max(|v|, 1e-12)) from one reciprocal square root (no sqrt, no division)."""
+    l2 = B.dot(v, v)
+    inv = B.rsqrt(B.maximum(l2, 1e-24))
+    return l2 * inv, inv
 
 
 def _rot(B, R, v):
@@ -172,9 +196,10 @@ class FrameConfig:
     lra: bool = True
     ftl: bool = True
     ftl_damping: float = 1.0
-    ftl_contact_rounds: int = 3
+    ftl_contact_rounds: int = 2
     contact_every_iteration: bool = False
     sdf_linear_rounds: bool = False
+    contact_on_sphere: bool = True  # FTL contacts projected onto the parent's length sphere
     bend_compliance: float = 1e-3
     shape_compliance: tuple = ()  # per column (inf = no attraction)
     damping_rate: float = 0.0
@@ -252,15 +277,17 @@ def _distance(B, p, i, j, rest, wi, wj, alpha, lam):
     if _is_const(wi, 0.0) and _is_const(wj, 0.0):
         return lam
     d = p[j] - p[i]
-    length = _norm(B, d)
+    length, inv = _norm_inv(B, d)
     c = length - rest
     wsum = wi + wj
+    # divisions by Python constants become multiplications (a vector division is unpipelined)
     if lam is None:  # compliance 0: plain PBD projection, no multiplier needed
-        dl = -c / wsum if isinstance(wsum, float) else B.select(wsum > 0, -c / B.maximum(wsum, 1e-30), 0.0)
+        dl = c * (-1.0 / wsum) if isinstance(wsum, float) else B.select(wsum > 0, -c / B.maximum(wsum, 1e-30), 0.0)
     else:
-        dl = (-c - alpha * lam) / (wsum + alpha)
+        denom = wsum + alpha
+        dl = (-c - alpha * lam) * (1.0 / denom) if isinstance(denom, float) else (-c - alpha * lam) / denom
         lam = lam + dl
-    n = d * (1.0 / B.maximum(length, 1e-12))
+    n = d * inv
     if not _is_const(wi, 0.0):
         p[i] = p[i] - n * (wi * dl)
     if not _is_const(wj, 0.0):
@@ -283,11 +310,11 @@ def _project_lra(B, cfg, arr, p):
         if _is_const(arr.w[j], 0.0) or _is_const(root_pinned, 1.0):
             continue
         d = p[j] - p[0]
-        length = _norm(B, d)
+        length, inv = _norm_inv(B, d)
         too_far = length > arr.arc[j]
         if not _is_const(root_pinned, 0.0):
             too_far = too_far & (root_pinned == 0)
-        p[j] = B.select(too_far, p[0] + d * (arr.arc[j] / B.maximum(length, 1e-12)), p[j])
+        p[j] = B.select(too_far, p[0] + d * (arr.arc[j] * inv), p[j])
 
 
 def _project_bending(B, cfg, arr, p, lam, h):
@@ -310,18 +337,53 @@ def _project_shape(B, cfg, arr, p, lam, Tc, h):
         p[j] = p[j] + dl * arr.w[j]
 
 
-def _push_out(B, q, normal, depth, hit, new_depth, new_normal):
-    """Move head-frame point q out by new_depth along new_normal where positive; track the contact."""
+def _on_sphere(B, q, n, depth, sphere):
+    """Closest point to q on the circle {|y − P| = L} ∩ {n·y = n·q + depth} (unit n).
+
+    The contact surface linearised at q (its tangent plane, moved out by ``depth``) meets the
+    sphere of the segment's length around the parent P: one projection resolves a planar
+    contact with the segment length exact, where push-out then rescale (the length undoing part
+    of the push) needed several rounds. Out of reach (the plane above the sphere): P + L·n.
+    """
+    P, L = sphere
+    u = q - P
+    un = B.dot(u, n)
+    h = B.minimum(un + depth, L)            # height of the plane above the parent, ≤ L
+    ut = u - n * un                          # tangential part of the segment
+    r2 = B.maximum(L * L - h * h, 0.0)
+    radius = r2 * B.rsqrt(B.maximum(r2, 1e-24))
+    return P + n * h + ut * (radius * B.rsqrt(B.maximum(B.dot(ut, ut), 1e-24)))
+
+
+def _push_out(B, q, normal, depth, hit, new_depth, new_normal, sphere=None):
+    """Move point q out by new_depth along new_normal where positive; track the contact.
+
+    With ``sphere = (parent, L)`` the point is moved onto that sphere instead (:func:`_on_sphere`).
+    """
     inside = new_depth > 0.0
-    q = B.select(inside, q + new_normal * new_depth, q)
+    moved = q + new_normal * new_depth if sphere is None else _on_sphere(B, q, new_normal, new_depth, sphere)
+    q = B.select(inside, moved, q)
     hit = inside if hit is None else (hit | inside)
     depth = B.select(inside, new_depth, depth)
     normal = B.select(inside, new_normal, normal)
     return q, normal, depth, hit
 
 
+def grid_corners(values: np.ndarray) -> np.ndarray:
+    """SDF nodes ``[nx, ny, nz]`` → per cell its 8 corners ``[nx·ny·nz, 8]`` (corner a·4 + b·2 + e
+    at node offset (a, b, e)), flat: one packet load per sample instead of 8 gathers. The last
+    layer of cells on each axis (never sampled: clamping keeps i < n − 1) repeats its nodes."""
+    v = np.asarray(values)
+    pad = np.pad(v, ((0, 1), (0, 1), (0, 1)), mode="edge")
+    nx, ny, nz = v.shape
+    corners = [pad[a:a + nx, b:b + ny, e:e + nz] for a in (0, 1) for b in (0, 1) for e in (0, 1)]
+    return np.stack(corners, axis=-1).reshape(-1)
+
+
 def _grid_sample(B, cfg, values, q):
-    """Trilinear SDF value and gradient at head-frame point q (clamped to the grid)."""
+    """Trilinear SDF value and gradient at head-frame point q (clamped to the grid).
+
+    ``values``: the packed corners of :func:`grid_corners`."""
     origin, spacing, shape = cfg.grid
     u = [B.minimum(B.maximum((q[a] - origin[a]) * (1.0 / spacing), 0.0), shape[a] - 1.000001) for a in range(3)]
     i0 = [B.floor(u[a]) for a in range(3)]
@@ -329,11 +391,8 @@ def _grid_sample(B, cfg, values, q):
     ii = [B.to_int(i0[a]) for a in range(3)]
     sy, sx = shape[2], shape[1] * shape[2]
     base = ii[0] * sx + ii[1] * sy + ii[2]
-    c = {}
-    for a in (0, 1):
-        for b in (0, 1):
-            for e in (0, 1):
-                c[a, b, e] = B.gather(values, base + (a * sx + b * sy + e))
+    corner = B.gather_packet(values, base, 8)
+    c = {(a, b, e): corner[4 * a + 2 * b + e] for a in (0, 1) for b in (0, 1) for e in (0, 1)}
     fx, fy, fz = f
     cx = {(b, e): c[0, b, e] * (1 - fx) + c[1, b, e] * fx for b in (0, 1) for e in (0, 1)}
     dx = {(b, e): c[1, b, e] - c[0, b, e] for b in (0, 1) for e in (0, 1)}
@@ -346,7 +405,7 @@ def _grid_sample(B, cfg, values, q):
     return dist, B.vec(gx, gy, gz)
 
 
-def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None):
+def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None, sphere=None):
     """Point ``x`` pushed out of every head collider (head frame); Coulomb friction if asked.
 
     ``x_prev`` is the particle's position at the start of the substep (friction acts on the
@@ -359,30 +418,29 @@ def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None):
     th = cfg.thickness
     for c, r in cfg.spheres:
         d = q - B.vec(*c)
-        dist = _norm(B, d)
-        q, normal, depth, hit = _push_out(B, q, normal, depth, hit, r + th - dist, d * (1.0 / B.maximum(dist, 1e-12)))
+        dist, inv = _norm_inv(B, d)
+        q, normal, depth, hit = _push_out(B, q, normal, depth, hit, r + th - dist, d * inv, sphere)
     for a, b, r in cfg.capsules:
         ab = tuple(float(bi - ai) for ai, bi in zip(a, b))  # Python floats: literals in the kernel
         ab2 = max(sum(c * c for c in ab), 1e-30)
         t = B.minimum(B.maximum(B.dot(q - B.vec(*a), B.vec(*ab)) * (1.0 / ab2), 0.0), 1.0)
         d = q - (B.vec(*a) + B.vec(*ab) * t)
-        dist = _norm(B, d)
-        q, normal, depth, hit = _push_out(B, q, normal, depth, hit, r + th - dist, d * (1.0 / B.maximum(dist, 1e-12)))
+        dist, inv = _norm_inv(B, d)
+        q, normal, depth, hit = _push_out(B, q, normal, depth, hit, r + th - dist, d * inv, sphere)
     if cfg.grid is not None:
         if lin:
             g = lin["g"]
             dist = lin["d"] + B.dot(g, q - lin["q"])
         else:
             dist, g = _grid_sample(B, cfg, arr.grid, q)
-            g = g * (1.0 / B.maximum(_norm(B, g), 1e-12))
+            g = g * _norm_inv(B, g)[1]
             if lin is not None:
                 lin.update(q=q, d=dist, g=g)
-        q, normal, depth, hit = _push_out(B, q, normal, depth, hit, th - dist, g)
+        q, normal, depth, hit = _push_out(B, q, normal, depth, hit, th - dist, g, sphere)
     if friction_pass and cfg.friction > 0.0:
         disp = q - to_head(B, Tp, x_prev)
         tang = disp - normal * B.dot(disp, normal)
-        tlen = _norm(B, tang)
-        scale = B.minimum(cfg.friction * depth / B.maximum(tlen, 1e-12), 1.0)
+        scale = B.minimum(cfg.friction * depth * _norm_inv(B, tang)[1], 1.0)
         q = B.select(hit, q - tang * scale, q)
     return to_world(B, Tc, q)
 
@@ -393,19 +451,23 @@ def _collide_body(B, cfg, x, x_prev, friction_pass):
     n = B.vec(*nrm)
     depth = cfg.thickness + offset - B.dot(x, n)
     inside = depth > 0.0
+    # a plane: push-out then the rescale converge in the rounds (a projection onto the length
+    # sphere here cost 6 % more kernel and changed no shipped-scene number)
     q = B.select(inside, x + n * depth, x)
     if friction_pass and mu > 0.0:
         disp = q - x_prev
         tang = disp - n * B.dot(disp, n)
-        scale = B.minimum(mu * depth / B.maximum(_norm(B, tang), 1e-12), 1.0)
+        scale = B.minimum(mu * depth * _norm_inv(B, tang)[1], 1.0)
         q = B.select(inside, q - tang * scale, q)
     return q
 
 
-def _contacts(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None):
+def _contacts(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None, sphere=None):
+    """Contacts of point x (world): head colliders, then the body plane; ``sphere = (parent, L)``
+    moves contacts onto the parent's length sphere (the follow-the-leader pass)."""
     if _has_head_colliders(cfg):
         cfg.trace_log.append("collision")
-        x = _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin)
+        x = _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin, sphere)
     if "body" in cfg.terms:
         cfg.trace_log.append("body")
         x = _collide_body(B, cfg, x, x_prev, friction_pass)
@@ -427,7 +489,9 @@ def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
     cfg.trace_log.append("ftl")
     contacts = _has_head_colliders(cfg) or "body" in cfg.terms
     if contacts and not _is_const(arr.w[0], 0.0):  # a free first particle (a strand not pinned)
-        new = _contacts(B, cfg, arr, p[0], xs[0], Tp, Tc, True)
+        new = p[0]
+        for r in range(cfg.ftl_contact_rounds):  # no parent: push-out rounds (curved surfaces)
+            new = _contacts(B, cfg, arr, new, xs[0], Tp, Tc, r == 0)
         p[0] = new if _is_const(arr.w[0], 1.0) else B.select(arr.w[0] == 0, p[0], new)
     for j in range(1, cfg.n):
         if _is_const(arr.w[j], 0.0):
@@ -435,15 +499,18 @@ def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
         L = arr.seg[j - 1]
         new = _rescale(B, p[j - 1], p[j], L)
         lin = {} if cfg.sdf_linear_rounds else None  # later rounds reuse the first SDF sample
+        sphere = None  # the parent's length sphere in the head frame (computed once per particle)
+        if cfg.contact_on_sphere and _has_head_colliders(cfg):
+            sphere = (to_head(B, Tc, p[j - 1]), L)
         for r in range(cfg.ftl_contact_rounds if contacts else 0):
             # contact, back onto the length sphere: penetration shrinks each round, length exact
-            new = _rescale(B, p[j - 1], _contacts(B, cfg, arr, new, xs[j], Tp, Tc, r == 0, lin), L)
+            new = _rescale(B, p[j - 1], _contacts(B, cfg, arr, new, xs[j], Tp, Tc, r == 0, lin, sphere), L)
         p[j] = new if _is_const(arr.w[j], 1.0) else B.select(arr.w[j] == 0, p[j], new)
 
 
 def _rescale(B, parent, x, L):
     d = x - parent
-    return parent + d * (L / B.maximum(_norm(B, d), 1e-12))
+    return parent + d * (L * _norm_inv(B, d)[1])
 
 
 # ---------------------------------------------------------------- the frame
@@ -528,8 +595,8 @@ def _velocities(B, cfg, arr, p, xs, corr, h) -> list:
         if corr[j + 1] is not None and not _is_const(arr.w[j], 0.0):
             v = v - corr[j + 1] * (cfg.ftl_damping * inv_h)
         if cfg.max_speed > 0.0:
-            speed = _norm(B, v)
-            v = B.select(speed > cfg.max_speed, v * (cfg.max_speed / B.maximum(speed, 1e-12)), v)
+            speed, inv = _norm_inv(B, v)
+            v = B.select(speed > cfg.max_speed, v * (cfg.max_speed * inv), v)
         out.append(v)
     return out
 
