@@ -103,11 +103,15 @@ def check(grad, ref, what):
     assert abs(grad - ref) <= 0.04 * abs(ref) + 2e-3, f"{what}: AD {grad:g} vs FD {ref:g}"
 
 
-@pytest.mark.parametrize("proxy", ["ellipsoidsmesh", "hull"])
+# hits from the BVH of either proxy (tile_size 0), or from the tile lists (mi.render's default)
+PATHS = [("ellipsoidsmesh", 0), ("hull", 0), ("auto", 4)]
+
+
+@pytest.mark.parametrize("proxy, tile_size", PATHS, ids=["bvh-ellipsoidsmesh", "bvh-hull", "tiles"])
 @pytest.mark.parametrize("key, i, eps, kind", CASES, ids=[c[3] for c in CASES])
-def test01_reverse_and_forward_match_central_fd(key, i, eps, kind, proxy):
+def test01_reverse_and_forward_match_central_fd(key, i, eps, kind, proxy, tile_size):
     scene = small_scene(proxy=proxy)
-    integrator = mi.load_dict({"type": "gaussian_splat"})
+    integrator = mi.load_dict({"type": "gaussian_splat", "tile_size": tile_size})
     w = weights()
     ref = fd(scene, integrator, key, i, eps, w)
     g_rev, all_rev = reverse(scene, integrator, key, i, w)

@@ -24,24 +24,37 @@ def quat_to_matrix_wxyz(q: np.ndarray) -> np.ndarray:
     ], axis=1)
 
 
-def peak_hits(g, o, d, extent=3.0):
-    """For one ray: (t_peak [M], alpha [M], index [M]) of the Gaussians it crosses."""
+def peak_hits(g, o, d, extent=3.0, footprint=None):
+    """For one ray: (t_peak [M], alpha [M], index [M]) of the Gaussians it crosses.
+
+    ``footprint``: per-Gaussian footprint s [N] (metres) of the pixel-footprint filter, or None:
+    σ′ = sqrt(σ² + s²) and opacity × sqrt(det Σ⊥ / det Σ′⊥) (the projected areas along d).
+    """
     mu = np.asarray(g.means, np.float64)
     s = np.asarray(g.scales, np.float64)
     rot = quat_to_matrix_wxyz(g.quats)
+    opacity = np.asarray(g.opacities, np.float64)
+    rd = np.einsum("nji,j->ni", rot, np.asarray(d, np.float64))
+    if footprint is not None:
+        sf = np.sqrt(s ** 2 + np.asarray(footprint, np.float64)[:, None] ** 2)
+        # det Σ⊥ = det Σ · dᵀΣ⁻¹d, so the ratio is Πσ/Πσ′ · |Rᵀd/σ| / |Rᵀd/σ′|
+        opacity = opacity * np.prod(s / sf, axis=1) * np.linalg.norm(rd / s, axis=1) / \
+            np.linalg.norm(rd / sf, axis=1)
+        s = sf
     ol = np.einsum("nji,nj->ni", rot, np.asarray(o, np.float64)[None] - mu) / s
-    dl = np.einsum("nji,j->ni", rot, np.asarray(d, np.float64)) / s
+    dl = rd / s
     t = -np.einsum("ni,ni->n", ol, dl) / np.einsum("ni,ni->n", dl, dl)
     p = ol + t[:, None] * dl
     m2 = np.einsum("ni,ni->n", p, p)
-    alpha = np.minimum(np.asarray(g.opacities, np.float64) * np.exp(-0.5 * m2), 0.99)
+    alpha = np.minimum(opacity * np.exp(-0.5 * m2), 0.99)
     keep = np.nonzero(m2 <= extent * extent)[0]
     return t[keep], alpha[keep], keep
 
 
-def composite_ray(g, o, d, *, extent=3.0, min_transmittance=1e-3, background=(0, 0, 0)):
-    """(rgb [3], alpha, depth, order) of one ray, float64."""
-    t, alpha, idx = peak_hits(g, o, d, extent)
+def composite_ray(g, o, d, *, extent=3.0, min_transmittance=1e-3, background=(0, 0, 0),
+                  footprint=None):
+    """(rgb [3], alpha, depth, order) of one ray, float64 (``footprint``: see :func:`peak_hits`)."""
+    t, alpha, idx = peak_hits(g, o, d, extent, footprint)
     order = np.argsort(t, kind="stable")
     colours = eval_sh_numpy(np.repeat(np.asarray(d, np.float64)[None], len(idx), 0),
                             np.asarray(g.sh, np.float64)[idx])

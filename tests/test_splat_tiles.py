@@ -1,0 +1,255 @@
+"""gaussian_splat's tile lists (the hit finder for pinhole sensors): exact silhouette boxes, keys
+that bound the peak distance, complete lists, and the traversal against the NumPy reference."""
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from physhead_mi.gaussians import tiles
+from physhead_mi.gaussians.quaternion import quat_to_matrix_numpy
+from test_splat import gset, integ, perspective, random_colours, random_quats, scene_of, thin_stack
+from test_splat_reference import composite_ray
+
+
+def sensor_of(origin=(0, 0, 0), target=(0, 0, 1), res=(40, 30), fov=40.0, **extra):
+    d = perspective(list(origin), list(target), fov=fov)
+    d["film"].update(width=res[0], height=res[1], **extra.pop("film", {}))
+    d.update(extra)
+    return mi.load_dict(d)
+
+
+def to_pixels(cam, d):
+    """NumPy reference of PinholeCamera's map: world directions [M, 3] → pixels [M, 2]."""
+    comp = np.asarray(d, np.float64) @ np.asarray(cam.rows).T
+    return comp[:, :2] / comp[:, 2:3]
+
+
+def random_ellipsoids(rng, n, centre_z=(0.5, 2.0), spread=0.3):
+    mu = np.stack([rng.uniform(-spread, spread, n), rng.uniform(-spread, spread, n),
+                   rng.uniform(*centre_z, n)], 1)
+    rot = quat_to_matrix_numpy(random_quats(rng, n))
+    h = 3 * np.exp(rng.uniform(np.log(1e-4), np.log(0.05), (n, 3)))
+    return mu, rot, h
+
+
+def surface_points(rng, mu, rot, h, m=4000):
+    x = rng.normal(size=(m, 3))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    return mu[:, None] + np.einsum("nij,nmj->nmi", rot, x[None] * h[:, None])  # [N, m, 3]
+
+
+def sensor_rays(sensor, pos):
+    """Rays of ``sensor`` through film positions ``pos`` [M, 2] in [0, 1]²."""
+    p = np.asarray(pos, np.float32)
+    ray, _ = sensor.sample_ray(0.0, 0.0, mi.Point2f(p[:, 0], p[:, 1]), mi.Point2f(0.5, 0.5))
+    o = np.stack([np.array(ray.o[k]) for k in range(3)], 1)
+    d = np.stack([np.array(ray.d[k]) for k in range(3)], 1)
+    return ray, o, d
+
+
+def trace_sensor(scene, integrator, pos):
+    """Primal sample() on the sensor's own rays, as render() runs it (tile lists on)."""
+    integrator._remember(scene, 0)
+    ray, o, d = sensor_rays(scene.sensors()[0], pos)
+
+    def run():
+        L, _, _, state = integrator.sample(dr.ADMode.Primal, scene, None, ray)
+        return np.array(L).T, np.array([np.array(a) for a in state])
+
+    rgb, state = integrator._sensor_rays(run)
+    return rgb, state, o, d
+
+
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("extra", [{}, {"principal_point_offset_x": 0.1,
+                                        "principal_point_offset_y": -0.05},
+                                   {"film": {"crop_offset_x": 7, "crop_offset_y": 3,
+                                             "crop_width": 20, "crop_height": 16}}],
+                         ids=["plain", "principal-point", "crop"])
+def test01_camera_map_matches_the_sensor(rng, extra):
+    """A ray of the sensor through film position p lands on pixel p·(crop size)."""
+    sensor = sensor_of(origin=(0.1, 0.2, -0.3), target=(0.3, -0.1, 1.0), **extra)
+    cam = tiles.pinhole_camera(sensor)
+    pos = rng.uniform(0, 1, (200, 2))
+    _, _, d = sensor_rays(sensor, pos)
+    size = np.array([cam.width, cam.height])
+    assert np.abs(to_pixels(cam, d) - pos * size).max() < 2e-3  # pixels (float32 rays)
+    assert np.allclose(cam.centre, [0.1, 0.2, -0.3], atol=1e-6)
+    assert tiles.pinhole_camera(mi.load_dict({"type": "orthographic"})) is None
+
+
+def test02_silhouette_boxes_are_exact(rng):
+    """Every projected surface point lies in its box, and the box is no larger than the
+    projected points reach (dense sampling of the surface: within 1 % of the box size)."""
+    cam = tiles.pinhole_camera(sensor_of(origin=(0.05, -0.02, 0), target=(0.1, 0, 1)))
+    mu, rot, h = random_ellipsoids(rng, 40)
+    x0, x1, y0, y1, state = tiles.silhouette_boxes(cam, mu, rot, h)
+    assert (state == 1).all()
+    pts = surface_points(rng, mu, rot, h, 20000)
+    px = to_pixels(cam, (pts - np.asarray(cam.centre)).reshape(-1, 3)).reshape(40, -1, 2)
+    lo, hi = px.min(1), px.max(1)
+    assert (lo[:, 0] >= x0).all() and (hi[:, 0] <= x1).all()
+    assert (lo[:, 1] >= y0).all() and (hi[:, 1] <= y1).all()
+    size = np.maximum(x1 - x0, y1 - y0)
+    tight = np.abs(np.stack([lo[:, 0] - x0, x1 - hi[:, 0], lo[:, 1] - y0, y1 - hi[:, 1]], 1))
+    assert (tight.max(1) <= 0.01 * size + 2 * tiles.BOX_SLACK).all()
+    # analytic: a sphere of radius r at distance z on the axis spans ±f·r/sqrt(z² − r²)
+    cam0 = tiles.pinhole_camera(sensor_of(res=(64, 64), fov=60))
+    r, z = 0.1, 0.8
+    b = tiles.silhouette_boxes(cam0, np.array([[0, 0, z]]), np.eye(3)[None], np.full((1, 3), r))
+    f = 32 / np.tan(np.radians(30))
+    width = b[1][0] - b[0][0] - 2 * tiles.BOX_SLACK
+    assert np.isclose(width, 2 * f * r / np.sqrt(z * z - r * r), rtol=1e-6)
+    # behind the camera: no box; around the camera plane: every tile
+    b = tiles.silhouette_boxes(cam0, np.array([[0, 0, -1.0], [0.3, 0, 0.0]]),
+                               np.stack([np.eye(3)] * 2), np.full((2, 3), 0.1))
+    assert list(b[4]) == [-1, 0]
+
+
+def test03_keys_bound_the_distance_to_every_point(rng):
+    cam = tiles.pinhole_camera(sensor_of())
+    mu, rot, h = random_ellipsoids(rng, 40)
+    key = tiles.distance_keys(cam, mu, rot, h)
+    inner = surface_points(rng, mu, rot, h, 5000) * 1.0
+    frac = rng.uniform(0, 1, (1, 5000, 1)) ** (1 / 3)  # interior points too
+    inner = mu[:, None] + (inner - mu[:, None]) * frac
+    dist = np.linalg.norm(inner - np.asarray(cam.centre), axis=2).min(1)
+    assert (dist >= key - 1e-12).all()
+    # attained: a sphere (its nearest point) and a disc facing the camera (its front face)
+    k = tiles.distance_keys(cam, np.array([[0, 0, 1.0], [0.0, 0, 2.0]]), np.stack([np.eye(3)] * 2),
+                            np.array([[0.1, 0.1, 0.1], [0.3, 0.2, 1e-4]]))
+    assert np.allclose(k, [0.9, 2.0 - 1e-4], atol=1e-12)
+
+
+def test04_every_crossing_ray_finds_its_gaussian_in_its_tile(rng):
+    """Rays through the ellipsoids' own surface points (edges included) are listed in the tile
+    their direction falls in (the float32 map of the integrator, via the same formula)."""
+    sensor = sensor_of(res=(48, 40))
+    cam = tiles.pinhole_camera(sensor)
+    mu, rot, h = random_ellipsoids(rng, 60, centre_z=(0.4, 3.0), spread=0.5)
+    for ts in (1, 4, 16):
+        tl = tiles.build_tile_lists(cam, mu, rot, h, ts)
+        pts = surface_points(rng, mu, rot, h, 300) * 0.999 + mu[:, None] * 0.001
+        d = (pts - np.asarray(cam.centre)).reshape(-1, 3)
+        px = to_pixels(cam, d.astype(np.float32).astype(np.float64))
+        tx = np.clip(np.floor((px[:, 0] + cam.margin) / ts), 0, tl.nx - 1).astype(int)
+        ty = np.clip(np.floor((px[:, 1] + cam.margin) / ts), 0, tl.ny - 1).astype(int)
+        inside = (px[:, 0] > -cam.margin) & (px[:, 0] < cam.width + cam.margin) & \
+            (px[:, 1] > -cam.margin) & (px[:, 1] < cam.height + cam.margin)
+        owner = np.repeat(np.arange(60), 300)
+        tile = ty * tl.nx + tx
+        for j in np.nonzero(inside)[0]:
+            lst = tl.gaussian[tl.start[tile[j]]:tl.start[tile[j] + 1]]
+            assert owner[j] in lst
+        assert inside.sum() > 1000  # not vacuous
+        # each list is sorted by key and holds a Gaussian at most once
+        for t in range(tl.nx * tl.ny):
+            seg = tl.gaussian[tl.start[t]:tl.start[t + 1]]
+            assert len(set(seg.tolist())) == len(seg)
+            assert (np.diff(tl.key[tl.start[t]:tl.start[t + 1]]) >= 0).all()
+
+
+@pytest.mark.parametrize("k_buf", [1, 2, 8])
+def test05_tile_traversal_matches_numpy_reference(rng, k_buf):
+    """Overlapping Gaussians of very different sizes seen from a pinhole sensor: through the
+    tile lists every ray composites exactly the reference's hits in peak order, whatever the
+    buffer size (small buffers restart passes instead of compositing out of order)."""
+    n = 14
+    means = np.stack([rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n),
+                      rng.uniform(0.7, 1.3, n)], axis=1)
+    scales = np.exp(rng.uniform(np.log(0.004), np.log(0.12), (n, 3)))
+    g = gset(means, scales, random_quats(rng, n), rng.uniform(0.2, 0.9, n),
+             random_colours(rng, n, 4))
+    sc = scene_of(g, sensor=perspective([0, 0, 0], [0, 0, 1], res=24, fov=6))
+    i = integ(buffer_size=k_buf, min_transmittance=0.0, tile_size=4)
+    pos = rng.uniform(0.1, 0.9, (64, 2))
+    rgb, state, o, d = trace_sensor(sc, i, pos)
+    assert i.last_tiles is not None and i.last_tiles.pairs > 0  # the tile path ran
+    ref = [composite_ray(g, oo, dd, min_transmittance=0.0) for oo, dd in zip(o, d)]
+    assert min(len(r[3]) for r in ref) >= 4  # every ray crosses several Gaussians
+    assert np.abs(rgb - np.array([r[0] for r in ref])).max() < 1e-4
+    assert np.abs(state[3] - np.array([r[1] for r in ref])).max() < 1e-4
+    restarts = np.array(i.last_overflows)
+    if k_buf == 1:
+        assert restarts.sum() > 0  # the restarts really were exercised
+
+
+def test06_equal_peaks_are_composited_once_each_in_index_order():
+    """Two copies of a Gaussian (different colours): equal float32 peaks on every ray. With a
+    one-slot buffer each pass drops one of them; both must be composited, once, index first."""
+    g = gset([[0, 0, 1.0]] * 3, [[0.02, 0.02, 0.02]] * 3, opacities=[0.5, 0.5, 0.5],
+             sh=np.array([[[1.0, 0, 0]], [[0, 1.0, 0]], [[0, 0, 1.0]]]) / 0.28209479)
+    sc = scene_of(g, sensor=perspective([0, 0, 0], [0, 0, 1], res=8, fov=4))
+    pos = np.array([[0.5, 0.5], [0.4, 0.55], [0.6, 0.3]])
+    rgb, state, o, d = trace_sensor(sc, integ(buffer_size=1, min_transmittance=0.0), pos)
+    ref = np.array([composite_ray(g, oo, dd, min_transmittance=0.0)[0] for oo, dd in zip(o, d)])
+    assert np.abs(rgb - ref).max() < 1e-5
+    # colours 0.5 + c: the first copy (red) in front, then green, then blue
+    a = np.array([composite_ray(g, oo, dd)[1] for oo, dd in zip(o, d)])
+    assert np.allclose(state[3], a, atol=1e-6) and (a > 0.5).all()
+
+
+@pytest.mark.parametrize("distance", [0.3, 1.0, 5.0])
+def test07_thin_tilted_stacks_are_complete_through_tiles(rng, distance):
+    """The completeness stacks of test_splat (1e-5..1e-2 m thick, tilts to 1.2 rad) seen through
+    a pinhole sensor: every Gaussian once, in peak order."""
+    out, refs = [], []
+    for thick in (1e-5, 1e-4, 1e-3, 1e-2):
+        g, n, long = thin_stack(rng, distance, thick)
+        fov = np.degrees(2 * np.arctan(0.2 * long / distance))
+        sc = scene_of(g, sensor=perspective([0, 0, 0], [0, 0, 1], res=16, fov=fov))
+        rgb, _, o, d = trace_sensor(sc, integ(min_transmittance=0.0), rng.uniform(0, 1, (24, 2)))
+        ref = [composite_ray(g, oo, dd, min_transmittance=0.0) for oo, dd in zip(o, d)]
+        assert all(len(r[3]) == n for r in ref)
+        out.append(rgb), refs.append(np.array([r[0] for r in ref]))
+    assert np.abs(np.concatenate(out) - np.concatenate(refs)).max() < 2e-4
+
+
+def needles(rng, n, thin=3e-4, centre=(0, 0, 0.5), spread=0.03):
+    t = rng.normal(size=(n, 3))
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    x = np.array([1.0, 0, 0])
+    ax = np.cross(x, t)
+    ang = np.arctan2(np.linalg.norm(ax, axis=1), t @ x)
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    quats = np.concatenate([np.cos(ang / 2)[:, None], np.sin(ang / 2)[:, None] * ax], 1)
+    means = rng.uniform(-spread, spread, (n, 3)) + centre
+    return gset(means, np.tile([0.01, thin, thin], (n, 1)), quats, np.full(n, 0.8),
+                0.4 / 0.28209479 + 0.3 * random_colours(rng, n))
+
+
+def test08_footprint_filter_through_tiles_matches_the_filtered_reference(rng):
+    """Thin needles with the footprint filter: σ′ = sqrt(σ² + s²), s = scale · pixel angle ·
+    distance, opacity × projected-area ratio (reference written from those definitions)."""
+    g = needles(rng, 80)
+    res, fov, scale = 24, 10.0, 0.5
+    sc = scene_of(g, perspective([0, 0, 0], [0, 0, 1], res=res, fov=fov), footprint_filter=True,
+                  footprint_scale=scale)
+    s = scale * 2 * np.tan(np.radians(fov) / 2) / res * np.linalg.norm(g.means, axis=1)
+    assert (s > 3 * g.scales[:, 1]).all()  # the filter really widens the needles
+    rgb, state, o, d = trace_sensor(sc, integ(min_transmittance=0.0, buffer_size=4),
+                                    rng.uniform(0.2, 0.8, (400, 2)))
+    ref = [composite_ray(g, oo, dd, min_transmittance=0.0, footprint=s) for oo, dd in zip(o, d)]
+    ref_a = np.array([r[1] for r in ref])
+    assert (ref_a > 0.05).mean() > 0.3  # not vacuous
+    assert np.abs(state[3] - ref_a).max() < 2e-4
+    assert np.abs(rgb - np.array([r[0] for r in ref])).max() < 2e-4
+
+
+@pytest.mark.parametrize("filtered", [False, True])
+def test09_render_through_tiles_equals_the_bvh_path(rng, filtered):
+    """mi.render with tile lists and with the hull proxy's BVH (tile_size 0), same rays: the same
+    image on (nearly) every pixel, AOVs included. (The BVH path loses a hit on ~1e-4 of the rays
+    of dense scenes: two hull faces within its continuation step of a few ulps; measured 28 of
+    200 000 rays here. The tile path has no such step, see test05/test08.)"""
+    sc = scene_of(needles(rng, 120), perspective([0, 0, 0], [0, 0, 1], res=24, fov=10),
+                  proxy="hull", footprint_filter=filtered)
+    imgs = {}
+    for ts in (0, 4):
+        i = integ(tile_size=ts, aovs=True)
+        imgs[ts] = np.array(mi.render(sc, integrator=i, spp=2, seed=5))
+        assert (i.last_tiles is not None) == (ts > 0)
+    assert imgs[0][..., 3].mean() > 0.05  # alpha: the needles are seen
+    same = np.abs(imgs[4] - imgs[0]).max(axis=2) < 2e-5
+    assert same.mean() >= 0.99
