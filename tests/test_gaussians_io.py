@@ -191,7 +191,14 @@ def test11_moving_data_moves_the_hits(rng):
     g.means[:] = 0
     g.scales[:] = 0.01
     scene = mi.load_dict({"type": "scene", "g": make_gaussian_shape("g", g)})
+    shape = scene.shapes()[0]
     ray = mi.Ray3f(mi.Point3f(0.5, 0, -1), mi.Vector3f(0, 0, 1))
+    ray0 = mi.Ray3f(mi.Point3f(0.0, 0, -1), mi.Vector3f(0, 0, 1))
+    # a placeholder until a BVH traversal needs the hulls (what gaussian_splat's BVH path asks)
+    assert not shape.hulls_built and not bool(scene.ray_intersect_preliminary(ray0).is_valid()[0])
+    assert shape.ensure_hulls() and not shape.ensure_hulls()
+    scene.parameters_changed([])
+    assert bool(scene.ray_intersect_preliminary(ray0).is_valid()[0])
     assert not bool(scene.ray_intersect_preliminary(ray).is_valid()[0])
     params = mi.traverse(scene)
     d = np.array(params["g.data"])

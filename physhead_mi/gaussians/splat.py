@@ -185,6 +185,8 @@ def _shape_arrays(v: ShapeView, sensor, k_max: int, cull_origin=None, proxies=Tr
     sh += [dr.zeros(mi.Float, n) for _ in range(3 * (k_max - k))]
     if proxies and v.two_sided and v.shape.ensure_cull_origin(cull_origin):
         v.shape._hulls_changed = True
+    if proxies and v.two_sided and v.shape.ensure_hulls():  # first BVH traversal: build them
+        v.shape._hulls_changed = True
     if v.two_sided:
         sd = [dr.detach(c) for c in s]
         if fp is not None:

@@ -46,10 +46,11 @@ Gaussians (:monosp:`gaussians`)
      (Default: true)
  * - proxy
    - |string|
-   - Hit proxy: ``ellipsoidsmesh`` (Mitsuba's, 20 entry-only triangles per Gaussian; the shape
-     then *is* an ``ellipsoidsmesh``), ``hull`` (ours, 20 two-sided triangles, widened for the
-     footprint filter), ``auto`` (``hull`` with the filter, else ``ellipsoidsmesh``).
-     (Default: auto)
+   - Hit proxy for rays that the tile lists of ``gaussian_splat`` do not serve (arbitrary rays,
+     non-pinhole sensors, scenes with other shapes): ``hull`` (ours, 20 two-sided triangles per
+     Gaussian, widened for the footprint filter, **built only when such a ray first needs it**),
+     ``ellipsoidsmesh`` (Mitsuba's, 20 entry-only triangles per Gaussian, built at load; the shape
+     then *is* an ``ellipsoidsmesh``), ``auto`` (= ``hull``). (Default: auto)
 
 ``mi.traverse`` names the parameters ``<id>.data``, ``<id>.opacities`` and ``<id>.sh_coeffs``
 like Mitsuba's ``ellipsoids``, whichever the proxy. Both proxies are triangle meshes of one
@@ -130,8 +131,9 @@ class GaussianShape(mi.Mesh):
 
     def __init__(self, props, cfg: dict, g: GaussianSet):
         n = g.count
-        super().__init__(props.id() or PLUGIN_NAME, n * proxy.VERTS_PER_GAUSSIAN,
-                         n * proxy.FACES_PER_GAUSSIAN, props)
+        # a placeholder mesh (one degenerate triangle) until a BVH traversal needs the hulls:
+        # renders through tile lists never do, and load / parameter updates then cost no BVH
+        super().__init__(props.id() or PLUGIN_NAME, 3, 1, props)
         self.count = n
         self.sh_degree = sh_degree_from_count(g.sh.shape[1])
         self.extent = cfg["extent"]
@@ -145,10 +147,29 @@ class GaussianShape(mi.Mesh):
         self.proxy_footprint = dr.zeros(mi.Float, n) if self.footprint_filter else None
         self.camera_cull = cfg["camera_cull"]
         self.cull_origin = None  # tuple (metres) the current hulls are culled for, or None
-        self._rebuild_hulls()
+        self.hulls_built = False
+        self._placeholder()
+
+    def _placeholder(self):
+        centre = [float(v) for v in np.asarray(self.data.numpy()[:3], np.float64)]
+        params = mi.traverse(self)
+        params["vertex_positions"] = mi.Float(centre * 3)
+        params["faces"] = mi.UInt32([0, 1, 2])
+        params.update()
 
     # ---------------------------------------------------------------- proxy
+    def ensure_hulls(self) -> bool:
+        """Build the hull mesh if it is still the placeholder. Returns True when it was built
+        (the caller must then rebuild the scene's BVH)."""
+        if self.hulls_built:
+            return False
+        self.hulls_built = True
+        self._rebuild_hulls()
+        return True
+
     def _rebuild_hulls(self):
+        if not self.hulls_built:
+            return  # nothing traverses the hulls yet: they are built when first needed
         vertices, faces = proxy.hull_buffers(self.data, self.extent, self.proxy_footprint,
                                              self.cull_origin)
         params = mi.traverse(self)
@@ -163,6 +184,12 @@ class GaussianShape(mi.Mesh):
         """
         needed = dr.detach(needed)
         if self.proxy_footprint is not None and not bool(dr.any(needed > self.proxy_footprint)):
+            return False
+        if not self.hulls_built:  # remembered for when the hulls are built
+            current = self.proxy_footprint if self.proxy_footprint is not None else \
+                dr.zeros(mi.Float, self.count)
+            self.proxy_footprint = dr.maximum(current, needed * FOOTPRINT_GROWTH)
+            dr.eval(self.proxy_footprint)
             return False
         current = dr.zeros(mi.Float, self.count) if self.proxy_footprint is None else \
             self.proxy_footprint
@@ -183,7 +210,7 @@ class GaussianShape(mi.Mesh):
             return False
         self.cull_origin = origin
         self._rebuild_hulls()
-        return True
+        return self.hulls_built
 
     def gaussian_set(self) -> GaussianSet:
         """The current parameters as a NumPy :class:`GaussianSet` (w-first quaternions)."""
@@ -218,10 +245,10 @@ class GaussianShape(mi.Mesh):
 
 
 def resolve_proxy(cfg: dict) -> str:
-    """``auto``: Mitsuba's ``ellipsoidsmesh`` (entry faces only: half the loop iterations of
-    ``hull``), or our own ``hull`` mesh when the footprint filter must widen the hulls."""
+    """``auto``: our ``hull`` mesh, built only when a BVH traversal needs it (renders through
+    pinhole sensors use tile lists: no proxy at all), widened for the footprint filter."""
     if cfg["proxy"] == "auto":
-        return "hull" if cfg["footprint_filter"] else "ellipsoidsmesh"
+        return "hull"
     if cfg["proxy"] == "ellipsoidsmesh" and cfg["footprint_filter"]:
         raise PluginParameterError(f"{PLUGIN_NAME}: proxy='ellipsoidsmesh' cannot widen its hulls "
                                    f"for footprint_filter=true; use proxy='hull' or 'auto'")
