@@ -1,0 +1,105 @@
+"""Benchmark peers of the strand simulator against the NumPy float64 step they port.
+
+Optional: skipped unless the peer's package (``bench`` extra) is installed. The Numba port is
+float64, so it must agree with the NumPy float64 backend to rounding after several frames of
+the full effect set — contacts, friction, wind turbulence and the head's motion included.
+The first run compiles the Numba frame (≈12 s; cached in ``__pycache__`` afterwards).
+"""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from physhead_mi.sim.colliders import Colliders, bake_sdf, signed_distance  # noqa: E402
+from physhead_mi.sim.head import head_motion, sphere_head  # noqa: E402
+from physhead_mi.sim.model import Control, build_model  # noqa: E402
+from physhead_mi.sim.peers.numba_step import NumbaFrame  # noqa: E402
+from physhead_mi.sim.run import wind_velocity  # noqa: E402
+from physhead_mi.sim.scene import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig,  # noqa: E402
+                                   DragConfig, GravityConfig, MotionConfig, ShapeConfig, SolverConfig,
+                                   StretchConfig, WindConfig)
+from physhead_mi.sim.solver import SolverStrandXPBD  # noqa: E402
+
+# float64 against float64: the two differ in the order of a few roundings only (measured
+# 3e-15 m and 6e-13 m/s after 6 frames); bounds far below any physical effect, far above that
+POS_TOL, VEL_TOL = 1e-10, 1e-8
+
+
+def _full_effects(stretch=None):
+    return {"gravity": GravityConfig(), "stretch": stretch or StretchConfig(), "bending": BendingConfig(),
+            "shape": ShapeConfig(), "damping": DampingConfig(), "drag": DragConfig(),
+            "wind": WindConfig(speed=4.0), "collision": CollisionConfig(friction=0.3),
+            "body": BodyConfig(point=(0.0, -0.12, 0.0))}
+
+
+def _draped_strands(m=48, n=12, radius=0.09, length=0.16, seed=3):
+    """Strands rooted on the upper half of a sphere, lying on it and hanging (they touch it)."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(m, 3))
+    d[:, 1] = np.abs(d[:, 1]) + 0.3
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    out = np.zeros((m, n, 3))
+    for i in range(m):
+        p, t = d[i] * (radius + 0.002), np.cross(d[i], [0.0, 0.0, 1.0]) + [0.0, -0.5, 0.0]
+        for j in range(n):
+            out[i, j] = p
+            p = p + t / np.linalg.norm(t) * (length / (n - 1))
+    return out
+
+
+def _shake_control(wind=WindConfig(speed=4.0)):
+    motion = head_motion(MotionConfig(type="shake", amplitude=40, frequency=1.5))
+
+    def control(f, dt=1 / 24):
+        (R0, t0), (R1, t1) = motion(f * dt), motion((f + 1) * dt)
+        return Control(R0, t0, R1, t1, wind_velocity(wind, f * dt), wind_velocity(wind, (f + 1) * dt), f * dt)
+
+    return control
+
+
+def _compare(model, effects, colliders, frames=6, solver_cfg=SolverConfig(substeps=4, iterations=4)):
+    ref = SolverStrandXPBD(model, effects, solver_cfg, colliders, backend="numpy")
+    peer = NumbaFrame(ref, colliders)
+    control = _shake_control()
+    st, spare = ref.state(), ref.state()
+    x, v = peer.state()
+    worst_x = worst_v = 0.0
+    for f in range(frames):
+        st, spare = ref.step(st, spare, control(f), 1 / 24), st
+        x, v = peer.step(x, v, control(f), 1 / 24)
+        worst_x = max(worst_x, np.abs(x - st.positions()).max())
+        worst_v = max(worst_v, np.abs(v - st.velocities()).max())
+    return st.positions(), worst_x, worst_v
+
+
+@pytest.fixture(scope="module")
+def sphere_sdf():
+    head = sphere_head(radius=0.09, subdivisions=3)
+    return bake_sdf(head.v_template, head.f, resolution=40, margin=0.05)
+
+
+def test01_numba_full_frame_matches_numpy_float64(sphere_sdf):
+    model = build_model(_draped_strands())
+    col = Colliders(grid=sphere_sdf)
+    x, worst_x, worst_v = _compare(model, _full_effects(), col)
+    assert worst_x <= POS_TOL and worst_v <= VEL_TOL
+    # not vacuous: the hair moved, and it is in contact with the head (contacts were exercised)
+    assert np.abs(x - model.rest).max() > 0.02
+    d = signed_distance(col, x[:, 1:].reshape(-1, 3))
+    assert (d < 2e-3).sum() > 20
+
+
+def test02_numba_without_ftl_and_analytic_colliders_matches_numpy():
+    """Contacts in the last sweep (no follow-the-leader pass), LRA, stretch compliance > 0,
+    sphere and capsule colliders, both ends of some strands pinned."""
+    strands = _draped_strands(m=24, n=10)
+    pinned = np.zeros(strands.shape[:2], bool)
+    pinned[:, 0] = True
+    pinned[::3, -1] = True  # a mixed column: every third strand pinned at its tip too
+    model = build_model(strands, pinned=pinned)
+    col = Colliders(spheres=[(np.zeros(3), 0.09)], capsules=[(np.array([0.0, -0.05, 0.0]), np.array([0.0, -0.2, 0.0]), 0.05)])
+    effects = _full_effects(StretchConfig(compliance=1e-7, ftl=False))
+    x, worst_x, worst_v = _compare(model, effects, col)
+    assert worst_x <= POS_TOL and worst_v <= VEL_TOL
+    assert np.abs(x - model.rest).max() > 0.01
