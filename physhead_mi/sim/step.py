@@ -47,6 +47,10 @@ class NumpyBackend:
         return 1.0 / np.sqrt(x)
 
     @staticmethod
+    def fma(a, b, c):
+        return a * b + c
+
+    @staticmethod
     def gather(values, index):
         return values[index]
 
@@ -87,6 +91,9 @@ class DrJitBackend:
         # rsqrt: one approximate reciprocal square root + a Newton step on AVX-512 (relative
         # error 1.3e-7), where sqrt then a division cost ≈5× more (both unpipelined)
         self.rsqrt = dr.rsqrt
+        # explicit fused multiply-adds: Dr.Jit's LLVM IR carries no contraction flags, so a·b + c
+        # stays two instructions (and two roundings) unless written as one
+        self.fma = dr.fma
 
     def vec(self, x, y, z):
         return self.mi.Vector3f(x, y, z)
@@ -138,11 +145,11 @@ def _norm_inv(B, v):
 
 
 def _rot(B, R, v):
-    return B.vec(*(R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2] for i in range(3)))
+    return B.vec(*(B.fma(R[i][2], v[2], B.fma(R[i][1], v[1], R[i][0] * v[0])) for i in range(3)))
 
 
 def _rot_t(B, R, v):
-    return B.vec(*(R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2] for i in range(3)))
+    return B.vec(*(B.fma(R[2][i], v[2], B.fma(R[1][i], v[1], R[0][i] * v[0])) for i in range(3)))
 
 
 def to_world(B, T, q):
@@ -394,14 +401,16 @@ def _grid_sample(B, cfg, values, q):
     corner = B.gather_packet(values, base, 8)
     c = {(a, b, e): corner[4 * a + 2 * b + e] for a in (0, 1) for b in (0, 1) for e in (0, 1)}
     fx, fy, fz = f
-    cx = {(b, e): c[0, b, e] * (1 - fx) + c[1, b, e] * fx for b in (0, 1) for e in (0, 1)}
+    # lerp(a, b, t) = a + t·(b − a): one FMA, and the differences are the gradient's terms
     dx = {(b, e): c[1, b, e] - c[0, b, e] for b in (0, 1) for e in (0, 1)}
-    cxy = [cx[0, e] * (1 - fy) + cx[1, e] * fy for e in (0, 1)]
-    dist = cxy[0] * (1 - fz) + cxy[1] * fz
+    cx = {(b, e): B.fma(fx, dx[b, e], c[0, b, e]) for b in (0, 1) for e in (0, 1)}
+    dy = [cx[1, e] - cx[0, e] for e in (0, 1)]
+    cxy = [B.fma(fy, dy[e], cx[0, e]) for e in (0, 1)]
     gz = cxy[1] - cxy[0]
-    gy = (cx[1, 0] - cx[0, 0]) * (1 - fz) + (cx[1, 1] - cx[0, 1]) * fz
-    gxe = [dx[0, e] * (1 - fy) + dx[1, e] * fy for e in (0, 1)]
-    gx = gxe[0] * (1 - fz) + gxe[1] * fz
+    dist = B.fma(fz, gz, cxy[0])
+    gy = B.fma(fz, dy[1] - dy[0], dy[0])
+    gxe = [B.fma(fy, dx[1, e] - dx[0, e], dx[0, e]) for e in (0, 1)]
+    gx = B.fma(fz, gxe[1] - gxe[0], gxe[0])
     return dist, B.vec(gx, gy, gz)
 
 

@@ -96,15 +96,15 @@ def _grid_sample(grid, gi, gf, q0, q1, q2):
     c010, c011 = grid[a, b + 1, e], grid[a, b + 1, e + 1]
     c100, c101 = grid[a + 1, b, e], grid[a + 1, b, e + 1]
     c110, c111 = grid[a + 1, b + 1, e], grid[a + 1, b + 1, e + 1]
-    cx00, cx01 = c000 * (1 - fx) + c100 * fx, c001 * (1 - fx) + c101 * fx
-    cx10, cx11 = c010 * (1 - fx) + c110 * fx, c011 * (1 - fx) + c111 * fx
-    cxy0, cxy1 = cx00 * (1 - fy) + cx10 * fy, cx01 * (1 - fy) + cx11 * fy
-    dist = cxy0 * (1 - fz) + cxy1 * fz
+    dx00, dx01, dx10, dx11 = c100 - c000, c101 - c001, c110 - c010, c111 - c011
+    cx00, cx01, cx10, cx11 = c000 + fx * dx00, c001 + fx * dx01, c010 + fx * dx10, c011 + fx * dx11
+    dy0, dy1 = cx10 - cx00, cx11 - cx01
+    cxy0, cxy1 = cx00 + fy * dy0, cx01 + fy * dy1
     gz = cxy1 - cxy0
-    gy = (cx10 - cx00) * (1 - fz) + (cx11 - cx01) * fz
-    gx0 = (c100 - c000) * (1 - fy) + (c110 - c010) * fy
-    gx1 = (c101 - c001) * (1 - fy) + (c111 - c011) * fy
-    gx = gx0 * (1 - fz) + gx1 * fz
+    dist = cxy0 + fz * gz
+    gy = dy0 + fz * (dy1 - dy0)
+    gx0, gx1 = dx00 + fy * (dx10 - dx00), dx01 + fy * (dx11 - dx01)
+    gx = gx0 + fz * (gx1 - gx0)
     return dist, gx, gy, gz
 
 
