@@ -90,6 +90,7 @@ class SplatLoopState:
     n_iter: mi.UInt32 = None
     n_overflow: mi.UInt32 = None
     n_hits: mi.UInt32 = None    # tile lists: hits composited (what max_hits bounds there)
+    n_comp: mi.UInt32 = None    # hits that changed the result (T above the threshold): recorded
     active: mi.Bool = None
 
     DRJIT_STRUCT = {"t_off": mi.Float, "cur": mi.UInt32, "end": mi.UInt32, "prev_g": mi.UInt32, "T": mi.Float, "acc": list,
@@ -97,7 +98,20 @@ class SplatLoopState:
                     "slot_i": list, "t_last": mi.Float, "g_last": mi.UInt32,
                     "t_drop": mi.Float, "g_drop": mi.UInt32, "i_min": mi.UInt32,
                     "n_iter": mi.UInt32, "n_overflow": mi.UInt32,
-                    "n_hits": mi.UInt32, "active": mi.Bool}
+                    "n_hits": mi.UInt32, "n_comp": mi.UInt32, "active": mi.Bool}
+
+
+@dataclass
+class ReplayState:
+    """The replay loop (one lane per ray) over the hits its primal pass recorded."""
+
+    k: mi.UInt32 = None
+    T: mi.Float = None
+    acc: list = None            # remaining radiance per channel
+    dacc: list = None           # forward-mode tangents
+    active: mi.Bool = None
+
+    DRJIT_STRUCT = {"k": mi.UInt32, "T": mi.Float, "acc": list, "dacc": list, "active": mi.Bool}
 
 
 INF = float("inf")
@@ -133,6 +147,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         self.last_tiles = None    # the TileLists of the last render through tile lists
         self.last_overflows = None
         self.last_iterations = None
+        self._record = None       # set while a primal pass records hits for the replay
 
     # ------------------------------------------------------- render entry
     def _remember(self, scene, sensor):
@@ -200,10 +215,23 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         return vals
 
     # ------------------------------------------------------------ composite
-    def _composite(self, st, pack, o, d, t_slot, g, a_slot, mask, mode, lo_sum, n_shapes):
-        """Composite one pending hit into ``st`` where ``mask``; replay modes add to ``lo_sum``."""
+    def _composite(self, st, pack, o, d, t_slot, g, a_slot, mask, mode, lo_sum, n_shapes,
+                   replay=False):
+        """Composite one pending hit into ``st`` where ``mask``; replay modes add to ``lo_sum``.
+
+        While ``self._record`` holds ``(offsets, count, buf_g, buf_t)`` (a primal pass before a
+        replay), every hit that changes the result is written to its ray's slice of the
+        buffers, in compositing order; ``replay=True``: a recorded hit (composited as it is).
+        """
         primal = mode == dr.ADMode.Primal
-        mask = mask & (st.T >= self.min_transmittance)
+        if not replay:
+            mask = mask & (st.T >= self.min_transmittance)
+            if self._record is not None:
+                offsets, count, buf_g, buf_t = self._record
+                put = mask & (st.n_comp < count)
+                dr.scatter(buf_g, g, offsets + st.n_comp, put)
+                dr.scatter(buf_t, t_slot, offsets + st.n_comp, put)
+            st.n_comp += dr.select(mask, 1, 0)
         with dr.resume_grad(when=not primal):
             if primal:
                 alpha, t = a_slot, t_slot
@@ -372,10 +400,10 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             e2 = dr.select(g >= off, extent * extent, e2)
         return e2
 
-    def _trace(self, scene, pack, shapes, ray, mode, acc0, dvec, active, tl=None):
-        """The traversal: candidates from the BVH of the hit proxies, or (``tl``) from the ray's
-        tile list; both feed the same sorted buffer."""
-        primal = mode == dr.ADMode.Primal
+    def _trace(self, scene, pack, shapes, ray, active, tl=None):
+        """The primal traversal: candidates from the BVH of the hit proxies, or (``tl``) from
+        the ray's tile list; both feed the same sorted buffer."""
+        mode = dr.ADMode.Primal
         k_buf = self.buffer_size
         n_shapes = len(shapes)
         n_ch = 5 + (n_shapes if (n_shapes > 1 or self.use_aovs) else 0)
@@ -389,25 +417,18 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             active &= cur < end
         st = SplatLoopState(
             t_off=mi.Float(0.0), cur=cur, end=end, prev_g=mi.UInt32(0xFFFFFFFF), T=mi.Float(1.0),
-            acc=[mi.Float(a) for a in acc0],
-            dacc=[mi.Float(0.0) for _ in range(n_ch)] if mode == dr.ADMode.Forward else [],
+            acc=[mi.Float(0.0) for _ in range(n_ch)], dacc=[],
             slot_t=[mi.Float(INF) for _ in range(k_buf)],
             slot_g=[mi.UInt32(0) for _ in range(k_buf)],
             slot_a=[mi.Float(0.0) for _ in range(k_buf)],
             slot_i=[mi.UInt32(0) for _ in range(k_buf)] if tl is not None else [],
             t_last=mi.Float(-INF), g_last=mi.UInt32(0), t_drop=mi.Float(INF),
             g_drop=mi.UInt32(0), i_min=mi.UInt32(NONE),
-            n_iter=mi.UInt32(0), n_overflow=mi.UInt32(0), n_hits=mi.UInt32(0), active=active)
+            n_iter=mi.UInt32(0), n_overflow=mi.UInt32(0), n_hits=mi.UInt32(0),
+            n_comp=mi.UInt32(0), active=active)
 
         def cond(st):
             return st.active
-
-        def emit(st, lo_sum):
-            if not primal:  # replay: push gradients of this iteration
-                with dr.resume_grad():
-                    res = self._emit(mode, lo_sum, dvec)
-                if res is not None:
-                    st.dacc = [a + r_ for a, r_ in zip(st.dacc, res)]
 
         def body_tiles(st):
             lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
@@ -440,7 +461,6 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             st.cur = dr.select(restart, st.i_min, st.cur)
             st.t_drop = dr.select(restart, INF, st.t_drop)
             st.i_min = dr.select(restart, NONE, st.i_min)
-            emit(st, lo_sum)
             st.n_iter += 1
             st.active = st.active & ~(idle & ~restart) & (st.T >= self.min_transmittance) & \
                 (st.n_hits < self.max_hits)
@@ -464,7 +484,6 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             self._insert(st, pack, o, d, t_hit, t_peak, g, alpha, accept, mode, lo_sum, n_shapes)
             # ----------------------------- other shapes are opaque occluders
             st.T = dr.select(hit & ~is_g, 0.0, st.T)
-            emit(st, lo_sum)
             # ----------------------------- continue just past the hit
             st.t_off = dr.select(hit, t_hit + NUDGE * (omax + t_hit), st.t_off)
             st.n_iter += 1
@@ -472,12 +491,60 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             return (st,)
 
         (st,) = dr.while_loop(state=(st,), cond=cond, body=body if tl is None else body_tiles,
-                              max_iterations=-1,  # replay: the loop state carries no AD
-                              label=f"gaussian_splat ({mode.name})")
+                              label="gaussian_splat (primal)")
+        if tl is not None:
+            return st  # the tile loop flushes its buffer itself; max_hits ends it for good
         # ----------------------------- flush what is left, in order
+        if self._record is not None:
+            dr.eval(st)  # the flush scatters records: do not re-run the loop for each of them
         lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
         self._flush_all(st, pack, o, d, mode, lo_sum, n_shapes)
-        emit(st, lo_sum)
+        return st
+
+    # -------------------------------------------------------------- replay
+    def _record_hits(self, scene, pack, shapes, ray, active, tl, count):
+        """Trace again (primal, detached) and write each ray's composited hits, in order, to
+        its slice ``offsets[ray] .. + count[ray]`` of two flat buffers."""
+        offsets = dr.prefix_sum(count)
+        total = max(int(dr.sum(count)[0]), 1)
+        buf_g, buf_t = dr.zeros(mi.UInt32, total), dr.zeros(mi.Float, total)
+        dpack = pack.with_leaves([dr.detach(a) for a in pack.leaves()])
+        self._record = (offsets, count, buf_g, buf_t)
+        try:
+            st = self._trace(scene, dpack, shapes, ray, active, tl)
+            dr.eval(st.n_comp, buf_g, buf_t)
+        finally:
+            self._record = None
+        return offsets, buf_g, buf_t
+
+    def _replay(self, pack, shapes, ray, mode, acc0, dvec, count, rec, active):
+        """Radiative-backpropagation replay over the recorded hits only: one loop iteration per
+        composited hit (no candidate search, no restarts), each re-evaluated with gradients."""
+        offsets, buf_g, buf_t = rec
+        n_shapes = len(shapes)
+        o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
+        st = ReplayState(k=mi.UInt32(0), T=mi.Float(1.0), acc=[mi.Float(a) for a in acc0],
+                         dacc=[mi.Float(0.0) for _ in acc0] if mode == dr.ADMode.Forward else [],
+                         active=mi.Bool(active) & (count > 0))
+
+        def body(st):
+            lo_sum = [mi.Float(0.0) for _ in acc0]
+            j = offsets + st.k
+            g = dr.gather(mi.UInt32, buf_g, j, st.active)
+            t = dr.gather(mi.Float, buf_t, j, st.active)
+            self._composite(st, pack, o, d, t, g, None, st.active, mode, lo_sum, n_shapes,
+                            replay=True)
+            with dr.resume_grad():
+                res = self._emit(mode, lo_sum, dvec)
+            if res is not None:
+                st.dacc = [a + r_ for a, r_ in zip(st.dacc, res)]
+            st.k += 1
+            st.active = st.active & (st.k < count)
+            return (st,)
+
+        (st,) = dr.while_loop(state=(st,), cond=lambda st: st.active, body=body,
+                              max_iterations=-1,  # the loop state carries no AD
+                              label=f"gaussian_splat ({mode.name} replay)")
         return st
 
     # -------------------------------------------------------------- sample
@@ -499,15 +566,22 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         bg = self._background(scene, ray, srgb)
 
         if primal:
-            st = self._trace(scene, pack, shapes, ray, mode, [0.0] * n_ch, None, active, tl)
+            st = self._trace(scene, pack, shapes, ray, active, tl)
             self.last_overflows = st.n_overflow  # per ray; dr.sum() for the total
             self.last_iterations = st.n_iter     # hull crossings per ray (the cost)
             acc = list(st.acc)
             for i in range(3):
                 acc[i] = acc[i] + st.T * bg[i]
-            return self._outputs(acc, srgb, n_shapes), acc[3] > 0, self._aovs(acc, n_shapes), acc
+            state = (acc, st.n_comp)  # what the replay needs: the totals, the hits per ray
+            # computed by the same kernel as the image: evaluated one by one later, each would
+            # run the whole traversal again
+            dr.schedule(acc, st.n_comp, st.n_iter, st.n_overflow)
+            return self._outputs(acc, srgb, n_shapes), acc[3] > 0, self._aovs(acc, n_shapes), state
 
-        # ------------------------------- replay with the pack as a fresh leaf
+        # ------------------------------- record the hits, then replay them with the pack as a leaf
+        acc0 = [mi.Float(a) for a in state_in[0]]
+        count = mi.UInt32(state_in[1])
+        rec = self._record_hits(scene, pack, shapes, ray, active, tl, count)
         leaves = pack.leaves()
         leaf = [dr.detach(a) for a in leaves]
         with dr.resume_grad():  # enable_grad is a no-op while gradients are suspended
@@ -523,11 +597,10 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
                     for i, tg in zip(live, tang):
                         dr.set_grad(leaf[i], tg)
         lpack = pack.with_leaves(leaf)
-        acc0 = [mi.Float(a) for a in state_in]
         dvec = None
         if mode == dr.ADMode.Backward:
             dvec = self._adjoint(δL, δaovs, acc0, srgb, n_ch, n_shapes)
-        st = self._trace(scene, lpack, shapes, ray, mode, acc0, dvec, active, tl)
+        st = self._replay(lpack, shapes, ray, mode, acc0, dvec, count, rec, active)
         if mode == dr.ADMode.Backward:
             dr.eval()
             with dr.resume_grad():  # dr.grad reads zero while gradients are suspended
