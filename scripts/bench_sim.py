@@ -7,7 +7,8 @@ Prints, in one run:
    the synthetic capture's settings (all strands, 16 substeps × 8 iterations, SDF head);
 1. ms per frame (first call = tracing + compiling, then the warm median) for 100 / 300 / 1000
    guides and all strands (10k, 60k × 16), full effect set, with the NumPy float64 peer running
-   the same step (and Numba / Warp when installed: neither is required);
+   the same step and the Numba float64 port of it when numba is installed (the ``bench``
+   extra; ``--only sizes`` runs this section alone);
 2. the cost of each effect (the step with only stretch, plus one effect at a time);
 3. propagation 300 guides → 60k × 16 (Dr.Jit frozen vs NumPy einsum), and guides + propagation +
    strand-Gaussian rebuild per frame;
@@ -90,12 +91,28 @@ def time_solver(model, names, col, frames, backend="drjit", substeps=4, iteratio
     return ts[0], float(np.median(warm)), st.positions()
 
 
-def _numba_step():
+def time_numba(model, names, col, frames, substeps=4, iterations=4):
+    """(first ms = JIT compile or cache load + frame, warm median ms, positions) of the Numba
+    float64 port (``physhead_mi.sim.peers.numba_step``), or None without numba."""
     try:
-        import numba  # noqa: F401
+        from physhead_mi.sim.peers.numba_step import NumbaFrame
     except ImportError:
         return None
-    return "installed (no Numba port of the full step yet)"
+    from physhead_mi.sim.scene import SolverConfig
+    from physhead_mi.sim.solver import SolverStrandXPBD
+
+    ref = SolverStrandXPBD(model, _effects(names), SolverConfig(substeps=substeps, iterations=iterations),
+                           col, backend="numpy")  # its assembled config and arrays only
+    peer = NumbaFrame(ref, col)
+    control = _motion()
+    x, v = peer.state()
+    ts = []
+    for f in range(frames):
+        c = control(f)
+        t = time.perf_counter()
+        x, v = peer.step(x, v, c, 1 / 24)
+        ts.append((time.perf_counter() - t) * 1e3)
+    return ts[0], float(np.median(ts[1:])), x
 
 
 def section_sizes(args, out):
@@ -106,8 +123,11 @@ def section_sizes(args, out):
     head, col, dense = _setup(3000 if args.quick else 60000, args.quick)
     print("\n## 1. ms per frame, full effect set (4 substeps × 4 iterations, SDF head, shake + wind)")
     print("(first = trace + compile; Dr.Jit's kernel cache can make later sizes' first calls cheap)")
-    print(f"{'strands':>8} {'kind':>7} | {'Dr.Jit first':>12} {'Dr.Jit warm':>11} | {'NumPy':>9} | ratio NumPy/Dr.Jit | peers")
-    rows = {}
+    print("(peers: NumPy float64 = the same step.py code; Numba float64 port, prange over strands, "
+          "first = compile or cache load; Warp: not ported)")
+    print(f"{'strands':>8} {'kind':>7} | {'Dr.Jit first':>12} {'Dr.Jit warm':>11} | {'NumPy':>9} {'ratio':>7} | "
+          f"{'Numba first':>11} {'Numba warm':>10} {'ratio':>7}")
+    rows, numba_rows = {}, {}
     for m in sizes:
         if m < len(dense):
             _, guides = select_guides(dense, m)
@@ -119,18 +139,15 @@ def section_sizes(args, out):
         np_frames = 2 if m >= 10000 else 4
         _, np_ms, _ = time_solver(model, FULL, col, np_frames, backend="numpy")
         rows[m] = warm
-        print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms | {np_ms:>7.1f}ms | {np_ms / warm:>8.1f}× | "
-              f"numba: {_numba_step() or 'not installed'}; warp: {'installed' if _has('warp') else 'not installed'}")
-    out["sizes"] = rows
+        nb = time_numba(model, FULL, col, 4 if m >= 10000 else 12)
+        if nb is None:
+            nb_txt = f"{'numba not installed':>31}"
+        else:
+            numba_rows[m] = nb[1]
+            nb_txt = f"{nb[0]:>9.0f}ms {nb[1]:>8.2f}ms {nb[1] / warm:>6.1f}×"
+        print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms | {np_ms:>7.1f}ms {np_ms / warm:>6.1f}× | {nb_txt}")
+    out["sizes"], out["numba"] = rows, numba_rows
     return head, col, dense
-
-
-def _has(mod):
-    try:
-        __import__(mod)
-        return True
-    except ImportError:
-        return False
 
 
 def section_effects(args, col, dense, out):
@@ -315,7 +332,12 @@ def report_targets(out):
         line("all 60k strands, full effect set, frames/s", 1e3 / s[60000], 30.0, "≥")
     else:
         print("- all 60k strands: not run (--quick)")
-    print("- fastest of the peers at every size: see the ratio column of section 1 (Numba/Warp not installed here)")
+    nb = out.get("numba", {})
+    if s:
+        peers = [f"NumPy at all {len(s)} sizes"] + ([f"Numba at {len(nb)}"] if nb else ["Numba not installed"])
+        fastest = all(s[m] < nb.get(m, float("inf")) for m in s)
+        print(f"- fastest of the peers at every size (vs {', '.join(peers)}; Warp not ported): "
+              f"{'met' if fastest else 'NOT met'}")
 
 
 def main(argv=None):
@@ -323,12 +345,17 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="small sizes (well under a minute of simulation)")
     p.add_argument("--plot", default=None, help="save the error-vs-cost plot to this PNG")
     p.add_argument("--variant", default=None, help="Mitsuba variant (default llvm_ad_rgb)")
+    p.add_argument("--only", choices=["sizes"], default=None, help="run only section 1 (ms per frame by size)")
     args = p.parse_args(argv)
     import physhead_mi
 
     variant = physhead_mi.set_variant(args.variant)
     print(f"# bench_sim — variant {variant}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
     out = {}
+    if args.only == "sizes":
+        section_sizes(args, out)
+        report_targets(out)
+        return
     section_first_call(args, out)
     head, col, dense = section_sizes(args, out)
     section_effects(args, col, dense, out)
