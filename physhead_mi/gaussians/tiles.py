@@ -105,6 +105,14 @@ def silhouette_boxes(cam: PinholeCamera, mu, rot, h):
     Returns ``(x0, x1, y0, y1, state)``: ``state`` is 1 in front of the camera (the box is the
     exact silhouette's), 0 straddling the camera plane (box = everything), -1 behind (no box).
     """
+    x0, x1, y0, y1, state, _, _ = silhouettes(cam, mu, rot, h)
+    return x0, x1, y0, y1, state
+
+
+def silhouettes(cam: PinholeCamera, mu, rot, h):
+    """:func:`silhouette_boxes` plus the silhouette ellipses themselves: centres ``m [N, 2]`` and
+    shape matrices ``S [N, 2, 2]`` (pixels; the ellipse is ``(x − m)ᵀ S⁻¹ (x − m) ≤ 1``), from
+    the dual conic ``C* = −C*₂₂ · [[S − m mᵀ, −m], [−mᵀ, −1]]``; valid where state is 1."""
     c = np.asarray(cam.centre, np.float64)
     rows = np.asarray(cam.rows, np.float64)                # [3, 3]; rows · (X − c)
     rel = mu - c
@@ -121,7 +129,9 @@ def silhouette_boxes(cam: PinholeCamera, mu, rot, h):
             disc = np.sqrt(np.maximum(C[:, i, 2] ** 2 - C[:, i, i] * c22, 0.0))
             r0, r1 = (C[:, i, 2] - disc) / c22, (C[:, i, 2] + disc) / c22
             out += [np.minimum(r0, r1) - BOX_SLACK, np.maximum(r0, r1) + BOX_SLACK]
-    return out[0], out[1], out[2], out[3], state
+        m = C[:, :2, 2] / c22[:, None]
+        S = C[:, :2, :2] / -c22[:, None, None] + m[:, :, None] * m[:, None, :]
+    return out[0], out[1], out[2], out[3], state, m, S
 
 
 def distance_keys(cam: PinholeCamera, mu, rot, h):
@@ -133,6 +143,29 @@ def distance_keys(cam: PinholeCamera, mu, rot, h):
     return dist - np.linalg.norm(local, axis=1)
 
 
+def _tile_meets_ellipse(c, S, half):
+    """May the axis-aligned square of half-width ``half`` centred at ``c [M, 2]`` (relative to
+    the ellipse centres) meet the ellipses ``(x)ᵀ S⁻¹ x ≤ 1`` (``S [M, 2, 2]``)? False only
+    where a separating axis proves they do not: the ellipse's two axes and its normal towards
+    the square (the x and y axes are the bounding-box test already made)."""
+    a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+    half_tr, det = 0.5 * (a + d), a * d - b * b
+    l1 = half_tr + np.sqrt(np.maximum(half_tr ** 2 - det, 0.0))     # larger eigenvalue
+    v1, v2 = np.stack([b, l1 - a], 1), np.stack([l1 - d, b], 1)
+    major = np.where((np.abs(v1).sum(1) >= np.abs(v2).sum(1))[:, None], v1, v2)
+    minor = np.stack([-major[:, 1], major[:, 0]], 1)
+    normal = np.stack([d * c[:, 0] - b * c[:, 1], a * c[:, 1] - b * c[:, 0]], 1)  # adj(S)·c
+    meets = np.ones(len(c), bool)
+    for n in (major, minor, normal):
+        length = np.linalg.norm(n, axis=1)
+        ok = length > 1e-300
+        n = n / np.where(ok, length, 1.0)[:, None]
+        reach = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, S, n), 0.0)) + \
+            (np.abs(n[:, 0]) + np.abs(n[:, 1])) * half + BOX_SLACK
+        meets &= ~ok | (np.abs(np.einsum("mi,mi->m", n, c)) <= reach)
+    return meets
+
+
 def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size: int = 8) -> TileLists:
     """Bin ellipsoids (see :func:`silhouette_boxes`) into ``tile_size``-pixel tiles, each list
     sorted by :func:`distance_keys`. Arrays as in :func:`silhouette_boxes` (float64)."""
@@ -140,7 +173,7 @@ def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size: int = 8) -> Tile
     ts, m = int(tile_size), cam.margin
     nx = int(np.ceil((cam.width + 2 * m) / ts))
     ny = int(np.ceil((cam.height + 2 * m) / ts))
-    x0, x1, y0, y1, state = silhouette_boxes(cam, mu, rot, h)
+    x0, x1, y0, y1, state, m_e, S_e = silhouettes(cam, mu, rot, h)
     whole = state == 0
     tx0 = np.where(whole, 0, np.floor((x0 + m) / ts))
     tx1 = np.where(whole, nx - 1, np.floor((x1 + m) / ts))
@@ -157,7 +190,15 @@ def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size: int = 8) -> Tile
     total = int(count.sum())
     rep = np.repeat(np.arange(g.size), count)
     local = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
-    tile = (ty0[g][rep] + local // wx[rep]) * nx + tx0[g][rep] + local % wx[rep]
+    ty = ty0[g][rep] + local // wx[rep]
+    tx = tx0[g][rep] + local % wx[rep]
+    # drop the tiles of the box that the silhouette ellipse provably misses (thin needles seen
+    # diagonally fill a small part of their box)
+    gg = g[rep]
+    centre = np.stack([(tx + 0.5) * ts - m, (ty + 0.5) * ts - m], 1) - m_e[gg]
+    keep = (state[gg] != 1) | _tile_meets_ellipse(centre, S_e[gg], 0.5 * ts)
+    ty, tx, rep = ty[keep], tx[keep], rep[keep]
+    tile = ty * nx + tx
     order = np.argsort(tile, kind="stable")                # ... so each tile stays in key order
     tile = tile[order]
     start = np.searchsorted(tile, np.arange(nx * ny + 1)).astype(np.uint32)
