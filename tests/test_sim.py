@@ -522,3 +522,89 @@ def test26_packed_state_unpacks_to_its_columns(rng):
     a = solver.step(st, solver.state(), Control(), 1 / 24).positions()
     b = solver.step(by_cols, solver.state(), Control(), 1 / 24).positions()
     assert np.abs(a - x).max() > 1e-3 and np.array_equal(a, b)
+
+
+# ---------------------------------------------------------------- contact projection, packed SDF
+
+
+def test27_contact_projection_is_the_closest_point_of_sphere_and_plane(rng):
+    """step._on_sphere: on the parent's length sphere, on the contact plane, and the closest
+    such point to the input (brute force over the circle); out of reach: P + L·n."""
+    from physhead_mi.sim.step import NumpyBackend, _on_sphere
+
+    B = NumpyBackend()
+    m = 200
+    P = rng.normal(size=(3, m)) * 0.05
+    L = rng.uniform(0.005, 0.02, m)
+    n = rng.normal(size=(3, m))
+    n /= np.linalg.norm(n, axis=0)
+    u = rng.normal(size=(3, m))
+    q = P + u / np.linalg.norm(u, axis=0) * L           # a point on the sphere
+    un = (n * (q - P)).sum(0)
+    depth = rng.uniform(0.0, 1.0, m) * np.maximum(0.95 * L - un, 0.0)  # plane height h < L: reachable
+    y = _on_sphere(B, q, n, depth, (P, L))
+    assert np.allclose(np.linalg.norm(y - P, axis=0), L, rtol=0, atol=1e-12)
+    assert np.allclose((n * y).sum(0), (n * q).sum(0) + depth, rtol=0, atol=1e-12)
+    # closest point of the circle: sample it densely
+    h = (n * (q - P)).sum(0) + depth
+    a = np.cross(n.T, rng.normal(size=(m, 3))).T
+    a /= np.linalg.norm(a, axis=0)
+    b = np.cross(n.T, a.T).T
+    phi = np.linspace(0, 2 * np.pi, 20001)[:, None]
+    r = np.sqrt(L ** 2 - h ** 2)
+    circle = P[None] + (n * h)[None] + r[None, None] * (np.cos(phi)[:, None] * a[None] + np.sin(phi)[:, None] * b[None])
+    best = np.linalg.norm(circle - q[None], axis=1).min(0)
+    got = np.linalg.norm(y - q, axis=0)
+    assert (got <= best + 1e-9).all() and np.median(got) > 1e-3  # not vacuous: the points moved
+    # a plane out of reach (above the whole sphere): straight out along n
+    far = _on_sphere(B, q, n, 3.0 * L, (P, L))
+    assert np.allclose(far, P + n * L, atol=1e-12)
+
+
+def test28_packed_sdf_corners_match_the_trilinear_reference(variant, rng):
+    """One packet of 8 corners per sample (step.grid_corners) gives SDFGrid.sample's value and
+    gradient: NumPy float64 to rounding, Dr.Jit float32 to 1e-6 m."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from physhead_mi.sim.step import DrJitBackend, NumpyBackend, _grid_sample, grid_corners
+
+    head = sphere_head(radius=0.09, subdivisions=2)
+    grid = bake_sdf(head.v_template, head.f, resolution=24, margin=0.05)
+    cfg = type("C", (), {"grid": (tuple(grid.origin), grid.spacing, grid.shape)})()
+    pts = rng.uniform(-0.16, 0.16, size=(3, 4000))       # inside, outside and beyond the grid
+    d_ref, g_ref = grid.sample(pts.T)
+    packed = grid_corners(grid.values)
+    d, g = _grid_sample(NumpyBackend(), cfg, packed, pts)
+    assert np.allclose(d, d_ref, rtol=0, atol=1e-14)
+    assert np.allclose(g / grid.spacing, g_ref.T, rtol=0, atol=1e-10)
+    B = DrJitBackend()
+    vals = mi.Float(packed.astype(np.float32))
+    d32, g32 = _grid_sample(B, cfg, vals, mi.Vector3f(pts.astype(np.float32)))
+    assert np.abs(np.array(d32) - d_ref).max() < 1e-6
+    assert np.abs(np.array(g32) / grid.spacing - g_ref.T).max() < 1e-3 * np.abs(g_ref).max()
+    assert np.ptp(d_ref) > 0.1 and (d_ref < 0).any()      # not vacuous: both sides of the surface
+
+
+def test29_strand_thrown_at_the_flame_face_does_not_penetrate():
+    """The bundled FLAME head (concave nose and eye sockets), not a sphere: ≤ 0.5 mm."""
+    from physhead_mi.sim.colliders import build_colliders
+    from physhead_mi.sim.head import load_head
+    from physhead_mi.sim.scene import ColliderSpec, HeadConfig
+
+    grid = build_colliders([ColliderSpec(type="sdf", resolution=64)], load_head(HeadConfig())).grid
+    col = Colliders(grid=grid)
+    n = 8
+    start = np.stack([np.linspace(-0.03, 0.03, n), np.full(n, 0.01), np.full(n, 0.25)], 1)[None]
+    model = build_model(start, pinned=np.zeros((1, n), bool))
+    solver = SolverStrandXPBD(model, {"stretch": StretchConfig(), "bending": BendingConfig(),
+                                      "collision": CollisionConfig(thickness=1e-3, friction=0.3)},
+                              SolverConfig(), col)
+    st, spare = solver.state(velocities=np.tile([0.0, 0.0, -4.0], (1, n, 1))), solver.state()
+    closest, worst = np.inf, 0.0
+    for f in range(24):
+        st, spare = solver.step(st, spare, Control(time=f / 24), 1 / 24), st
+        d = signed_distance(col, st.positions()[0])
+        closest, worst = min(closest, d.min()), max(worst, -d.min())
+    assert closest < 2e-3  # it reached the face
+    assert worst <= 5e-4   # measured 0 (3 push-out rounds, the previous scheme: 0.58 mm)

@@ -244,3 +244,16 @@ def test12_motion_and_dt_arguments_and_capture_settings_match_numpy():
     assert np.median(diff) < 2e-6 and diff.max() < 1e-4  # float32 vs float64 (measured 1.8e-7, 6e-6)
     with pytest.raises(ValueError, match="dt must be"):
         Simulation(sc, backend="numpy", dt=0.0)
+
+
+@pytest.mark.parametrize("name", ["headshake", "nod", "wind"])
+def test13_shipped_scenes_do_not_penetrate_the_head(name):
+    """48 frames of each shipped scene at its default size: penetration ≤ 0.5 mm (measured 0;
+    the previous 3-round push-out scheme left 1.5 mm in nod, 0.9 mm in wind), stretch ≤ 1e-4."""
+    from physhead_mi.sim.run import Simulation
+
+    sim = Simulation(load_sim_scene(REPO / "scenes" / "sim" / f"{name}.xml"))
+    stats = [st for _, st in sim.run(48)]
+    assert max(s.max_penetration for s in stats) <= 5e-4
+    assert max(s.max_stretch for s in stats) <= 1e-4
+    assert max(s.kinetic_energy for s in stats) > 0  # it moved
