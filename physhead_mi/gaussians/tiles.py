@@ -193,11 +193,14 @@ def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size: int = 8) -> Tile
     ty = ty0[g][rep] + local // wx[rep]
     tx = tx0[g][rep] + local % wx[rep]
     # drop the tiles of the box that the silhouette ellipse provably misses (thin needles seen
-    # diagonally fill a small part of their box)
-    gg = g[rep]
-    centre = np.stack([(tx + 0.5) * ts - m, (ty + 0.5) * ts - m], 1) - m_e[gg]
-    keep = (state[gg] != 1) | _tile_meets_ellipse(centre, S_e[gg], 0.5 * ts)
-    ty, tx, rep = ty[keep], tx[keep], rep[keep]
+    # diagonally fill a small part of their box); boxes under 3 tiles a side keep every tile
+    big = np.nonzero(((wx >= 3) | (wy >= 3))[rep] & (state[g] == 1)[rep])[0]
+    if big.size:
+        gg = g[rep[big]]
+        centre = np.stack([(tx[big] + 0.5) * ts - m, (ty[big] + 0.5) * ts - m], 1) - m_e[gg]
+        keep = np.ones(rep.size, bool)
+        keep[big] = _tile_meets_ellipse(centre, S_e[gg], 0.5 * ts)
+        ty, tx, rep = ty[keep], tx[keep], rep[keep]
     tile = ty * nx + tx
     order = np.argsort(tile, kind="stable")                # ... so each tile stays in key order
     tile = tile[order]

@@ -62,7 +62,7 @@ PARAMS = (
     Param("buffer_size", 8, "pending hits per ray", low=1, high=16, convert=int),
     Param("background", None, "linear RGB background"),
     Param("aovs", False, "alpha, depth, per-shape coverage AOVs", convert=bool),
-    Param("tile_size", 8, "pixels per candidate-list tile (0: always the BVH)", low=0, high=256,
+    Param("tile_size", 2, "pixels per candidate-list tile (0: always the BVH)", low=0, high=256,
           convert=int),
 )
 
