@@ -5,11 +5,16 @@ Prints three tables (error is RMSE against a converged reference rendered by ``g
 at ``--ref-spp``; ours is exact per ray, so that reference is the true image):
 
 1. surface scene (flat Gaussians on a sphere, 0.25 m, camera 1 m): time and RMSE per
-   (N, resolution, spp) for ours and volprim_rf_basic (``ellipsoids`` shape, its usual input);
-2. thin hair (procedural strands, thin axes 1e-4 m, camera 0.6 m): RMSE, time and loop
-   iterations per ray vs spp with the footprint filter off and on (``on``: hull proxies culled
-   for the camera centre, the default; ``on-2s``: the two-sided hulls, ``camera_cull=false``);
-3. forward + backward time per step (gradients on data, opacities, sh_coeffs).
+   (N, resolution, spp) for ours (tile lists, the default for pinhole sensors) and
+   volprim_rf_basic (``ellipsoids`` shape, its usual input); ``lists`` is the time to rebuild
+   the tile lists (paid once per frame when the Gaussians or the camera move; ``warm`` is a
+   frame with both fixed); ``--bvh`` adds ours through the hull BVH (``tile_size=0``);
+2. thin hair (procedural strands, thin axes 1e-4 m, camera 0.6 m): RMSE, time and candidates
+   per ray vs spp with the footprint filter off and on (``on``: the scene's jittered sampler;
+   ``on-c``: footprint 0.29 px = the box pixel filter's standard deviation, sampled at the
+   stratum centres — ``stratified`` with ``jitter=false`` — so the filter alone anti-aliases);
+3. forward + backward time per step (gradients on data, opacities, sh_coeffs), static and
+   with the Gaussians moved every step (tile lists rebuilt).
 
 First (compiling) calls are reported separately from warm ones. ``--quick`` runs small sizes in
 well under a minute; ``--plot FILE.png`` saves error-vs-time plots; ``--only-hair`` runs
@@ -133,14 +138,17 @@ def sensor_dict(res: int, spp: int, origin, target, fov: float):
             "sampler": {"type": "independent", "sample_count": spp}}
 
 
-def our_scene(g, res, **kw):
+def our_scene(g, res, sampler=None, **kw):
     import mitsuba as mi
 
     from physhead_mi.gaussians.shape import make_gaussian_shape
 
     cam = kw.pop("camera", ([0, 0, 1.0], [0, 0, 0], 35.0))
+    sensor = sensor_dict(res, 1, *cam)
+    if sampler is not None:
+        sensor["sampler"] = dict(sampler, sample_count=1)
     return mi.load_dict({"type": "scene", "g": make_gaussian_shape("g", g, **kw),
-                         "sensor": sensor_dict(res, 1, *cam)})
+                         "sensor": sensor})
 
 
 def volprim_scene(g, res, shape_type="ellipsoids", camera=([0, 0, 1.0], [0, 0, 0], 35.0)):
@@ -156,10 +164,26 @@ def volprim_scene(g, res, shape_type="ellipsoids", camera=([0, 0, 1.0], [0, 0, 0
 
 
 # ------------------------------------------------------------------------------------ tables
-def bench_surface(sizes, resolutions, spps, ref_spp, with_mesh):
+def list_time(sc, integ, spp) -> float:
+    """Seconds a frame costs beyond ``warm`` when the tile lists must be rebuilt."""
+    import drjit as dr
+    import mitsuba as mi
+
+    t = []
+    for _ in range(2):
+        integ._tile_cache = None
+        t0 = time.perf_counter()
+        np.array(mi.render(sc, integrator=integ, spp=spp, seed=1))
+        dr.sync_thread()
+        t.append(time.perf_counter() - t0)
+    return min(t)
+
+
+def bench_surface(sizes, resolutions, spps, ref_spp, with_mesh, with_bvh=False):
     import mitsuba as mi
 
     ours_i = mi.load_dict({"type": "gaussian_splat"})
+    bvh_i = mi.load_dict({"type": "gaussian_splat", "tile_size": 0})
     vp_i = mi.load_dict({"type": "volprim_rf_basic", "srgb_primitives": False})
     rows = []
     for n in sizes:
@@ -174,14 +198,17 @@ def bench_surface(sizes, resolutions, spps, ref_spp, with_mesh):
         for r in resolutions:
             ref = np.array(mi.render(sc_ours[r], integrator=ours_i, spp=ref_spp, seed=999))
             for spp in spps:
-                for name, sc, integ, load in (("gaussian_splat", sc_ours[r], ours_i, load_ours),
-                                              ("volprim (ellipsoids)", sc_vp[r], vp_i, load_vp),
-                                              ("volprim (ellipsoidsmesh)", sc_mesh.get(r), vp_i, None)):
+                for name, sc, integ, load in (
+                        ("gaussian_splat", sc_ours[r], ours_i, load_ours),
+                        ("gaussian_splat (BVH)", sc_ours[r] if with_bvh else None, bvh_i, None),
+                        ("volprim (ellipsoids)", sc_vp[r], vp_i, load_vp),
+                        ("volprim (ellipsoidsmesh)", sc_mesh.get(r), vp_i, None)):
                     if sc is None:
                         continue
                     img, t = timed(lambda: mi.render(sc, integrator=integ, spp=spp, seed=1))
+                    lists = list_time(sc, integ, spp) - t.warm if integ is ours_i else None
                     rows.append(dict(n=n, res=r, spp=spp, method=name, first=t.first,
-                                     warm=t.warm, rmse=rmse(img, ref), load=load,
+                                     warm=t.warm, rmse=rmse(img, ref), load=load, lists=lists,
                                      mean=float(img[..., :3].mean()), ref_mean=float(ref.mean())))
                     print_row(rows[-1])
     return rows
@@ -189,16 +216,20 @@ def bench_surface(sizes, resolutions, spps, ref_spp, with_mesh):
 
 def print_row(r):
     load = "" if r.get("load") is None else f"{r['load']:7.2f}"
+    lists = "" if r.get("lists") is None else f"{max(r['lists'], 0.0):7.3f}"
     print(f"{r['n']:>8} {r['res']:>4}² {r['spp']:>4} {r['method']:<26} {r['first']:8.3f} "
-          f"{r['warm']:8.3f} {r['rmse']:9.5f} {r['mean']:7.4f} {r['ref_mean']:7.4f} {load:>7}",
-          flush=True)
+          f"{r['warm']:8.3f} {lists:>7} {r['rmse']:9.5f} {r['mean']:7.4f} {r['ref_mean']:7.4f} "
+          f"{load:>7}", flush=True)
+
+
+CENTRE_SCALE = 0.29  # px: the box pixel filter's standard deviation, sqrt(1/12)
 
 
 def bench_hair(strands, segments, res, spps_off, spps_on, ref_spp, scales):
     import mitsuba as mi
 
     def row(kind, scale, spp, sc):
-        img, t = timed(lambda: mi.render(sc, integrator=integ, spp=spp, seed=1), repeats=1)
+        img, t = timed(lambda: mi.render(sc, integrator=integ, spp=spp, seed=1), repeats=2)
         iters = float(np.mean(np.array(integ.last_iterations)))  # per ray (one per sample)
         return dict(filter=kind, scale=scale, spp=spp, first=t.first, warm=t.warm,
                     rmse=rmse(img, ref), rel=rmse(img, ref) / max(float(ref.mean()), 1e-9),
@@ -213,22 +244,15 @@ def bench_hair(strands, segments, res, spps_off, spps_on, ref_spp, scales):
     for spp in spps_off:
         rows.append(row("off", 0.0, spp, sc_off))
         print_hair(rows[-1])
-    for scale in scales:
-        for kind, cull in (("on", True), ("on-2s", False)):
-            sc_on = our_scene(g, res, camera=cam, footprint_filter=True, footprint_scale=scale,
-                              camera_cull=cull)
-            for spp in spps_on:
-                rows.append(row(kind, scale, spp, sc_on))
-                print_hair(rows[-1])
-            del sc_on
-    for r in rows:  # culled vs two-sided hulls, same scale and spp
-        peer = [p for p in rows if p["filter"] == "on-2s" and (p["scale"], p["spp"]) ==
-                (r["scale"], r["spp"])]
-        if r["filter"] == "on" and peer:
-            p = peer[0]
-            print(f"   scale {r['scale']}, {r['spp']} spp: culled hulls {p['warm'] / r['warm']:.2f}x "
-                  f"faster than two-sided ({r['iters']:.1f} vs {p['iters']:.1f} iterations/ray), "
-                  f"RMSE {r['rmse']:.5f} vs {p['rmse']:.5f}")
+    runs = [("on", scale, None) for scale in scales]
+    runs.append(("on-c", CENTRE_SCALE, {"type": "stratified", "jitter": False}))
+    for kind, scale, sampler in runs:
+        sc_on = our_scene(g, res, camera=cam, footprint_filter=True, footprint_scale=scale,
+                          sampler=sampler)
+        for spp in spps_on:
+            rows.append(row(kind, scale, spp, sc_on))
+            print_hair(rows[-1])
+        del sc_on
     return rows, g.count
 
 
@@ -239,7 +263,8 @@ def print_hair(r):
 
 def bench_step(n, res, spp):
     """Forward; render + backward with gradients on (data, opacities, sh_coeffs) and on sh_coeffs
-    only; and the proxy + BVH rebuild a geometry update costs (once per optimisation step)."""
+    only, with the Gaussians fixed; the same with ``data`` changed before every step (what an
+    optimiser does: the tile lists are rebuilt, once per step)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -247,13 +272,19 @@ def bench_step(n, res, spp):
     sc = our_scene(g, res)
     integ = mi.load_dict({"type": "gaussian_splat"})
     params = mi.traverse(sc)
+    base = dr.detach(mi.Float(params["g.data"]))
+    moves = iter(range(1, 1 << 30))
 
-    def backward_with(keys):
+    def backward_with(keys, move=False):
         for k in keys:
             dr.enable_grad(params[k])
         params.update()
 
         def step():
+            if move:  # a new array: what an optimiser step hands over
+                params["g.data"] = base * np.float32(1 + 1e-7 * next(moves))
+                dr.enable_grad(params["g.data"])
+                params.update()
             img = mi.render(sc, params, integrator=integ, spp=spp, seed=3)
             dr.backward(dr.mean(dr.square(img - 0.5), axis=None))
             grads = [dr.grad(params[k]) for k in keys]
@@ -268,17 +299,11 @@ def bench_step(n, res, spp):
         return t
 
     _, tf = timed(lambda: mi.render(sc, integrator=integ, spp=spp, seed=3))
+    t_lists = list_time(sc, integ, spp) - tf.warm
     t_all = backward_with(["g.data", "g.opacities", "g.sh_coeffs"])
     t_sh = backward_with(["g.sh_coeffs"])
-    base = np.array(params["g.data"])
-
-    def rebuild():
-        params["g.data"] = mi.Float(base * np.float32(1 + 1e-6 * np.random.rand()))
-        params.update()
-        return params["g.data"]
-
-    _, tr = timed(rebuild, repeats=1)
-    return tf, t_all, t_sh, tr
+    t_move = backward_with(["g.data", "g.opacities", "g.sh_coeffs"], move=True)
+    return tf, t_all, t_sh, t_move, t_lists
 
 
 # ---------------------------------------------------------------------------------------- main
@@ -290,6 +315,7 @@ def main(argv=None) -> int:
     ap.add_argument("--spp", default="1,4", help="samples per pixel")
     ap.add_argument("--ref-spp", type=int, default=64, help="spp of the converged reference")
     ap.add_argument("--mesh", action="store_true", help="also volprim on ellipsoidsmesh")
+    ap.add_argument("--bvh", action="store_true", help="also ours through the hull BVH (slow)")
     ap.add_argument("--hair", default="5000x15", help="strands x segments ('0' to skip)")
     ap.add_argument("--hair-ref-spp", type=int, default=256, help="spp of the hair reference")
     ap.add_argument("--hair-scales", default="0.25,0.5", help="footprint_scale values (pixels)")
@@ -321,9 +347,9 @@ def main(argv=None) -> int:
     rows = []
     if not args.only_hair:
         print("\n1. surface scene: ours vs volprim_rf_basic")
-        print(f"{'N':>8} {'res':>5} {'spp':>4} {'method':<26} {'first':>8} {'warm':>8} {'RMSE':>9} "
-              f"{'mean':>7} {'ref':>7} {'load':>7}")
-        rows = bench_surface(sizes, res, spps, ref_spp, args.mesh)
+        print(f"{'N':>8} {'res':>5} {'spp':>4} {'method':<26} {'first':>8} {'warm':>8} "
+              f"{'lists':>7} {'RMSE':>9} {'mean':>7} {'ref':>7} {'load':>7}")
+        rows = bench_surface(sizes, res, spps, ref_spp, args.mesh, args.bvh)
         print("\n   speed-up (volprim ellipsoids warm / ours warm) and error ratio (theirs / ours)")
         for r in rows:
             if r["method"] != "gaussian_splat":
@@ -335,6 +361,7 @@ def main(argv=None) -> int:
                       f" RMSE ratio {vp[0]['rmse'] / max(r['rmse'], 1e-12):6.2f}")
 
         print("\n   at equal or lower error: cheapest ours with RMSE <= volprim's, time ratio")
+        speedups = []
         for v in rows:
             if v["method"] != "volprim (ellipsoids)":
                 continue
@@ -342,11 +369,18 @@ def main(argv=None) -> int:
                   and r["res"] == v["res"] and r["rmse"] <= v["rmse"]]
             if ok:
                 best = min(ok, key=lambda r: r["warm"])
+                moved = best["warm"] + max(best["lists"], 0.0)
                 print(f"   N={v['n']:>8} {v['res']}² volprim {v['spp']} spp (RMSE {v['rmse']:.4f}, "
                       f"{v['warm']:.3f} s) vs ours {best['spp']} spp (RMSE {best['rmse']:.4f}, "
-                      f"{best['warm']:.3f} s): {v['warm'] / best['warm']:.2f}x faster")
+                      f"{best['warm']:.3f} s): {v['warm'] / best['warm']:.2f}x faster "
+                      f"({v['warm'] / moved:.2f}x with the lists rebuilt)")
+                speedups.append(v["warm"] / best["warm"])
             else:
                 print(f"   N={v['n']:>8} {v['res']}² volprim {v['spp']} spp: no ours setting as accurate")
+                speedups.append(0.0)
+        if speedups:
+            print(f"   target forward >= 3x volprim at equal or lower error: "
+                  f"{'met' if min(speedups) >= 3 else 'NOT met'} (min {min(speedups):.2f}x)")
 
     hair_rows = []
     if hair:
@@ -362,23 +396,30 @@ def main(argv=None) -> int:
             ok = [r for r in hair_rows if r["filter"] != "off" and r["rmse"] <= target["rmse"]]
             best = min(ok, key=lambda r: r["warm"]) if ok else None
             if best:
+                frac = best["warm"] / target["warm"]
                 print(f"   filtered ({best['filter']}) {best['spp']} spp (scale {best['scale']}) "
                       f"reaches RMSE "
                       f"{best['rmse']:.4f} <= {target['rmse']:.4f} (unfiltered 16 spp) in "
-                      f"{best['warm']:.3f} s = {best['warm'] / target['warm']:.3f} of its time "
-                      f"{target['warm']:.3f} s")
+                      f"{best['warm']:.3f} s = {frac:.3f} of its time "
+                      f"{target['warm']:.3f} s: target <= 0.2 {'met' if frac <= 0.2 else 'NOT met'}")
             else:
-                print("   no filtered setting reached the unfiltered 16 spp error")
+                print("   no filtered setting reached the unfiltered 16 spp error: target NOT met")
 
     if step_n and not args.only_hair:
         print(f"\n3. forward + backward per step, N={step_n}, {step_res}², 1 spp")
-        tf, t_all, t_sh, tr = bench_step(step_n, step_res, 1)
-        print(f"   forward                    : first {tf.first:.3f}  warm {tf.warm:.3f}")
+        tf, t_all, t_sh, t_move, t_lists = bench_step(step_n, step_res, 1)
+        print(f"   forward                    : first {tf.first:.3f}  warm {tf.warm:.3f}  "
+              f"(+ {t_lists:.3f} when the tile lists are rebuilt)")
         for name, t in (("all (data, opac., SH)", t_all), ("SH only", t_sh)):
             print(f"   fwd+bwd, {name:<18}: first {t.first:.3f}  warm {t.warm:.3f}  (backward "
                   f"≈ {t.warm - tf.warm:.3f} = {(t.warm - tf.warm) / tf.warm:.2f}x forward)")
-        print(f"   geometry update (proxy + BVH rebuild, once per step that moves Gaussians): "
-              f"{tr.warm:.3f}")
+        fwd_moved = tf.warm + t_lists
+        print(f"   fwd+bwd, all, data moved each step: warm {t_move.warm:.3f}  (backward ≈ "
+              f"{t_move.warm - fwd_moved:.3f} = {(t_move.warm - fwd_moved) / fwd_moved:.2f}x the "
+              f"forward with its lists rebuilt)")
+        ratio = (t_all.warm - tf.warm) / tf.warm
+        print(f"   target backward <= 3x forward: {'met' if ratio <= 3 else 'NOT met'} "
+              f"({ratio:.2f}x static)")
 
     if args.plot:
         plot(rows, hair_rows, args.plot)

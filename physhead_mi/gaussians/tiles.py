@@ -78,7 +78,7 @@ def pinhole_camera(sensor) -> PinholeCamera | None:
     ry = h * (coef[0, 1] * inv_rot[0] + coef[1, 1] * inv_rot[1] + coef[2, 1] * inv_rot[2])
     rz = inv_rot[2]
     rows = tuple(tuple(float(v) for v in r) for r in (rx, ry, rz))
-    margin = float(film.rfilter().radius()) + 1.0
+    margin = float(np.ceil(film.rfilter().radius())) + 1.0  # whole pixels: tiles align with them
     return PinholeCamera(tuple(float(v) for v in c), rows, w, h, margin)
 
 

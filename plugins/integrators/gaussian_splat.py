@@ -9,15 +9,18 @@ Gaussian splatting (:monosp:`gaussian_splat`)
 
  * - max_hits
    - |int|
-   - Most proxy crossings (loop iterations) per ray: entries for ``ellipsoidsmesh`` proxies and
-     camera-culled ``hull`` proxies, entries and exits for two-sided ``hull`` proxies.
-     (Default: 512)
+   - Tile lists: most hits composited per ray. BVH: most proxy crossings (loop iterations) per
+     ray. (Default: 512)
  * - min_transmittance
    - |float|
    - A ray stops once its transmittance falls below this. (Default: 1e-3)
  * - buffer_size
    - |int|
    - K, the hits a ray keeps pending, sorted by peak t (1..16). (Default: 8)
+ * - tile_size
+   - |int|
+   - Pixels per side of the candidate-list tiles used for the rays of a pinhole sensor; 0: always
+     find hits through the BVH of the hull proxies. (Default: 2)
  * - background
    - |color|
    - Linear RGB behind the Gaussians when the scene has no environment emitter. (Default: 0)
@@ -27,20 +30,32 @@ Gaussian splatting (:monosp:`gaussian_splat`)
      normalised by alpha) and ``coverage_<shape id>`` per Gaussian shape. (Default: false)
 
 Renders the scene's Gaussian shapes (``gaussians``, or Mitsuba's ``ellipsoidsmesh`` /
-``ellipsoids``). Per ray, hits are found through each shape's triangle hull proxy; each hull entry
-gives one Gaussian, evaluated exactly at its peak response along the ray from the shape's own
-parameters (``physhead_mi.gaussians.splat``), α = min(opacity·G, 0.99). Hits arrive in hull-entry
-order; a buffer of K pending hits sorted by peak t composites the earliest once the next hull
-entry lies beyond its peak (no later hit can peak earlier), so the order is exact while the buffer
-does not overflow (per ray of the last primal pass: ``self.last_overflows``; loop iterations:
-``self.last_iterations``). Rays continue from a few ulps past the hit, skipping a re-hit of the
-Gaussian just entered and the exits of two-sided hulls (``render*()`` through a pinhole sensor
-culls ``hull`` proxies for its centre first, so that exits are not hit at all). Colours: SH degree
-0–3 (3DGS convention); shapes with ``srgb=true`` are composited in sRGB and converted to linear
-(differentiated through). Other shapes are opaque black occluders. See docs/rendering.md.
+``ellipsoids``). Each candidate Gaussian is evaluated exactly at its peak response along the ray
+from the shape's own parameters (``physhead_mi.gaussians.splat``), α = min(opacity·G, 0.99), and
+composited front to back in the order of the peaks (ties: by index). Candidates come from
+
+- **tile lists** (``render*()`` through a pinhole ``perspective`` sensor, scene of Gaussian shapes
+  only): every Gaussian is binned into the screen tiles its exact projected silhouette touches,
+  each list sorted by a lower bound of the distance from the camera centre
+  (``physhead_mi.gaussians.tiles``). A sorted buffer of K pending hits composites the earliest
+  once the next candidate's bound lies beyond its peak; when it is full, the latest hit is
+  dropped and the ray later restarts its list at the first dropped entry, compositing only
+  later peaks: the order is exact whatever K (restarts per ray: ``self.last_overflows``;
+  candidates per ray: ``self.last_iterations``; the lists: ``self.last_tiles``). No BVH query.
+- **the BVH** of the shapes' triangle hull proxies otherwise (arbitrary rays through
+  ``sample()``, other sensors, scenes with other shapes, which are opaque black occluders): each
+  hull entry gives one Gaussian, hits arrive in entry order and the same buffer sorts them, exact
+  while it does not overflow (overflows counted in ``self.last_overflows``). Rays continue from a
+  few ulps past the hit, skipping a re-hit of the Gaussian just entered and hull exits
+  (pinhole renders cull ``hull`` proxies for the camera centre).
+
+Colours: SH degree 0–3 (3DGS convention); shapes with ``srgb=true`` are composited in sRGB and
+converted to linear (differentiated through). See docs/rendering.md.
 
 Differentiable (forward and reverse) w.r.t. every ``<id>.data``, ``<id>.opacities`` and
-``<id>.sh_coeffs``, by replaying the traversal (radiative-backpropagation style).
+``<id>.sh_coeffs``, radiative-backpropagation style: the primal pass counts each ray's
+composited hits, a second primal pass records them (Gaussian, peak) in order, and the replay
+re-evaluates only those with gradients, one loop iteration per hit.
 """
 
 from __future__ import annotations
