@@ -71,8 +71,9 @@ def _motion():
     return control
 
 
-def time_solver(model, names, col, frames, backend="drjit", substeps=4, iterations=4):
-    """(first ms, warm median ms, final positions) of ``frames`` frames."""
+def time_solver(model, names, col, frames, backend="drjit", substeps=4, iterations=4, extra=None):
+    """(first ms, warm median ms, final positions) of ``frames`` frames; ``extra["min"]``: the
+    fastest warm frame (a shared machine's load comes in bursts: the minimum is the steadier)."""
     from physhead_mi.sim.scene import SolverConfig
     from physhead_mi.sim.solver import SolverStrandXPBD
 
@@ -88,6 +89,8 @@ def time_solver(model, names, col, frames, backend="drjit", substeps=4, iteratio
         solver.sync(st)
         ts.append((time.perf_counter() - t) * 1e3)
     warm = ts[2:] if len(ts) > 3 else ts[1:]
+    if extra is not None:
+        extra["min"] = float(np.min(warm))
     return ts[0], float(np.median(warm)), st.positions()
 
 
@@ -125,7 +128,8 @@ def section_sizes(args, out):
     print("(first = trace + compile; Dr.Jit's kernel cache can make later sizes' first calls cheap)")
     print("(peers: NumPy float64 = the same step.py code; Numba float64 port, prange over strands, "
           "first = compile or cache load; Warp: not ported)")
-    print(f"{'strands':>8} {'kind':>7} | {'Dr.Jit first':>12} {'Dr.Jit warm':>11} | {'NumPy':>9} {'ratio':>7} | "
+    print("(Dr.Jit warm = median of the warm frames, min = the fastest; ratios against the median)")
+    print(f"{'strands':>8} {'kind':>7} | {'Dr.Jit first':>12} {'Dr.Jit warm':>11} {'(min)':>7} | {'NumPy':>9} {'ratio':>7} | "
           f"{'Numba first':>11} {'Numba warm':>10} {'ratio':>7}")
     rows, numba_rows = {}, {}
     for m in sizes:
@@ -135,7 +139,8 @@ def section_sizes(args, out):
         else:
             guides, kind = dense, "all"
         model = build_model(guides)
-        first, warm, _ = time_solver(model, FULL, col, 10 if m >= 10000 else 40)
+        extra = {}
+        first, warm, _ = time_solver(model, FULL, col, 10 if m >= 10000 else 40, extra=extra)
         np_frames = 2 if m >= 10000 else 4
         _, np_ms, _ = time_solver(model, FULL, col, np_frames, backend="numpy")
         rows[m] = warm
@@ -145,7 +150,8 @@ def section_sizes(args, out):
         else:
             numba_rows[m] = nb[1]
             nb_txt = f"{nb[0]:>9.0f}ms {nb[1]:>8.2f}ms {nb[1] / warm:>6.1f}×"
-        print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms | {np_ms:>7.1f}ms {np_ms / warm:>6.1f}× | {nb_txt}")
+        print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms {extra['min']:>7.2f} | {np_ms:>7.1f}ms "
+              f"{np_ms / warm:>6.1f}× | {nb_txt}")
     out["sizes"], out["numba"] = rows, numba_rows
     return head, col, dense
 
