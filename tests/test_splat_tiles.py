@@ -253,3 +253,19 @@ def test09_render_through_tiles_equals_the_bvh_path(rng, filtered):
     assert imgs[0][..., 3].mean() > 0.05  # alpha: the needles are seen
     same = np.abs(imgs[4] - imgs[0]).max(axis=2) < 2e-5
     assert same.mean() >= 0.99
+
+
+def test10_huge_gaussians_make_the_tiles_grow_not_the_memory(rng):
+    """Ellipsoids that cover the whole screen would need an entry per tile each: beyond
+    max_pairs the tile size doubles, and the lists stay complete."""
+    cam = tiles.pinhole_camera(sensor_of(res=(64, 64)))
+    n = 50
+    mu = np.stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.05, 0.05, n), np.full(n, 1.0)], 1)
+    rot, h = np.stack([np.eye(3)] * n), np.full((n, 3), 0.5)
+    small = tiles.build_tile_lists(cam, mu, rot, h, 1)
+    capped = tiles.build_tile_lists(cam, mu, rot, h, 1, max_pairs=small.pairs // 10)
+    assert small.tile_size == 1 and capped.tile_size >= 4
+    assert capped.pairs <= small.pairs // 10
+    # every tile of the capped lists still holds all 50 (each covers the screen)
+    counts = np.diff(capped.start.astype(np.int64))
+    assert counts.min() == n and counts.max() == n

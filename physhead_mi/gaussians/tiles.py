@@ -166,14 +166,32 @@ def _tile_meets_ellipse(c, S, half):
     return meets
 
 
-def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size: int = 8) -> TileLists:
+MAX_PAIRS = 64_000_000  # list entries (≈ 512 MB while binning): beyond, the tiles grow
+
+
+def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size: int = 8,
+                     max_pairs: int = MAX_PAIRS) -> TileLists:
     """Bin ellipsoids (see :func:`silhouette_boxes`) into ``tile_size``-pixel tiles, each list
-    sorted by :func:`distance_keys`. Arrays as in :func:`silhouette_boxes` (float64)."""
+    sorted by :func:`distance_keys`. Arrays as in :func:`silhouette_boxes` (float64).
+
+    Gaussians that cover much of the screen (a fresh optimisation, a camera inside the cloud)
+    would need an entry in every tile: while the boxes hold more than ``max_pairs`` entries the
+    tile size doubles (the result's ``tile_size`` says which was used)."""
     mu, rot, h = (np.asarray(a, np.float64) for a in (mu, rot, h))
-    ts, m = int(tile_size), cam.margin
+    sil = silhouettes(cam, mu, rot, h)
+    ts = int(tile_size)
+    while True:
+        lists = _bin(cam, sil, distance_keys(cam, mu, rot, h), ts, max_pairs)
+        if lists is not None:
+            return lists
+        ts *= 2
+
+
+def _bin(cam, sil, key, ts, max_pairs):
+    m = cam.margin
     nx = int(np.ceil((cam.width + 2 * m) / ts))
     ny = int(np.ceil((cam.height + 2 * m) / ts))
-    x0, x1, y0, y1, state, m_e, S_e = silhouettes(cam, mu, rot, h)
+    x0, x1, y0, y1, state, m_e, S_e = sil
     whole = state == 0
     tx0 = np.where(whole, 0, np.floor((x0 + m) / ts))
     tx1 = np.where(whole, nx - 1, np.floor((x1 + m) / ts))
@@ -182,12 +200,13 @@ def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size: int = 8) -> Tile
     seen = (state >= 0) & (tx1 >= 0) & (tx0 <= nx - 1) & (ty1 >= 0) & (ty0 <= ny - 1)
     tx0, tx1 = np.clip(tx0, 0, nx - 1).astype(np.int64), np.clip(tx1, 0, nx - 1).astype(np.int64)
     ty0, ty1 = np.clip(ty0, 0, ny - 1).astype(np.int64), np.clip(ty1, 0, ny - 1).astype(np.int64)
-    key = distance_keys(cam, mu, rot, h)
     g = np.nonzero(seen)[0]
     g = g[np.argsort(key[g], kind="stable")]               # emitted in key order ...
     wx, wy = tx1[g] - tx0[g] + 1, ty1[g] - ty0[g] + 1
     count = wx * wy
     total = int(count.sum())
+    if total > max_pairs and nx * ny > 1:
+        return None
     rep = np.repeat(np.arange(g.size), count)
     local = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
     ty = ty0[g][rep] + local // wx[rep]
