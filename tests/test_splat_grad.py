@@ -142,3 +142,37 @@ def test03_footprint_filter_gradients():
                         ("g.opacities", 3, 5e-3)]:
         ref = fd(scene, integrator, key, i, eps, w)
         check(reverse(scene, integrator, key, i, w)[0], ref, f"filtered {key}[{i}] reverse")
+
+
+def two_layer_scene():
+    """A 'face' layer and a thin 'hair' layer (two Gaussian shapes) seen from 0.5 m."""
+    rng = np.random.default_rng(5)
+    face = gset(rng.uniform(-0.03, 0.03, (3, 3)), np.exp(rng.uniform(np.log(0.015), np.log(0.03), (3, 3))),
+                random_quats(rng, 3), rng.uniform(0.3, 0.8, 3), random_colours(rng, 3, 1) * 0.5)
+    hair = gset(rng.uniform(-0.02, 0.02, (4, 3)) + [0, 0, 0.05], np.tile([0.02, 2e-3, 2e-3], (4, 1)),
+                random_quats(rng, 4), np.full(4, 0.7), random_colours(rng, 4, 1) * 0.5)
+    return mi.load_dict({
+        "type": "scene",
+        "face": make_gaussian_shape("face", face, extent=5.0),
+        "hair": make_gaussian_shape("hair", hair, extent=5.0),
+        "sensor": perspective([0, 0, 0.5], [0, 0, 0], res=RES, fov=20, spp=SPP)})
+
+
+# the hair needles are 2e-3 m thin: ε = 2e-3 there is outside the linear range (FD -150.5 vs
+# AD -160.7; ε = 1e-3, 5e-4, 2.5e-4 give -158.1, -160.0, -160.5: converging to AD)
+@pytest.mark.parametrize("key, i, eps", [("face.data", 0, 2e-3), ("hair.data", 10 * 1 + 1, 5e-4),
+                                         ("hair.opacities", 2, 5e-3)])
+def test04_aov_and_two_layer_gradients(key, i, eps):
+    """A loss on every channel (rgb, alpha, depth, coverage of each layer) of a two-shape scene,
+    through the tile lists: reverse and forward mode against central differences. (Reverse mode
+    of AOVs through mi.render needs the integrator's sample_rays fix: Mitsuba 3.9.1's
+    render_backward multiplies the AOV seeds by a Color3f ray weight and raises a TypeError.)"""
+    scene = two_layer_scene()
+    integrator = mi.load_dict({"type": "gaussian_splat", "aovs": True})
+    channels = np.array(mi.render(scene, integrator=integrator, seed=PRIMAL_SEED)).shape[-1]
+    assert channels >= 3 + 4  # rgb (+ film alpha) + alpha, depth, coverage_face, coverage_hair
+    w = mi.TensorXf(np.random.default_rng(2).uniform(0.5, 1.5, (RES, RES, channels)).astype(np.float32))
+    ref = fd(scene, integrator, key, i, eps, w)
+    check(reverse(scene, integrator, key, i, w)[0], ref, f"{key}[{i}] reverse")
+    check(forward(scene, integrator, key, i, w), ref, f"{key}[{i}] forward")
+    assert integrator.last_tiles is not None  # the tile path ran

@@ -194,6 +194,16 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         return self._sensor_rays(super().render_backward, scene, params, grad_in, sensor, seed,
                                  spp)
 
+    def sample_rays(self, scene, sensor, sampler):
+        """Mitsuba's, with the ray weight as one Float: Mitsuba 3.9.1's ``render_backward``
+        multiplies the AOV seeds by it, and a Color3f weight there raises a TypeError in
+        ``ImageBlock.put`` (so reverse-mode gradients of AOVs fail in every integrator). In RGB
+        variants the three channels of a camera ray's weight are equal."""
+        ray, weight, pos = super().sample_rays(scene, sensor, sampler)
+        if mi.is_rgb:
+            weight = mi.Float(weight[0])
+        return ray, weight, pos
+
     def aov_names(self):
         if not self.use_aovs:
             return []
