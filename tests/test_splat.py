@@ -48,7 +48,7 @@ def trace(scene, integrator, origins, dirs):
     d = np.asarray(dirs, np.float32).reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     ray = mi.Ray3f(mi.Point3f(*o.T), mi.Vector3f(*d.T))
-    L, valid, aovs, (state, _) = integrator.sample(dr.ADMode.Primal, scene, None, ray, active=True)
+    L, valid, aovs, (state, *_) = integrator.sample(dr.ADMode.Primal, scene, None, ray, active=True)
     return np.array(L).T.reshape(-1, 3), np.array([np.array(a) for a in state]).reshape(len(state), -1)
 
 

@@ -176,3 +176,22 @@ def test04_aov_and_two_layer_gradients(key, i, eps):
     check(reverse(scene, integrator, key, i, w)[0], ref, f"{key}[{i}] reverse")
     check(forward(scene, integrator, key, i, w), ref, f"{key}[{i}] forward")
     assert integrator.last_tiles is not None  # the tile path ran
+
+
+@pytest.mark.parametrize("cap", [1, 2])
+def test05_rays_with_more_hits_than_recorded_are_traced_again(monkeypatch, cap):
+    """The primal pass of a derivative render records RECORD_CAP hits per ray; rays with more
+    are traced once more before the replay. With a cap of 1 or 2 most rays of the overlapping
+    scene take that path: gradients still match the finite differences."""
+    import importlib
+
+    mod = importlib.import_module(type(mi.load_dict({"type": "gaussian_splat"})).__module__)
+    monkeypatch.setattr(mod, "RECORD_CAP", cap)
+    scene = small_scene()
+    integrator = mi.load_dict({"type": "gaussian_splat"})
+    w = weights()
+    for key, i, eps, kind in (CASES[0], CASES[3], CASES[4]):
+        ref = fd(scene, integrator, key, i, eps, w)
+        check(reverse(scene, integrator, key, i, w)[0], ref, f"{kind} reverse, cap {cap}")
+        assert integrator.last_retraced > 0.2 * RES * RES * SPP
+        check(forward(scene, integrator, key, i, w), ref, f"{kind} forward, cap {cap}")

@@ -54,7 +54,7 @@ def trace_sensor(scene, integrator, pos):
     ray, o, d = sensor_rays(scene.sensors()[0], pos)
 
     def run():
-        L, _, _, (state, _) = integrator.sample(dr.ADMode.Primal, scene, None, ray)
+        L, _, _, (state, *_) = integrator.sample(dr.ADMode.Primal, scene, None, ray)
         return np.array(L).T, np.array([np.array(a) for a in state])
 
     rgb, state = integrator._sensor_rays(run)

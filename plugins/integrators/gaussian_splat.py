@@ -132,6 +132,7 @@ class ReplayState:
 INF = float("inf")
 NUDGE = 2.0 ** -22  # relative: a few ulps of the coordinates, not a metric offset
 NONE = 0xFFFFFFFF
+RECORD_CAP = 16  # hits per ray the primal pass of a derivative render records (8 bytes each)
 
 
 def _before(t_a, g_a, t_b, g_b):
@@ -163,6 +164,8 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         self.last_overflows = None
         self.last_iterations = None
         self._record = None       # set while a primal pass records hits for the replay
+        self._record_cap = 0      # > 0 inside render_forward/backward: the primal pass records
+        self.last_retraced = None  # rays of the last replay with more hits than were recorded
 
     # ------------------------------------------------------- render entry
     def _remember(self, scene, sensor):
@@ -187,12 +190,22 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
 
     def render_forward(self, scene, params, sensor=0, seed=0, spp=0):
         self._remember(scene, sensor)
-        return self._sensor_rays(super().render_forward, scene, params, sensor, seed, spp)
+        return self._recording(self._sensor_rays, super().render_forward, scene, params, sensor,
+                               seed, spp)
 
     def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0):
         self._remember(scene, sensor)
-        return self._sensor_rays(super().render_backward, scene, params, grad_in, sensor, seed,
-                                 spp)
+        return self._recording(self._sensor_rays, super().render_backward, scene, params,
+                               grad_in, sensor, seed, spp)
+
+    def _recording(self, fn, *args):
+        """Run a derivative pass: its primal pass records up to RECORD_CAP hits per ray for the
+        replay (rays with more are traced once more, alone, before it)."""
+        outer, self._record_cap = self._record_cap, RECORD_CAP
+        try:
+            return fn(*args)
+        finally:
+            self._record_cap = outer
 
     def sample_rays(self, scene, sensor, sampler):
         """Mitsuba's, with the ray weight as one Float: Mitsuba 3.9.1's ``render_backward``
@@ -542,6 +555,28 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             self._record = None
         return offsets, buf_g, buf_t
 
+    def _complete_record(self, scene, pack, shapes, ray, active, tl, count, rec):
+        """The primal pass recorded up to ``cap`` hits per ray at ``ray·cap``; trace the rays
+        with more once again, alone, into a buffer appended to it, and point them there."""
+        base, buf_g, buf_t = rec
+        n = dr.width(count)
+        cap = dr.width(buf_g) // max(n, 1)
+        over = count > cap
+        if not bool(dr.any(over)):
+            self.last_retraced = 0
+            return base, buf_g, buf_t
+        idx = dr.compress(over)
+        self.last_retraced = dr.width(idx)  # rays traced again for the replay
+        sub = mi.Ray3f(mi.Point3f(*[dr.gather(mi.Float, ray.o[k], idx) for k in range(3)]),
+                       mi.Vector3f(*[dr.gather(mi.Float, ray.d[k], idx) for k in range(3)]))
+        sub_active = dr.gather(mi.Bool, mi.Bool(active), idx) if dr.width(mi.Bool(active)) > 1 \
+            else mi.Bool(True)
+        off2, g2, t2 = self._record_hits(scene, pack, shapes, sub, sub_active, tl,
+                                         dr.gather(mi.UInt32, count, idx))
+        base = mi.UInt32(base)
+        dr.scatter(base, off2 + n * cap, idx)
+        return base, dr.concat([buf_g, g2]), dr.concat([buf_t, t2])
+
     def _replay(self, pack, shapes, ray, mode, acc0, dvec, count, rec, active):
         """Radiative-backpropagation replay over the recorded hits only: one loop iteration per
         composited hit (no candidate search, no restarts), each re-evaluated with gradients."""
@@ -591,13 +626,23 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         bg = self._background(scene, ray, srgb)
 
         if primal:
-            st = self._trace(scene, pack, shapes, ray, active, tl)
+            rec = None
+            if self._record_cap:  # a replay follows: record the first hits of every ray
+                n, cap = dr.width(ray), self._record_cap
+                base = dr.arange(mi.UInt32, n) * cap
+                rec = (base, dr.zeros(mi.UInt32, n * cap), dr.zeros(mi.Float, n * cap))
+                self._record = (base, mi.UInt32(cap), rec[1], rec[2])
+            try:
+                st = self._trace(scene, pack, shapes, ray, active, tl)
+            finally:
+                self._record = None
             self.last_overflows = st.n_overflow  # per ray; dr.sum() for the total
             self.last_iterations = st.n_iter     # hull crossings per ray (the cost)
             acc = list(st.acc)
             for i in range(3):
                 acc[i] = acc[i] + st.T * bg[i]
-            state = (acc, st.n_comp)  # what the replay needs: the totals, the hits per ray
+            # what the replay needs: the totals, the hits per ray (and those recorded)
+            state = (acc, st.n_comp, rec)
             # computed by the same kernel as the image: evaluated one by one later, each would
             # run the whole traversal again
             dr.schedule(acc, st.n_comp, st.n_iter, st.n_overflow)
@@ -606,7 +651,10 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         # ------------------------------- record the hits, then replay them with the pack as a leaf
         acc0 = [mi.Float(a) for a in state_in[0]]
         count = mi.UInt32(state_in[1])
-        rec = self._record_hits(scene, pack, shapes, ray, active, tl, count)
+        if len(state_in) > 2 and state_in[2] is not None:
+            rec = self._complete_record(scene, pack, shapes, ray, active, tl, count, state_in[2])
+        else:  # a primal pass that recorded nothing: record every hit now
+            rec = self._record_hits(scene, pack, shapes, ray, active, tl, count)
         leaves = pack.leaves()
         leaf = [dr.detach(a) for a in leaves]
         with dr.resume_grad():  # enable_grad is a no-op while gradients are suspended
