@@ -7,8 +7,8 @@ Prints, in one run:
    the synthetic capture's settings (all strands, 16 substeps × 8 iterations, SDF head);
 1. ms per frame (first call = tracing + compiling, then the warm median) for 100 / 300 / 1000
    guides and all strands (10k, 60k × 16), full effect set, with the NumPy float64 peer running
-   the same step and the Numba float64 port of it when numba is installed (the ``bench``
-   extra; ``--only sizes`` runs this section alone);
+   the same step, the Numba float64 port of it and the Warp float32 port (CPU device; not with
+   ``--quick``) when installed (the ``bench`` extra; ``--only sizes`` runs this section alone);
 2. the cost of each effect (the step with only stretch, plus one effect at a time);
 3. propagation 300 guides → 60k × 16 (Dr.Jit frozen vs NumPy einsum), and guides + propagation +
    strand-Gaussian rebuild per frame;
@@ -118,6 +118,30 @@ def time_numba(model, names, col, frames, substeps=4, iterations=4):
     return ts[0], float(np.median(ts[1:])), x
 
 
+def time_warp(model, names, col, frames, substeps=4, iterations=4):
+    """(first ms = kernel compile or cache load + frame, warm median ms) of the Warp float32
+    port on Warp's CPU device, or None without warp (or numba, whose config reader it uses)."""
+    try:
+        from physhead_mi.sim.peers.warp_step import WarpFrame
+    except ImportError:
+        return None
+    from physhead_mi.sim.scene import SolverConfig
+    from physhead_mi.sim.solver import SolverStrandXPBD
+
+    ref = SolverStrandXPBD(model, _effects(names), SolverConfig(substeps=substeps, iterations=iterations),
+                           col, backend="numpy")
+    peer = WarpFrame(ref, col, device="cpu")
+    control = _motion()
+    x, v = peer.state()
+    ts = []
+    for f in range(frames):
+        c = control(f)
+        t = time.perf_counter()
+        x, v = peer.step(x, v, c, 1 / 24)
+        ts.append((time.perf_counter() - t) * 1e3)
+    return ts[0], float(np.median(ts[1:]))
+
+
 def section_sizes(args, out):
     from physhead_mi.sim.guides import select_guides
     from physhead_mi.sim.model import build_model
@@ -126,12 +150,13 @@ def section_sizes(args, out):
     head, col, dense = _setup(3000 if args.quick else 60000, args.quick)
     print("\n## 1. ms per frame, full effect set (4 substeps × 4 iterations, SDF head, shake + wind)")
     print("(first = trace + compile; Dr.Jit's kernel cache can make later sizes' first calls cheap)")
-    print("(peers: NumPy float64 = the same step.py code; Numba float64 port, prange over strands, "
-          "first = compile or cache load; Warp: not ported)")
+    print("(peers: NumPy float64 = the same step.py code; Numba float64 port, prange over strands; "
+          "Warp float32 port, CPU device, one thread per strand (not with --quick); "
+          "first = compile or cache load)")
     print("(Dr.Jit warm = median of the warm frames, min = the fastest; ratios against the median)")
     print(f"{'strands':>8} {'kind':>7} | {'Dr.Jit first':>12} {'Dr.Jit warm':>11} {'(min)':>7} | {'NumPy':>9} {'ratio':>7} | "
-          f"{'Numba first':>11} {'Numba warm':>10} {'ratio':>7}")
-    rows, numba_rows = {}, {}
+          f"{'Numba first':>11} {'Numba warm':>10} {'ratio':>7} | {'Warp first':>10} {'Warp warm':>9} {'ratio':>7}")
+    rows, numba_rows, warp_rows = {}, {}, {}
     for m in sizes:
         if m < len(dense):
             _, guides = select_guides(dense, m)
@@ -150,9 +175,15 @@ def section_sizes(args, out):
         else:
             numba_rows[m] = nb[1]
             nb_txt = f"{nb[0]:>9.0f}ms {nb[1]:>8.2f}ms {nb[1] / warm:>6.1f}×"
+        wp_ = None if args.quick else time_warp(model, FULL, col, 3 if m >= 10000 else 8)
+        if wp_ is None:
+            nb_txt += f" | {'--quick' if args.quick else 'warp not installed':>29}"
+        else:
+            warp_rows[m] = wp_[1]
+            nb_txt += f" | {wp_[0]:>8.0f}ms {wp_[1]:>7.2f}ms {wp_[1] / warm:>6.1f}×"
         print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms {extra['min']:>7.2f} | {np_ms:>7.1f}ms "
               f"{np_ms / warm:>6.1f}× | {nb_txt}")
-    out["sizes"], out["numba"] = rows, numba_rows
+    out["sizes"], out["numba"], out["warp"] = rows, numba_rows, warp_rows
     return head, col, dense
 
 
@@ -338,12 +369,12 @@ def report_targets(out):
         line("all 60k strands, full effect set, frames/s", 1e3 / s[60000], 30.0, "≥")
     else:
         print("- all 60k strands: not run (--quick)")
-    nb = out.get("numba", {})
+    nb, wa = out.get("numba", {}), out.get("warp", {})
     if s:
         peers = [f"NumPy at all {len(s)} sizes"] + ([f"Numba at {len(nb)}"] if nb else ["Numba not installed"])
-        fastest = all(s[m] < nb.get(m, float("inf")) for m in s)
-        print(f"- fastest of the peers at every size (vs {', '.join(peers)}; Warp not ported): "
-              f"{'met' if fastest else 'NOT met'}")
+        peers += [f"Warp at {len(wa)}"] if wa else ["Warp not run"]
+        fastest = all(s[m] < min(nb.get(m, float("inf")), wa.get(m, float("inf"))) for m in s)
+        print(f"- fastest of the peers at every size (vs {', '.join(peers)}): {'met' if fastest else 'NOT met'}")
 
 
 def main(argv=None):

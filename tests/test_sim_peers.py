@@ -1,25 +1,30 @@
 """Benchmark peers of the strand simulator against the NumPy float64 step they port.
 
-Optional: skipped unless the peer's package (``bench`` extra) is installed. The Numba port is
-float64, so it must agree with the NumPy float64 backend to rounding after several frames of
-the full effect set — contacts, friction, wind turbulence and the head's motion included.
-The first run compiles the Numba frame (≈12 s; cached in ``__pycache__`` afterwards).
+Optional: each test is skipped unless its peer's package (``bench`` extra) is installed. The
+Numba port is float64, so it must agree with the NumPy float64 backend to rounding after
+several frames of the full effect set — contacts, friction, wind turbulence and the head's
+motion included; the Warp port is float32 and is held to float32 round-off. First runs compile
+(Numba ≈12 s, cached in ``__pycache__``; Warp ≈5 s, cached in ``$HOME/.cache/warp``).
 """
 
 import numpy as np
 import pytest
 
-pytest.importorskip("numba")
-
-from physhead_mi.sim.colliders import Colliders, bake_sdf, signed_distance  # noqa: E402
-from physhead_mi.sim.head import head_motion, sphere_head  # noqa: E402
-from physhead_mi.sim.model import Control, build_model  # noqa: E402
-from physhead_mi.sim.peers.numba_step import NumbaFrame  # noqa: E402
-from physhead_mi.sim.run import wind_velocity  # noqa: E402
-from physhead_mi.sim.scene import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig,  # noqa: E402
+from physhead_mi.sim.colliders import Colliders, bake_sdf, signed_distance
+from physhead_mi.sim.head import head_motion, sphere_head
+from physhead_mi.sim.model import Control, build_model
+from physhead_mi.sim.run import wind_velocity
+from physhead_mi.sim.scene import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig,
                                    DragConfig, GravityConfig, MotionConfig, ShapeConfig, SolverConfig,
                                    StretchConfig, WindConfig)
-from physhead_mi.sim.solver import SolverStrandXPBD  # noqa: E402
+from physhead_mi.sim.solver import SolverStrandXPBD
+
+
+def _numba_frame():
+    pytest.importorskip("numba")
+    from physhead_mi.sim.peers.numba_step import NumbaFrame
+
+    return NumbaFrame
 
 # float64 against float64: the two differ in the order of a few roundings only (measured
 # 3e-15 m and 6e-13 m/s after 6 frames); bounds far below any physical effect, far above that
@@ -60,7 +65,7 @@ def _shake_control(wind=WindConfig(speed=4.0)):
 
 def _compare(model, effects, colliders, frames=6, solver_cfg=SolverConfig(substeps=4, iterations=4)):
     ref = SolverStrandXPBD(model, effects, solver_cfg, colliders, backend="numpy")
-    peer = NumbaFrame(ref, colliders)
+    peer = _numba_frame()(ref, colliders)
     control = _shake_control()
     st, spare = ref.state(), ref.state()
     x, v = peer.state()
@@ -103,3 +108,26 @@ def test02_numba_without_ftl_and_analytic_colliders_matches_numpy():
     x, worst_x, worst_v = _compare(model, effects, col)
     assert worst_x <= POS_TOL and worst_v <= VEL_TOL
     assert np.abs(x - model.rest).max() > 0.01
+
+
+def test03_warp_full_frame_matches_numpy_within_float32_round_off(sphere_sdf):
+    pytest.importorskip("numba")  # the Warp port reads its configuration through NumbaFrame
+    pytest.importorskip("warp")
+    from physhead_mi.sim.peers.warp_step import WarpFrame
+
+    model = build_model(_draped_strands())
+    col = Colliders(grid=sphere_sdf)
+    ref = SolverStrandXPBD(model, _full_effects(), SolverConfig(substeps=4, iterations=4), col, backend="numpy")
+    peer = WarpFrame(ref, col, device="cpu")
+    control = _shake_control()
+    st, spare = ref.state(), ref.state()
+    x, v = peer.state()
+    for f in range(6):
+        st, spare = ref.step(st, spare, control(f), 1 / 24), st
+        x, v = peer.step(x, v, control(f), 1 / 24)
+    xn = st.positions()
+    diff = np.linalg.norm(peer.positions(x) - xn, axis=2)
+    # float32 vs float64 round-off, measured q99 2.0e-6 m, max 8.4e-6 m (contact edges amplify it);
+    # the port with a 10 % lower friction coefficient: q99 1.4e-2 m
+    assert np.quantile(diff, 0.99) < 1e-5 and diff.max() < 2e-4
+    assert np.abs(xn - model.rest).max() > 0.02
