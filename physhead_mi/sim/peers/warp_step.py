@@ -5,8 +5,9 @@ Optional (``pip install warp-lang``); nothing in the library imports it. The sam
 with contacts on the length sphere, trilinear SDF, friction, damping, drag, wind with gusts and
 turbulence), in **float32** (Warp's native precision), one strand per Warp thread with the whole
 frame inside the kernel, on Warp's CPU device (``device="cpu"``) or a GPU (``"cuda"``). Warp's
-CPU backend compiles the kernel with its bundled Clang (tens of seconds on first use, then
-cached in Warp's kernel cache) and runs it on one thread. Unsupported options (as in the Numba
+CPU backend compiles the kernel with its bundled Clang (≈2 s forward only, 4.4 s with Warp's
+default adjoint kernels, on first use; then cached in ``$HOME/.cache/warp``) and runs it on one
+thread. Unsupported options (as in the Numba
 port): ``every_iteration``, ``linear_rounds``.
 """
 
@@ -26,7 +27,10 @@ from .numba_step import (BENDING, BODY, COLLISION, DAMPING, DRAG, FTL, GRAVITY, 
 
 __all__ = ["WarpFrame"]
 
-wp.config.quiet = True
+import logging  # noqa: E402
+
+wp.config.log_level = logging.ERROR  # no start-up banner, no-CUDA warning, module-load lines (the benchmark table)
+wp.config.enable_backward = False      # forward only: the adjoint kernels multiply the compile time
 
 _GRAVITY, _DAMPING, _DRAG, _WIND = wp.constant(GRAVITY), wp.constant(DAMPING), wp.constant(DRAG), wp.constant(WIND)
 _STRETCH, _BENDING, _SHAPE = wp.constant(STRETCH), wp.constant(BENDING), wp.constant(SHAPE)
