@@ -320,42 +320,88 @@ def shape_index(pack: SplatPack, g):
 RECORD_FLOATS = 16  # one 4×4 block (64 bytes) per Gaussian, two with the footprint filter
 
 
-def eval_records(pack: SplatPack):
-    """Per-Gaussian records for fast primal evaluation along many candidate rays (tile lists):
-    one gather of a 64-byte block instead of eleven scattered ones and no quaternion algebra.
-
-    Block 0 rows: ``(M row i, μ_i)`` for i = 0..2 with ``M = diag(1/σ′) Rᵀ``, then
-    ``(opacity·Πσ/σ′, extent², 0, 0)``; with the footprint filter block 1 holds the rows of
-    ``diag(1/σ) Rᵀ`` (for κ). Detached: the replay differentiates through :func:`peak_eval`.
-    Returns ``(records mi.Float [N·16·blocks], blocks)``.
-    """
+def record_columns(pack: SplatPack):
+    """The per-Gaussian records of :func:`eval_records` as columns (``mi.Float [N]`` each, None
+    for padding), differentiable in the pack. Block 0 rows: ``(M row i, μ_i)`` for i = 0..2
+    with ``M = diag(1/σ′) Rᵀ``, then ``(opacity·Πσ/σ′, extent², 0, 0)``; with the footprint
+    filter block 1 holds the rows of ``diag(1/σ) Rᵀ`` (for κ). Returns ``(columns, blocks)``."""
     import drjit as dr
     import mitsuba as mi
 
     n = dr.width(pack.opacity)
     idx = dr.arange(mi.UInt32, n)
-    q = mi.Quaternion4f(*[dr.detach(a) for a in pack.q])
-    rt = dr.quat_to_matrix(mi.Matrix3f, q).T
-    inv_sf = [dr.detach(a) for a in pack.inv_sf]
+    rt = dr.quat_to_matrix(mi.Matrix3f, mi.Quaternion4f(*pack.q)).T
     e2 = mi.Float(pack.extents[0] ** 2)
     for off, extent in zip(pack.offsets[1:], pack.extents[1:]):
         e2 = dr.select(idx >= off, extent * extent, e2)
     blocks = 2 if pack.filtered else 1
-    rec = dr.zeros(mi.Float, n * RECORD_FLOATS * blocks)
-    base = idx * (RECORD_FLOATS * blocks)
+    cols = [None] * (RECORD_FLOATS * blocks)
     for i in range(3):
         for j in range(3):
-            dr.scatter(rec, rt[i][j] * inv_sf[i], base + 4 * i + j)
-        dr.scatter(rec, dr.detach(pack.mu[i]), base + 4 * i + 3)
-    dr.scatter(rec, dr.detach(pack.opacity), base + 12)
-    dr.scatter(rec, e2, base + 13)
-    if pack.filtered:
-        inv_s = [dr.detach(a) for a in pack.inv_s]
-        for i in range(3):
-            for j in range(3):
-                dr.scatter(rec, rt[i][j] * inv_s[i], base + RECORD_FLOATS + 4 * i + j)
+            cols[4 * i + j] = rt[i][j] * pack.inv_sf[i]
+            if pack.filtered:
+                cols[RECORD_FLOATS + 4 * i + j] = rt[i][j] * pack.inv_s[i]
+        cols[4 * i + 3] = pack.mu[i]
+    cols[12], cols[13] = pack.opacity, e2
+    return cols, blocks
+
+
+def sh_columns(pack: SplatPack):
+    """The SH coefficients as record columns: ``3K`` (coefficient-major, as in the pack) padded
+    with None to a multiple of 4. Returns ``(columns, stride)``."""
+    k3 = 3 * (pack.sh_degree + 1) ** 2
+    stride = 4 * ((k3 + 3) // 4)
+    return list(pack.sh[:k3]) + [None] * (stride - k3), stride
+
+
+def flatten_columns(cols):
+    """Detached columns → one flat record array ``[N·len(cols)]`` (None → 0), evaluated."""
+    import drjit as dr
+    import mitsuba as mi
+
+    n = dr.width(next(c for c in cols if c is not None))
+    stride = len(cols)
+    base = dr.arange(mi.UInt32, n) * stride
+    rec = dr.zeros(mi.Float, n * stride)
+    for k, c in enumerate(cols):
+        if c is not None:
+            dr.scatter(rec, dr.detach(c), base + k)
     dr.eval(rec)
-    return rec, blocks
+    return rec
+
+
+def column_of(records, stride: int, k: int, n: int):
+    """Column ``k`` (``[n]``) of a flat record array of ``stride`` floats per Gaussian."""
+    import drjit as dr
+    import mitsuba as mi
+
+    return dr.gather(mi.Float, records, dr.arange(mi.UInt32, n) * stride + k)
+
+
+def eval_records(pack: SplatPack):
+    """Per-Gaussian records for fast primal evaluation along many candidate rays (tile lists):
+    one gather of a 64-byte block instead of eleven scattered ones and no quaternion algebra
+    (layout: :func:`record_columns`; detached). Returns ``(mi.Float [N·16·blocks], blocks)``."""
+    cols, blocks = record_columns(pack)
+    return flatten_columns(cols), blocks
+
+
+def sh_colour_record(records, stride: int, degree: int, g, d, active, mode=None):
+    """:func:`sh_colour` from :func:`sh_records` (gathers of 4 consecutive floats; ``mode``:
+    the reduction mode of their adjoint scatter-adds)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from .sh import eval_sh
+
+    mode = dr.ReduceMode.Auto if mode is None else mode
+    flat = []
+    for j in range(stride // 4):
+        v = dr.gather(mi.Vector4f, records, g * (stride // 4) + j, active, mode=mode)
+        flat += [v.x, v.y, v.z, v.w]
+    k = (degree + 1) ** 2
+    coeffs = [mi.Color3f(flat[3 * i], flat[3 * i + 1], flat[3 * i + 2]) for i in range(k)]
+    return eval_sh(d, coeffs, degree)
 
 
 def _rows_dot(m, v, row_offset=0):
@@ -364,7 +410,7 @@ def _rows_dot(m, v, row_offset=0):
     return mi.Vector3f(*[m[i][0] * v.x + m[i][1] * v.y + m[i][2] * v.z for i in range(3)])
 
 
-def peak_eval_record(records, blocks: int, g, o, d, active):
+def peak_eval_record(records, blocks: int, g, o, d, active, mode=None):
     """Primal :func:`peak_eval` from :func:`eval_records`, evaluated from the point of the ray
     nearest the centre (float32 accuracy for thin Gaussians far away).
 
@@ -373,7 +419,8 @@ def peak_eval_record(records, blocks: int, g, o, d, active):
     import drjit as dr
     import mitsuba as mi
 
-    m = dr.gather(mi.Matrix4f, records, g * blocks, active)
+    mode = dr.ReduceMode.Auto if mode is None else mode  # of the adjoint scatter-adds
+    m = dr.gather(mi.Matrix4f, records, g * blocks, active, mode=mode)
     mu = mi.Point3f(m[0][3], m[1][3], m[2][3])
     tc = dr.dot(mu - o, d)
     rel = o + d * tc - mu
@@ -384,7 +431,7 @@ def peak_eval_record(records, blocks: int, g, o, d, active):
     m2 = dr.dot(pl, pl)
     opacity = m[3][0]
     if blocks == 2:
-        du = _rows_dot(dr.gather(mi.Matrix4f, records, g * blocks + 1, active), d)
+        du = _rows_dot(dr.gather(mi.Matrix4f, records, g * blocks + 1, active, mode=mode), d)
         opacity = opacity * dr.sqrt(dr.dot(du, du) / dd)
     alpha = dr.minimum(opacity * dr.exp(-0.5 * m2), ALPHA_MAX)
     return tc + t, m2, alpha, m[3][1]

@@ -117,6 +117,26 @@ class SplatLoopState:
 
 
 @dataclass
+class ReplayPack:
+    """What the replay reads, as differentiable per-Gaussian records (see splat.eval_records)."""
+
+    rec: mi.Float
+    blocks: int
+    sh: mi.Float
+    stride: int
+    sh_degree: int
+    offsets: list
+
+
+def REPLAY_REDUCE():
+    """Reduction mode of the replay's gradient scatter-adds: on the CPU, Expand (per-thread
+    copies, no atomics) whatever the record size; Dr.Jit's Auto falls back to atomics above
+    its 1M-entry threshold."""
+    return dr.ReduceMode.Expand if dr.backend_v(mi.Float) == dr.JitBackend.LLVM else \
+        dr.ReduceMode.Auto
+
+
+@dataclass
 class ReplayState:
     """The replay loop (one lane per ray) over the hits its primal pass recorded."""
 
@@ -132,7 +152,8 @@ class ReplayState:
 INF = float("inf")
 NUDGE = 2.0 ** -22  # relative: a few ulps of the coordinates, not a metric offset
 NONE = 0xFFFFFFFF
-RECORD_CAP = 16  # hits per ray the primal pass of a derivative render records (8 bytes each)
+RECORD_CAP = 64  # hits per ray the primal pass of a derivative render records (8 bytes each)
+RECORD_BYTES = 256 << 20  # ... within this memory (fewer per ray for very many rays)
 
 
 def _before(t_a, g_a, t_b, g_b):
@@ -273,10 +294,13 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         with dr.resume_grad(when=not primal):
             if primal:
                 alpha, t = a_slot, t_slot
-            else:
-                t_rel, _, alpha, _ = splat.peak_eval(pack, g, o + d * dr.detach(t_slot), d, mask)
-                t = t_slot + t_rel
-            colour = splat.sh_colour(pack, g, d, mask)
+                colour = splat.sh_colour(pack, g, d, mask)
+            else:  # a recorded hit, re-evaluated with gradients from the records
+                red = REPLAY_REDUCE()
+                t, _, alpha, _ = splat.peak_eval_record(pack.rec, pack.blocks, g, o, d, mask,
+                                                        red)
+                colour = splat.sh_colour_record(pack.sh, pack.stride, pack.sh_degree, g, d,
+                                                mask, red)
             w = dr.detach(st.T) * alpha
             vals = self._values(pack, g, t, colour, n_shapes)
             le = [w * v for v in vals]
@@ -628,9 +652,11 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         if primal:
             rec = None
             if self._record_cap:  # a replay follows: record the first hits of every ray
-                n, cap = dr.width(ray), self._record_cap
+                n = dr.width(ray)
+                cap = max(1, min(self._record_cap, RECORD_BYTES // (8 * max(n, 1))))
                 base = dr.arange(mi.UInt32, n) * cap
-                rec = (base, dr.zeros(mi.UInt32, n * cap), dr.zeros(mi.Float, n * cap))
+                # never read beyond each ray's count: no need to clear them
+                rec = (base, dr.empty(mi.UInt32, n * cap), dr.empty(mi.Float, n * cap))
                 self._record = (base, mi.UInt32(cap), rec[1], rec[2])
             try:
                 st = self._trace(scene, pack, shapes, ray, active, tl)
@@ -655,21 +681,28 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             rec = self._complete_record(scene, pack, shapes, ray, active, tl, count, state_in[2])
         else:  # a primal pass that recorded nothing: record every hit now
             rec = self._record_hits(scene, pack, shapes, ray, active, tl, count)
-        leaves = pack.leaves()
-        leaf = [dr.detach(a) for a in leaves]
+        # the replay differentiates through per-Gaussian records (their gradients accumulate
+        # in one 64-byte block per Gaussian, not in 20+ separate arrays); their gradients then
+        # go through the records' columns to the pack in one elementwise pass
+        with dr.resume_grad():
+            rcols, blocks = splat.record_columns(pack)
+            scols, stride = splat.sh_columns(pack)
+            groups = [rcols, scols]
+            live = [any(c is not None and dr.grad_enabled(c) for c in cols) for cols in groups]
+        leaf = [splat.flatten_columns(cols) for cols in groups]
         with dr.resume_grad():  # enable_grad is a no-op while gradients are suspended
-            # only arrays that depend on a differentiated parameter: every enabled leaf costs a
-            # scatter-add per composited hit in the replay
-            dr.enable_grad([lf for lf, a in zip(leaf, leaves) if dr.grad_enabled(a)])
+            dr.enable_grad([lf for lf, on in zip(leaf, live) if on])
         if mode == dr.ADMode.Forward:
             with dr.resume_grad():  # grad_enabled() reads False while suspended
-                live = [i for i, a in enumerate(leaves) if dr.grad_enabled(a)]
-                if live:
-                    tang = dr.forward_to(*[leaves[i] for i in live])
-                    tang = tang if isinstance(tang, (tuple, list)) else (tang,)
-                    for i, tg in zip(live, tang):
-                        dr.set_grad(leaf[i], tg)
-        lpack = pack.with_leaves(leaf)
+                for lf, cols, on in zip(leaf, groups, live):
+                    if on:  # the tangent of each record column, flattened like the records
+                        on_cols = [c for c in cols if c is not None and dr.grad_enabled(c)]
+                        res = dr.forward_to(*on_cols)
+                        res = iter(res if isinstance(res, (tuple, list)) else [res])
+                        tang = [next(res) if c is not None and dr.grad_enabled(c) else None
+                                for c in cols]
+                        dr.set_grad(lf, splat.flatten_columns(tang))
+        lpack = ReplayPack(leaf[0], blocks, leaf[1], stride, pack.sh_degree, pack.offsets)
         dvec = None
         if mode == dr.ADMode.Backward:
             dvec = self._adjoint(δL, δaovs, acc0, srgb, n_ch, n_shapes)
@@ -677,12 +710,18 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         if mode == dr.ADMode.Backward:
             dr.eval()
             with dr.resume_grad():  # dr.grad reads zero while gradients are suspended
-                grads = [dr.grad(lf) for lf in leaf]
-                for a, gr in zip(leaves, grads):
-                    if dr.grad_enabled(a):
-                        dr.set_grad(a, gr)
-                        dr.enqueue(dr.ADMode.Backward, a)
-                dr.traverse(dr.ADMode.Backward)
+                obj = None
+                for lf, cols, on in zip(leaf, groups, live):
+                    if not on:
+                        continue
+                    grad = dr.grad(lf)
+                    n = dr.width(pack.opacity)
+                    for k, c in enumerate(cols):
+                        if c is not None and dr.grad_enabled(c):
+                            term = c * splat.column_of(grad, len(cols), k, n)
+                            obj = term if obj is None else obj + term
+                if obj is not None:
+                    dr.backward_from(obj)
             return mi.Spectrum(0.0), True, [mi.Float(0.0)] * len(self.aov_names()), None
         δ = self._tangent_outputs(st.dacc, acc0, srgb, n_shapes)
         return δ[0], True, δ[1], None
