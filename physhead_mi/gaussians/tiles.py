@@ -143,26 +143,39 @@ def distance_keys(cam: PinholeCamera, mu, rot, h):
     return dist - np.linalg.norm(local, axis=1)
 
 
-def _tile_meets_ellipse(c, S, half):
-    """May the axis-aligned square of half-width ``half`` centred at ``c [M, 2]`` (relative to
-    the ellipse centres) meet the ellipses ``(x)ᵀ S⁻¹ x ≤ 1`` (``S [M, 2, 2]``)? False only
-    where a separating axis proves they do not: the ellipse's two axes and its normal towards
-    the square (the x and y axes are the bounding-box test already made)."""
+def _ellipse_axes(S):
+    """Per ellipse ``S [N, 2, 2]``: unit major and minor axes ``[N, 2]`` and their semi-axis
+    lengths ``[N]``."""
     a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
     half_tr, det = 0.5 * (a + d), a * d - b * b
-    l1 = half_tr + np.sqrt(np.maximum(half_tr ** 2 - det, 0.0))     # larger eigenvalue
+    root = np.sqrt(np.maximum(half_tr ** 2 - det, 0.0))
+    l1, l2 = half_tr + root, np.maximum(half_tr - root, 0.0)
     v1, v2 = np.stack([b, l1 - a], 1), np.stack([l1 - d, b], 1)
     major = np.where((np.abs(v1).sum(1) >= np.abs(v2).sum(1))[:, None], v1, v2)
+    length = np.linalg.norm(major, axis=1)
+    major = np.where(length[:, None] > 1e-300, major / np.maximum(length, 1e-300)[:, None],
+                     np.array([1.0, 0.0]))
     minor = np.stack([-major[:, 1], major[:, 0]], 1)
-    normal = np.stack([d * c[:, 0] - b * c[:, 1], a * c[:, 1] - b * c[:, 0]], 1)  # adj(S)·c
+    return major, minor, np.sqrt(np.maximum(l1, 0.0)), np.sqrt(l2)
+
+
+def _tile_meets_ellipse(c, S, axes, half):
+    """May the axis-aligned square of half-width ``half`` centred at ``c [M, 2]`` (relative to
+    the ellipse centres) meet the ellipses ``xᵀ S⁻¹ x ≤ 1`` (``S [M, 2, 2]``, ``axes`` their
+    :func:`_ellipse_axes` per pair)? False only where a separating axis proves they do not:
+    the ellipse's two axes and its normal towards the square (x and y: the box test)."""
+    major, minor, r1, r2 = axes
+    cx, cy = c[:, 0], c[:, 1]
     meets = np.ones(len(c), bool)
-    for n in (major, minor, normal):
-        length = np.linalg.norm(n, axis=1)
-        ok = length > 1e-300
-        n = n / np.where(ok, length, 1.0)[:, None]
-        reach = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", n, S, n), 0.0)) + \
-            (np.abs(n[:, 0]) + np.abs(n[:, 1])) * half + BOX_SLACK
-        meets &= ~ok | (np.abs(np.einsum("mi,mi->m", n, c)) <= reach)
+    for u, r in ((major, r1), (minor, r2)):
+        reach = r + (np.abs(u[:, 0]) + np.abs(u[:, 1])) * half + BOX_SLACK
+        meets &= np.abs(u[:, 0] * cx + u[:, 1] * cy) <= reach
+    a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+    nx, ny = d * cx - b * cy, a * cy - b * cx            # adj(S)·c, not normalised: both sides
+    norm = np.sqrt(nx * nx + ny * ny)                    # of the test scale with |n|
+    reach = np.sqrt(np.maximum(a * nx * nx + 2 * b * nx * ny + d * ny * ny, 0.0)) + \
+        (np.abs(nx) + np.abs(ny)) * half + BOX_SLACK * norm
+    meets &= np.abs(nx * cx + ny * cy) <= reach
     return meets
 
 
@@ -217,8 +230,9 @@ def _bin(cam, sil, key, ts, max_pairs):
     if big.size:
         gg = g[rep[big]]
         centre = np.stack([(tx[big] + 0.5) * ts - m, (ty[big] + 0.5) * ts - m], 1) - m_e[gg]
+        axes = _ellipse_axes(S_e)                          # per Gaussian, then per pair
         keep = np.ones(rep.size, bool)
-        keep[big] = _tile_meets_ellipse(centre, S_e[gg], 0.5 * ts)
+        keep[big] = _tile_meets_ellipse(centre, S_e[gg], tuple(x[gg] for x in axes), 0.5 * ts)
         ty, tx, rep = ty[keep], tx[keep], rep[keep]
     tile = ty * nx + tx
     order = np.argsort(tile, kind="stable")                # ... so each tile stays in key order
