@@ -200,6 +200,17 @@ def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size: int = 8,
         ts *= 2
 
 
+def _stable_order(values):
+    """``np.argsort(values, kind="stable")`` for non-negative integers below 2³², as two
+    16-bit radix passes (NumPy sorts 16-bit keys by radix: ~3× faster than its int64 sort)."""
+    lo = (values & 0xFFFF).astype(np.uint16)
+    order = np.argsort(lo, kind="stable")
+    if values.size and int(values.max()) > 0xFFFF:
+        hi = (values >> 16).astype(np.uint16)
+        order = order[np.argsort(hi[order], kind="stable")]
+    return order
+
+
 def _bin(cam, sil, key, ts, max_pairs):
     m = cam.margin
     nx = int(np.ceil((cam.width + 2 * m) / ts))
@@ -220,8 +231,8 @@ def _bin(cam, sil, key, ts, max_pairs):
     total = int(count.sum())
     if total > max_pairs and nx * ny > 1:
         return None
-    rep = np.repeat(np.arange(g.size), count)
-    local = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+    rep = np.repeat(np.arange(g.size, dtype=np.int32), count)
+    local = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(count) - count, count)
     ty = ty0[g][rep] + local // wx[rep]
     tx = tx0[g][rep] + local % wx[rep]
     # drop the tiles of the box that the silhouette ellipse provably misses (thin needles seen
@@ -235,7 +246,7 @@ def _bin(cam, sil, key, ts, max_pairs):
         keep[big] = _tile_meets_ellipse(centre, S_e[gg], tuple(x[gg] for x in axes), 0.5 * ts)
         ty, tx, rep = ty[keep], tx[keep], rep[keep]
     tile = ty * nx + tx
-    order = np.argsort(tile, kind="stable")                # ... so each tile stays in key order
+    order = _stable_order(tile)                            # ... so each tile stays in key order
     tile = tile[order]
     start = np.searchsorted(tile, np.arange(nx * ny + 1)).astype(np.uint32)
     gl = g[rep[order]]
