@@ -148,6 +148,13 @@ def section_sizes(args, out):
 
     sizes = [100, 300, 1000] if args.quick else [100, 300, 1000, 10000, 60000]
     head, col, dense = _setup(3000 if args.quick else 60000, args.quick)
+    if not args.quick:  # start Warp before the table: its start-up prints (no CUDA driver) stay out of it
+        try:
+            from physhead_mi.sim.peers import warp_step
+
+            warp_step.wp.init()
+        except ImportError:
+            pass
     print("\n## 1. ms per frame, full effect set (4 substeps × 4 iterations, SDF head, shake + wind)")
     print("(first = trace + compile; Dr.Jit's kernel cache can make later sizes' first calls cheap)")
     print("(peers: NumPy float64 = the same step.py code; Numba float64 port, prange over strands; "
