@@ -571,7 +571,7 @@ def test28_packed_sdf_corners_match_the_trilinear_reference(variant, rng):
 
     head = sphere_head(radius=0.09, subdivisions=2)
     grid = bake_sdf(head.v_template, head.f, resolution=24, margin=0.05)
-    cfg = type("C", (), {"grid": (tuple(grid.origin), grid.spacing, grid.shape)})()
+    cfg = type("C", (), {"grid": (tuple(grid.origin), grid.spacing, grid.shape), "grid_packed": True})()
     pts = rng.uniform(-0.16, 0.16, size=(3, 4000))       # inside, outside and beyond the grid
     d_ref, g_ref = grid.sample(pts.T)
     packed = grid_corners(grid.values)
@@ -579,10 +579,12 @@ def test28_packed_sdf_corners_match_the_trilinear_reference(variant, rng):
     assert np.allclose(d, d_ref, rtol=0, atol=1e-14)
     assert np.allclose(g / grid.spacing, g_ref.T, rtol=0, atol=1e-10)
     B = DrJitBackend()
-    vals = mi.Float(packed.astype(np.float32))
-    d32, g32 = _grid_sample(B, cfg, vals, mi.Vector3f(pts.astype(np.float32)))
-    assert np.abs(np.array(d32) - d_ref).max() < 1e-6
-    assert np.abs(np.array(g32) / grid.spacing - g_ref.T).max() < 1e-3 * np.abs(g_ref).max()
+    for packed_grid in (True, False):  # packet loads, and the 8 gathers of grids too large to pack
+        cfg.grid_packed = packed_grid
+        vals = mi.Float((packed if packed_grid else grid.values.reshape(-1)).astype(np.float32))
+        d32, g32 = _grid_sample(B, cfg, vals, mi.Vector3f(pts.astype(np.float32)))
+        assert np.abs(np.array(d32) - d_ref).max() < 1e-6
+        assert np.abs(np.array(g32) / grid.spacing - g_ref.T).max() < 1e-3 * np.abs(g_ref).max()
     assert np.ptp(d_ref) > 0.1 and (d_ref < 0).any()      # not vacuous: both sides of the surface
 
 

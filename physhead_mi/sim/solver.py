@@ -114,12 +114,18 @@ def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) ->
         if colliders.grid is not None:
             gr = colliders.grid
             kw["grid"] = (tuple(map(float, gr.origin)), float(gr.spacing), tuple(int(x) for x in gr.shape))
+            kw["grid_packed"] = gr.values.size * 8 * 4 <= PACKED_GRID_BYTES
     bd: BodyConfig | None = effects.get("body")
     if bd is not None:
         nrm = tuple(map(float, _unit(bd.normal)))
         kw["body"] = (nrm, float(np.dot(nrm, bd.point)), float(bd.friction))
     return _step.FrameConfig(n=n, substeps=solver.substeps, iterations=solver.iterations, terms=terms,
                              max_speed=float(solver.max_speed), **kw)
+
+
+#: largest SDF stored as 8 corners per cell (float32 bytes): one packet load per sample instead of
+#: 8 gathers; a larger grid (resolution ≳ 200) keeps its nodes only
+PACKED_GRID_BYTES = 128 * 2 ** 20
 
 
 #: frames with more substeps run them in a symbolic Dr.Jit loop: measured (300 strands, 4 substeps)
@@ -284,7 +290,8 @@ class SolverStrandXPBD:
         arc = m.arc_length
         grid = None
         if colliders is not None and colliders.grid is not None and "collision" in self.config.terms:
-            flat = _step.grid_corners(colliders.grid.values)  # one packet load per SDF sample
+            values = colliders.grid.values  # packed: one packet load per SDF sample
+            flat = _step.grid_corners(values) if self.config.grid_packed else values.reshape(-1)
             grid = flat.copy() if self.backend == "numpy" else self._column(flat)
         if self.backend == "numpy":
             return _step.Arrays(

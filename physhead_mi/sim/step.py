@@ -219,6 +219,7 @@ class FrameConfig:
     spheres: tuple = ()           # ((center, radius), ...)
     capsules: tuple = ()          # ((a, b, radius), ...)
     grid: tuple | None = None     # (origin [3], spacing, shape [3])
+    grid_packed: bool = True      # SDF values as grid_corners (8 per cell, one packet load)
     body: tuple | None = None     # (normal [3], offset, friction)
     max_speed: float = 0.0
     trace_log: "TraceLog" = field(default_factory=lambda: TraceLog(), compare=False)
@@ -390,7 +391,8 @@ def grid_corners(values: np.ndarray) -> np.ndarray:
 def _grid_sample(B, cfg, values, q):
     """Trilinear SDF value and gradient at head-frame point q (clamped to the grid).
 
-    ``values``: the packed corners of :func:`grid_corners`."""
+    ``values``: the packed corners of :func:`grid_corners` (``cfg.grid_packed``), or the nodes
+    ``[nx·ny·nz]`` (8 gathers: grids too large to store 8× over)."""
     origin, spacing, shape = cfg.grid
     u = [B.minimum(B.maximum((q[a] - origin[a]) * (1.0 / spacing), 0.0), shape[a] - 1.000001) for a in range(3)]
     i0 = [B.floor(u[a]) for a in range(3)]
@@ -398,8 +400,11 @@ def _grid_sample(B, cfg, values, q):
     ii = [B.to_int(i0[a]) for a in range(3)]
     sy, sx = shape[2], shape[1] * shape[2]
     base = ii[0] * sx + ii[1] * sy + ii[2]
-    corner = B.gather_packet(values, base, 8)
-    c = {(a, b, e): corner[4 * a + 2 * b + e] for a in (0, 1) for b in (0, 1) for e in (0, 1)}
+    if cfg.grid_packed:
+        corner = B.gather_packet(values, base, 8)
+        c = {(a, b, e): corner[4 * a + 2 * b + e] for a in (0, 1) for b in (0, 1) for e in (0, 1)}
+    else:
+        c = {(a, b, e): B.gather(values, base + (a * sx + b * sy + e)) for a in (0, 1) for b in (0, 1) for e in (0, 1)}
     fx, fy, fz = f
     # lerp(a, b, t) = a + t·(b − a): one FMA, and the differences are the gradient's terms
     dx = {(b, e): c[1, b, e] - c[0, b, e] for b in (0, 1) for e in (0, 1)}
