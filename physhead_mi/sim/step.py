@@ -425,7 +425,8 @@ def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None, spher
     ``x_prev`` is the particle's position at the start of the substep (friction acts on the
     motion relative to the head over the substep). ``lin``: a dict; empty, it receives the SDF
     sample (point, distance, normal) taken here; filled, the SDF is not sampled again but
-    linearised about that sample (d ≈ d₀ + n₀·(q − q₀): 8 gathers saved per later round).
+    linearised about that sample (d ≈ d₀ + n₀·(q − q₀): one SDF load saved per later round).
+    ``sphere = (parent, L)`` in the head frame: contacts land on that length sphere.
     """
     q = to_head(B, Tc, x)
     hit, normal, depth = None, B.vec(0.0, 0.0, 0.0), 0.0 * q[0]
@@ -495,10 +496,13 @@ def _has_head_colliders(cfg) -> bool:
 def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
     """Final root → tip pass: each particle at exactly its rest distance from its parent.
 
-    Contacts are resolved per particle inside the pass: push out, put back on the sphere of
-    radius L around the parent, ``ftl_contact_rounds`` times, so that segment lengths stay exact
-    and the penetration left shrinks with every round (Müller et al. 2012; the DFTL velocity
-    correction is applied in :func:`substep`).
+    Contacts are resolved per particle inside the pass, ``ftl_contact_rounds`` times: sample
+    the colliders, move the particle to the closest point of its parent's length sphere inside
+    the contact plane (:func:`_on_sphere`; ``contact_on_sphere``), friction, back onto the
+    sphere — segment lengths stay exact and a second round corrects the surface's curvature
+    (Müller et al. 2012; the DFTL velocity correction is applied in :func:`substep`). Measured on
+    the shipped scenes: 2 rounds leave no penetration, where 3 rounds of push-out along the
+    normal then rescale (which undoes part of the push) left up to 1.5 mm.
     """
     cfg.trace_log.append("ftl")
     contacts = _has_head_colliders(cfg) or "body" in cfg.terms
