@@ -92,10 +92,10 @@ def test02_overlapping_rays_match_numpy_reference(rng, k_buf, proxy):
     ref = np.array([composite_ray(g, o, d, min_transmittance=0.0)[0] for o, d in zip(origins, dirs)])
     counts = [len(composite_ray(g, o, d)[3]) for o, d in zip(origins, dirs)]
     assert min(counts) >= 4  # each ray really crosses several Gaussians
-    if k_buf >= 8:  # exact while the buffer does not overflow
-        assert overflows == 0 and np.abs(rgb - ref).max() < 1e-4
-    else:  # small buffers overflow here: still close, never exact for all rays at K = 1
-        assert np.abs(rgb - ref).max() < 0.2
+    # exact for every K: a full buffer drops its latest hit and the ray restarts from its origin
+    assert np.abs(rgb - ref).max() < 1e-4
+    if k_buf == 1:
+        assert overflows > 0  # the restarts really were exercised
     # alpha and expected depth channels (state: rgb, alpha, depth·alpha)
     ref_a = np.array([composite_ray(g, o, d, min_transmittance=0.0)[1] for o, d in zip(origins, dirs)])
     assert np.abs(state[3] - ref_a).max() < 1e-4

@@ -44,10 +44,10 @@ composited front to back in the order of the peaks (ties: by index). Candidates 
   candidates per ray: ``self.last_iterations``; the lists: ``self.last_tiles``). No BVH query.
 - **the BVH** of the shapes' triangle hull proxies otherwise (arbitrary rays through
   ``sample()``, other sensors, scenes with other shapes, which are opaque black occluders): each
-  hull entry gives one Gaussian, hits arrive in entry order and the same buffer sorts them, exact
-  while it does not overflow (overflows counted in ``self.last_overflows``). Rays continue from a
-  few ulps past the hit, skipping a re-hit of the Gaussian just entered and hull exits
-  (pinhole renders cull ``hull`` proxies for the camera centre).
+  hull entry gives one Gaussian, hits arrive in entry order and the same buffer sorts them; a
+  full buffer drops its latest hit and the ray later restarts just before the earliest dropped
+  hull entry (restarts: ``self.last_overflows``). Rays continue from a few ulps past the hit,
+  skipping a re-hit of the Gaussian just entered and hull exits.
 
 Colours: SH degree 0–3 (3DGS convention); shapes with ``srgb=true`` are composited in sRGB and
 converted to linear (differentiated through). See docs/rendering.md.
@@ -106,6 +106,7 @@ class SplatLoopState:
     n_overflow: mi.UInt32 = None
     n_hits: mi.UInt32 = None    # tile lists: hits composited (what max_hits bounds there)
     n_comp: mi.UInt32 = None    # hits that changed the result (T above the threshold): recorded
+    flush: mi.Bool = None       # BVH: this pass found its last candidate, the buffer empties
     active: mi.Bool = None
 
     DRJIT_STRUCT = {"t_off": mi.Float, "cur": mi.UInt32, "end": mi.UInt32, "prev_g": mi.UInt32, "T": mi.Float, "acc": list,
@@ -113,7 +114,8 @@ class SplatLoopState:
                     "slot_i": list, "t_last": mi.Float, "g_last": mi.UInt32,
                     "t_drop": mi.Float, "g_drop": mi.UInt32, "i_min": mi.UInt32,
                     "n_iter": mi.UInt32, "n_overflow": mi.UInt32,
-                    "n_hits": mi.UInt32, "n_comp": mi.UInt32, "active": mi.Bool}
+                    "n_hits": mi.UInt32, "n_comp": mi.UInt32, "flush": mi.Bool,
+                    "active": mi.Bool}
 
 
 @dataclass
@@ -366,6 +368,17 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             out_a.append(dr.select(here, a_new, dr.select(after, sl_a[i - 1] if i else 0.0, sl_a[i])))
         st.slot_t, st.slot_g, st.slot_a = out_t, out_g, out_a
 
+    def _pop_ready(self, st, pack, o, d, limit, lo_sum, n_shapes):
+        """Composite the earliest pending hit if it peaks before ``limit`` (the next candidate's
+        bound: no later candidate can peak earlier; +inf empties the buffer)."""
+        ready = st.active & (st.slot_t[0] < INF) & (st.slot_t[0] <= limit)
+        st.t_last = dr.select(ready, st.slot_t[0], st.t_last)
+        st.g_last = dr.select(ready, st.slot_g[0], st.g_last)
+        st.n_hits += dr.select(ready, 1, 0)
+        self._composite(st, pack, o, d, st.slot_t[0], st.slot_g[0], st.slot_a[0], ready,
+                        dr.ADMode.Primal, lo_sum, n_shapes)
+        self._shift(st, ready)
+
     def _insert_or_drop(self, st, t_new, g_new, a_new, i_new, accept):
         """Tile lists: insert a hit into the sorted buffer; when it is full, drop the latest of
         (buffer, new hit) instead of compositing out of order, and remember it: this pass then
@@ -483,11 +496,11 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             slot_t=[mi.Float(INF) for _ in range(k_buf)],
             slot_g=[mi.UInt32(0) for _ in range(k_buf)],
             slot_a=[mi.Float(0.0) for _ in range(k_buf)],
-            slot_i=[mi.UInt32(0) for _ in range(k_buf)] if tl is not None else [],
+            slot_i=[mi.UInt32(0) for _ in range(k_buf)],
             t_last=mi.Float(-INF), g_last=mi.UInt32(0), t_drop=mi.Float(INF),
             g_drop=mi.UInt32(0), i_min=mi.UInt32(NONE),
             n_iter=mi.UInt32(0), n_overflow=mi.UInt32(0), n_hits=mi.UInt32(0),
-            n_comp=mi.UInt32(0), active=active)
+            n_comp=mi.UInt32(0), flush=mi.Bool(False), active=active)
 
         def cond(st):
             return st.active
@@ -500,14 +513,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             scan = left & (t_lim < st.t_drop)
             # ----------------------------- composite the earliest pending hit if it peaks
             # before the candidate's key (no later candidate can peak earlier); flush otherwise
-            ready = st.active & (st.slot_t[0] < INF) & \
-                (st.slot_t[0] <= dr.select(scan, t_lim, INF))
-            st.t_last = dr.select(ready, st.slot_t[0], st.t_last)
-            st.g_last = dr.select(ready, st.slot_g[0], st.g_last)
-            st.n_hits += dr.select(ready, 1, 0)
-            self._composite(st, pack, o, d, st.slot_t[0], st.slot_g[0], st.slot_a[0], ready,
-                            mode, lo_sum, n_shapes)
-            self._shift(st, ready)
+            self._pop_ready(st, pack, o, d, dr.select(scan, t_lim, INF), lo_sum, n_shapes)
             # ----------------------------- the candidate's peak, evaluated near its centre
             g = dr.gather(mi.UInt32, tl["gaussian"], st.cur, scan)
             t_peak, m2, alpha, e2 = splat.peak_eval_record(tl["records"], tl["blocks"], g, o, d,
@@ -530,26 +536,46 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
 
         def body(st):
             lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
-            # ----------------------------- next hull crossing
+            # ----------------------------- next hull crossing (none while the buffer empties)
             r = mi.Ray3f(o + d * st.t_off, d)
-            pi = scene.ray_intersect_preliminary(r, coherent=self.coherent, active=st.active)
-            hit = st.active & pi.is_valid()
+            query = st.active & ~st.flush
+            pi = scene.ray_intersect_preliminary(r, coherent=self.coherent, active=query)
+            hit = query & pi.is_valid()
             t_hit = dr.select(hit, st.t_off + pi.t, INF)
+            # a pass goes on while an entry can still peak before what was dropped
+            scan = hit & (t_hit < st.t_drop)
+            st.flush |= st.active & ~scan
             # ----------------------------- composite the earliest pending hit if it peaks before
-            self._pop_front(st, pack, o, d, t_hit, mode, lo_sum, n_shapes)
+            self._pop_ready(st, pack, o, d, dr.select(scan, t_hit, INF), lo_sum, n_shapes)
             # ----------------------------- which Gaussian, entry or exit, its peak
-            g, is_g, entry, e2, t_rel, m2, alpha = self._classify(pack, shapes, ptrs, pi, hit,
+            g, is_g, entry, e2, t_rel, m2, alpha = self._classify(pack, shapes, ptrs, pi, scan,
                                                                   o, d, t_hit)
-            accept = entry & (g != st.prev_g) & (m2 <= e2) & (alpha > 0)
-            st.prev_g = dr.select(entry, g, st.prev_g)
             t_peak = t_hit + dr.maximum(t_rel, 0.0)
-            self._insert(st, pack, o, d, t_hit, t_peak, g, alpha, accept, mode, lo_sum, n_shapes)
+            accept = entry & (g != st.prev_g) & (m2 <= e2) & (alpha > 0) & \
+                _before(st.t_last, st.g_last, t_peak, g) & _before(t_peak, g, st.t_drop, st.g_drop)
+            st.prev_g = dr.select(entry, g, st.prev_g)
+            # the restart point of a dropped hit is its hull entry (float bits of a positive t
+            # order as unsigned integers: i_min is the earliest dropped entry)
+            self._insert_or_drop(st, t_peak, g, alpha, dr.reinterpret_array(mi.UInt32, t_hit),
+                                 accept)
             # ----------------------------- other shapes are opaque occluders
-            st.T = dr.select(hit & ~is_g, 0.0, st.T)
+            st.T = dr.select(scan & ~is_g, 0.0, st.T)
             # ----------------------------- continue just past the hit
-            st.t_off = dr.select(hit, t_hit + NUDGE * (omax + t_hit), st.t_off)
-            st.n_iter += 1
-            st.active = hit & (st.T >= self.min_transmittance) & (st.n_iter < self.max_hits)
+            st.t_off = dr.select(scan, t_hit + NUDGE * (omax + t_hit), st.t_off)
+            # ----------------------------- pass over, buffer empty: restart just before the
+            # earliest entry dropped (every hull entered before it was composited or missed)
+            idle = st.active & st.flush & (st.slot_t[0] == INF)
+            restart = idle & (st.i_min != NONE)
+            st.n_overflow += dr.select(restart, 1, 0)
+            t_r = dr.reinterpret_array(mi.Float, st.i_min)
+            st.t_off = dr.select(restart, dr.maximum(t_r - NUDGE * (omax + t_r), 0.0), st.t_off)
+            st.prev_g = dr.select(restart, NONE, st.prev_g)
+            st.flush &= ~restart
+            st.t_drop = dr.select(restart, INF, st.t_drop)
+            st.i_min = dr.select(restart, NONE, st.i_min)
+            st.n_iter += dr.select(query, 1, 0)  # proxy crossings (BVH queries)
+            st.active = st.active & ~(idle & ~restart) & (st.T >= self.min_transmittance) & \
+                (st.n_iter < self.max_hits)
             return (st,)
 
         (st,) = dr.while_loop(state=(st,), cond=cond, body=body if tl is None else body_tiles,
