@@ -327,46 +327,14 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         if st.slot_i:
             st.slot_i = [dr.select(mask, nxt(st.slot_i, 0, i), st.slot_i[i]) for i in range(k_buf)]
 
-    def _pop_front(self, st, pack, o, d, t_limit, mode, lo_sum, n_shapes):
-        """Composite the earliest pending hit if its peak ≤ ``t_limit`` (the next hull entry).
-
-        One per iteration keeps the loop body small; hits that are ready but wait stay ready
-        (later entries are never earlier), so the order is unchanged.
-        """
-        ready = (st.slot_t[0] < INF) & (st.slot_t[0] <= t_limit)
-        self._composite(st, pack, o, d, st.slot_t[0], st.slot_g[0], st.slot_a[0], ready, mode,
-                        lo_sum, n_shapes)
-        self._shift(st, ready)
-
-    def _flush_all(self, st, pack, o, d, mode, lo_sum, n_shapes):
-        """After the loop: composite every pending hit, in order."""
+    def _flush_all(self, st, pack, o, d, lo_sum, n_shapes):
+        """After the loop (max_hits reached): composite every pending hit, in order."""
         for _ in range(self.buffer_size):
-            self._pop_front(st, pack, o, d, mi.Float(INF), mode, lo_sum, n_shapes)
+            ready = st.slot_t[0] < INF  # the loop has ended: st.active is False everywhere
+            self._composite(st, pack, o, d, st.slot_t[0], st.slot_g[0], st.slot_a[0], ready,
+                            dr.ADMode.Primal, lo_sum, n_shapes)
+            self._shift(st, ready)
 
-    def _insert(self, st, pack, o, d, t_hit, t_new, g_new, a_new, accept, mode, lo_sum, n_shapes):
-        """Insert a hit into the sorted buffer. When it is full, the earliest of (buffer front,
-        new hit) is composited first: exact if that peak lies before the current entry ``t_hit``,
-        else an overflow (counted) that may break the order."""
-        k_buf = self.buffer_size
-        full = accept & (st.slot_t[k_buf - 1] < INF)
-        st.n_overflow += dr.select(full & (st.slot_t[0] > t_hit), 1, 0)
-        new_first = full & (t_new <= st.slot_t[0])
-        self._composite(st, pack, o, d, dr.select(new_first, t_new, st.slot_t[0]),
-                        dr.select(new_first, g_new, st.slot_g[0]),
-                        dr.select(new_first, a_new, st.slot_a[0]), full, mode, lo_sum, n_shapes)
-        self._shift(st, full & ~new_first)
-        ins = accept & ~new_first
-        pos = mi.UInt32(0)
-        for i in range(k_buf):
-            pos += dr.select(st.slot_t[i] <= t_new, 1, 0)
-        sl_t, sl_g, sl_a = st.slot_t, st.slot_g, st.slot_a
-        out_t, out_g, out_a = [], [], []
-        for i in range(k_buf):
-            here, after = ins & (pos == i), ins & (pos < i)
-            out_t.append(dr.select(here, t_new, dr.select(after, sl_t[i - 1] if i else INF, sl_t[i])))
-            out_g.append(dr.select(here, g_new, dr.select(after, sl_g[i - 1] if i else 0, sl_g[i])))
-            out_a.append(dr.select(here, a_new, dr.select(after, sl_a[i - 1] if i else 0.0, sl_a[i])))
-        st.slot_t, st.slot_g, st.slot_a = out_t, out_g, out_a
 
     def _pop_ready(self, st, pack, o, d, limit, lo_sum, n_shapes):
         """Composite the earliest pending hit if it peaks before ``limit`` (the next candidate's
@@ -467,13 +435,6 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         end = dr.select(front, dr.gather(mi.UInt32, tl["start"], tile + 1, front), cur)
         t0 = dr.dot(o - mi.Point3f(*cam.centre), d)
         return cur, end, t0
-
-    def _extent2(self, pack, g):
-        """Squared truncation radius of global Gaussians ``g`` (their shape's extent)."""
-        e2 = mi.Float(pack.extents[0] ** 2)
-        for off, extent in zip(pack.offsets[1:], pack.extents[1:]):
-            e2 = dr.select(g >= off, extent * extent, e2)
-        return e2
 
     def _trace(self, scene, pack, shapes, ray, active, tl=None):
         """The primal traversal: candidates from the BVH of the hit proxies, or (``tl``) from
@@ -586,7 +547,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         if self._record is not None:
             dr.eval(st)  # the flush scatters records: do not re-run the loop for each of them
         lo_sum = [mi.Float(0.0) for _ in range(n_ch)]
-        self._flush_all(st, pack, o, d, mode, lo_sum, n_shapes)
+        self._flush_all(st, pack, o, d, lo_sum, n_shapes)
         return st
 
     # -------------------------------------------------------------- replay
