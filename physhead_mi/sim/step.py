@@ -332,14 +332,21 @@ def _project_bending(B, cfg, arr, p, lam, h):
         lam[j] = _distance(B, p, j, j + 2, arr.bend[j], arr.w[j], arr.w[j + 2], alpha, lam[j])
 
 
-def _project_shape(B, cfg, arr, p, lam, Tc, h):
-    """Attraction of particle j to its rest position carried by the head (vector XPBD)."""
+def _shape_targets(B, cfg, arr, Tc) -> list:
+    """Rest positions carried by the head (world) of the particles the shape term attracts:
+    fixed within a substep, so computed once, outside the constraint-sweep loop."""
+    return [to_world(B, Tc, arr.rest[j]) if math.isfinite(comp) and not _is_const(arr.w[j], 0.0) else None
+            for j, comp in enumerate(cfg.shape_compliance)]
+
+
+def _project_shape(B, cfg, arr, p, lam, targets, h):
+    """Attraction of particle j to ``targets[j]`` (:func:`_shape_targets`; vector XPBD)."""
     cfg.trace_log.append("shape")
     for j, comp in enumerate(cfg.shape_compliance):
-        if not math.isfinite(comp) or _is_const(arr.w[j], 0.0):
+        if targets[j] is None:
             continue
         alpha = comp / (h * h)
-        c = p[j] - to_world(B, Tc, arr.rest[j])
+        c = p[j] - targets[j]
         dl = (c * -1.0 - lam[j] * alpha) * (1.0 / (arr.w[j] + alpha))
         lam[j] = lam[j] + dl
         p[j] = p[j] + dl * arr.w[j]
@@ -549,7 +556,7 @@ def _predict(B, cfg, arr, xs, vs, Tp, Tc, wind, time, h):
     return p, new_v
 
 
-def _sweep(B, cfg, arr, p, lam_s, lam_b, lam_g, xs, Tp, Tc, h, ftl: bool, last: bool):
+def _sweep(B, cfg, arr, p, lam_s, lam_b, lam_g, xs, Tp, Tc, h, ftl: bool, last: bool, targets=None):
     """One Gauss-Seidel sweep over the declared constraints (in place on p and the multipliers)."""
     t = cfg.terms
     if "stretch" in t:
@@ -557,7 +564,7 @@ def _sweep(B, cfg, arr, p, lam_s, lam_b, lam_g, xs, Tp, Tc, h, ftl: bool, last: 
     if "bending" in t:
         _project_bending(B, cfg, arr, p, lam_b, h)
     if "shape" in t:
-        _project_shape(B, cfg, arr, p, lam_g, Tc, h)
+        _project_shape(B, cfg, arr, p, lam_g, targets, h)
     if "stretch" in t and cfg.lra and not ftl:  # the FTL pass implies the LRA bound
         _project_lra(B, cfg, arr, p)
     # contacts in every sweep, or only where nothing resolves them later: the last sweep
@@ -587,13 +594,14 @@ def _sweeps(B, cfg, arr, p, xs, Tp, Tc, h, ftl: bool):
     peel = contacts and not ftl  # the last sweep differs: its contacts apply friction
     looped = cfg.iterations - 1 if peel else cfg.iterations
     live = [j for j in range(n - 1) if lam_s[j] is not None]
+    targets = _shape_targets(B, cfg, arr, Tc) if "shape" in cfg.terms else None
 
     def body(p_, ls, lb, lg):
         p_, lb, lg = list(p_), list(lb), list(lg)
         full = list(lam_s)
         for k, j in enumerate(live):
             full[j] = ls[k]
-        _sweep(B, cfg, arr, p_, full, lb, lg, xs, Tp, Tc, h, ftl, False)
+        _sweep(B, cfg, arr, p_, full, lb, lg, xs, Tp, Tc, h, ftl, False, targets)
         return p_, [full[j] for j in live], lb, lg
 
     p_new, ls, lam_b, lam_g = B.loop(looped, (list(p), [lam_s[j] for j in live], lam_b, lam_g), body)
@@ -601,7 +609,7 @@ def _sweeps(B, cfg, arr, p, xs, Tp, Tc, h, ftl: bool):
     for k, j in enumerate(live):
         lam_s[j] = ls[k]
     if peel:
-        _sweep(B, cfg, arr, p, lam_s, lam_b, lam_g, xs, Tp, Tc, h, ftl, True)
+        _sweep(B, cfg, arr, p, lam_s, lam_b, lam_g, xs, Tp, Tc, h, ftl, True, targets)
 
 
 def _velocities(B, cfg, arr, p, xs, corr, h) -> list:
