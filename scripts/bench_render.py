@@ -12,7 +12,9 @@ at ``--ref-spp``; ours is exact per ray, so that reference is the true image):
 2. thin hair (procedural strands, thin axes 1e-4 m, camera 0.6 m): RMSE, time and candidates
    per ray vs spp with the footprint filter off and on (``on``: the scene's jittered sampler;
    ``on-c``: footprint 0.29 px = the box pixel filter's standard deviation, sampled at the
-   stratum centres — ``stratified`` with ``jitter=false`` — so the filter alone anti-aliases);
+   stratum centres — ``stratified`` with ``jitter=false`` — so the filter alone anti-aliases;
+   ``on-cf``: the same truncated at 2.5 σ′ and ``min_transmittance`` 1e-2; ``off-fast``: the
+   unfiltered 16 spp with that ``min_transmittance``, the faster unfiltered baseline);
 3. forward + backward time per step (gradients on data, opacities, sh_coeffs), static and
    with the Gaussians moved every step (tile lists rebuilt).
 
@@ -223,34 +225,45 @@ def print_row(r):
 
 
 CENTRE_SCALE = 0.29  # px: the box pixel filter's standard deviation, sqrt(1/12)
+CENTRE_EXTENT = 2.5  # σ′ of the filtered hair that the centre-sampled rows truncate at
+FAST_T = 1e-2        # min_transmittance of the "-fast" rows (volprim_rf_basic's default)
 
 
 def bench_hair(strands, segments, res, spps_off, spps_on, ref_spp, scales):
     import mitsuba as mi
 
-    def row(kind, scale, spp, sc):
-        img, t = timed(lambda: mi.render(sc, integrator=integ, spp=spp, seed=1), repeats=2)
-        iters = float(np.mean(np.array(integ.last_iterations)))  # per ray (one per sample)
+    integ = mi.load_dict({"type": "gaussian_splat"})
+    fast = mi.load_dict({"type": "gaussian_splat", "min_transmittance": FAST_T})
+
+    def row(kind, scale, spp, sc, it=integ):
+        img, t = timed(lambda: mi.render(sc, integrator=it, spp=spp, seed=1), repeats=5)
+        iters = float(np.mean(np.array(it.last_iterations)))  # per ray (one per sample)
         return dict(filter=kind, scale=scale, spp=spp, first=t.first, warm=t.warm,
                     rmse=rmse(img, ref), rel=rmse(img, ref) / max(float(ref.mean()), 1e-9),
                     coverage=float(img.mean() / ref.mean()), iters=iters)
 
     g = hair_gaussians(strands, segments)
     cam = ([0, 0.0, 0.6], [0, -0.03, 0], 30.0)
-    integ = mi.load_dict({"type": "gaussian_splat"})
     sc_off = our_scene(g, res, camera=cam)
     ref = np.array(mi.render(sc_off, integrator=integ, spp=ref_spp, seed=999))
     rows = []
     for spp in spps_off:
         rows.append(row("off", 0.0, spp, sc_off))
         print_hair(rows[-1])
-    runs = [("on", scale, None) for scale in scales]
-    runs.append(("on-c", CENTRE_SCALE, {"type": "stratified", "jitter": False}))
-    for kind, scale, sampler in runs:
-        sc_on = our_scene(g, res, camera=cam, footprint_filter=True, footprint_scale=scale,
-                          sampler=sampler)
+    rows.append(row("off-fast", 0.0, max(spps_off), sc_off, fast))  # the peer's best too
+    print_hair(rows[-1])
+    for scale in scales:
+        sc_on = our_scene(g, res, camera=cam, footprint_filter=True, footprint_scale=scale)
         for spp in spps_on:
-            rows.append(row(kind, scale, spp, sc_on))
+            rows.append(row("on", scale, spp, sc_on))
+            print_hair(rows[-1])
+        del sc_on
+    centre = {"type": "stratified", "jitter": False}
+    for kind, extent, it in (("on-c", 3.0, integ), ("on-cf", CENTRE_EXTENT, fast)):
+        sc_on = our_scene(g, res, camera=cam, footprint_filter=True,
+                          footprint_scale=CENTRE_SCALE, extent=extent, sampler=centre)
+        for spp in spps_on:
+            rows.append(row(kind, CENTRE_SCALE, spp, sc_on, it))
             print_hair(rows[-1])
         del sc_on
     return rows, g.count
@@ -392,8 +405,11 @@ def main(argv=None) -> int:
                                        [float(v) for v in args.hair_scales.split(",")])
         off16 = [r for r in hair_rows if r["filter"] == "off" and r["spp"] == 16]
         if off16:
-            target = off16[0]
-            ok = [r for r in hair_rows if r["filter"] != "off" and r["rmse"] <= target["rmse"]]
+            # the error unfiltered needs 16 spp for; its time: the faster unfiltered 16-spp run
+            target = dict(off16[0], warm=min(r["warm"] for r in hair_rows if r["spp"] == 16
+                                            and r["filter"].startswith("off")))
+            ok = [r for r in hair_rows if r["filter"].startswith("on")
+                  and r["rmse"] <= target["rmse"]]
             best = min(ok, key=lambda r: r["warm"]) if ok else None
             if best:
                 frac = best["warm"] / target["warm"]

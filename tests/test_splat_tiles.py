@@ -264,7 +264,7 @@ def test10_huge_gaussians_make_the_tiles_grow_not_the_memory(rng):
     rot, h = np.stack([np.eye(3)] * n), np.full((n, 3), 0.5)
     small = tiles.build_tile_lists(cam, mu, rot, h, 1)
     capped = tiles.build_tile_lists(cam, mu, rot, h, 1, max_pairs=small.pairs // 10)
-    assert small.tile_size == 1 and capped.tile_size >= 4
+    assert small.tile_size == (1, 1) and capped.tile_w >= 4 and capped.tile_h >= 4
     assert capped.pairs <= small.pairs // 10
     # every tile of the capped lists still holds all 50 (each covers the screen)
     counts = np.diff(capped.start.astype(np.int64))

@@ -86,12 +86,17 @@ def pinhole_camera(sensor) -> PinholeCamera | None:
 class TileLists:
     """Candidate lists, one per tile, each sorted by key (NumPy; the integrator uploads them)."""
 
-    tile_size: int
+    tile_w: int            # pixels
+    tile_h: int
     nx: int
     ny: int
     start: np.ndarray      # [nx·ny + 1] uint32: tile t holds entries start[t] .. start[t+1]-1
     gaussian: np.ndarray   # [P] uint32 global Gaussian index
     key: np.ndarray        # [P] float32 lower bound of the distance from the centre (metres)
+
+    @property
+    def tile_size(self) -> tuple:
+        return (self.tile_w, self.tile_h)
 
     @property
     def pairs(self) -> int:
@@ -160,21 +165,22 @@ def _ellipse_axes(S):
 
 
 def _tile_meets_ellipse(c, S, axes, half):
-    """May the axis-aligned square of half-width ``half`` centred at ``c [M, 2]`` (relative to
+    """May the axis-aligned rectangle of half-sizes ``half = (hx, hy)`` centred at ``c [M, 2]`` (relative to
     the ellipse centres) meet the ellipses ``xᵀ S⁻¹ x ≤ 1`` (``S [M, 2, 2]``, ``axes`` their
     :func:`_ellipse_axes` per pair)? False only where a separating axis proves they do not:
     the ellipse's two axes and its normal towards the square (x and y: the box test)."""
     major, minor, r1, r2 = axes
+    hx, hy = half
     cx, cy = c[:, 0], c[:, 1]
     meets = np.ones(len(c), bool)
     for u, r in ((major, r1), (minor, r2)):
-        reach = r + (np.abs(u[:, 0]) + np.abs(u[:, 1])) * half + BOX_SLACK
+        reach = r + np.abs(u[:, 0]) * hx + np.abs(u[:, 1]) * hy + BOX_SLACK
         meets &= np.abs(u[:, 0] * cx + u[:, 1] * cy) <= reach
     a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
     nx, ny = d * cx - b * cy, a * cy - b * cx            # adj(S)·c, not normalised: both sides
     norm = np.sqrt(nx * nx + ny * ny)                    # of the test scale with |n|
     reach = np.sqrt(np.maximum(a * nx * nx + 2 * b * nx * ny + d * ny * ny, 0.0)) + \
-        (np.abs(nx) + np.abs(ny)) * half + BOX_SLACK * norm
+        np.abs(nx) * hx + np.abs(ny) * hy + BOX_SLACK * norm
     meets &= np.abs(nx * cx + ny * cy) <= reach
     return meets
 
@@ -182,22 +188,25 @@ def _tile_meets_ellipse(c, S, axes, half):
 MAX_PAIRS = 64_000_000  # list entries (≈ 512 MB while binning): beyond, the tiles grow
 
 
-def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size: int = 8,
+def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size=8,
                      max_pairs: int = MAX_PAIRS) -> TileLists:
     """Bin ellipsoids (see :func:`silhouette_boxes`) into ``tile_size``-pixel tiles, each list
-    sorted by :func:`distance_keys`. Arrays as in :func:`silhouette_boxes` (float64).
+    sorted by :func:`distance_keys`. Arrays as in :func:`silhouette_boxes` (float64);
+    ``tile_size``: pixels, an int (square tiles) or ``(width, height)``.
 
     Gaussians that cover much of the screen (a fresh optimisation, a camera inside the cloud)
     would need an entry in every tile: while the boxes hold more than ``max_pairs`` entries the
     tile size doubles (the result's ``tile_size`` says which was used)."""
     mu, rot, h = (np.asarray(a, np.float64) for a in (mu, rot, h))
     sil = silhouettes(cam, mu, rot, h)
-    ts = int(tile_size)
+    tw, th = (int(tile_size), int(tile_size)) if np.isscalar(tile_size) else \
+        (int(tile_size[0]), int(tile_size[1]))
+    key = distance_keys(cam, mu, rot, h)
     while True:
-        lists = _bin(cam, sil, distance_keys(cam, mu, rot, h), ts, max_pairs)
+        lists = _bin(cam, sil, key, tw, th, max_pairs)
         if lists is not None:
             return lists
-        ts *= 2
+        tw, th = 2 * tw, 2 * th
 
 
 def _stable_order(values):
@@ -211,16 +220,16 @@ def _stable_order(values):
     return order
 
 
-def _bin(cam, sil, key, ts, max_pairs):
+def _bin(cam, sil, key, tw, th, max_pairs):
     m = cam.margin
-    nx = int(np.ceil((cam.width + 2 * m) / ts))
-    ny = int(np.ceil((cam.height + 2 * m) / ts))
+    nx = int(np.ceil((cam.width + 2 * m) / tw))
+    ny = int(np.ceil((cam.height + 2 * m) / th))
     x0, x1, y0, y1, state, m_e, S_e = sil
     whole = state == 0
-    tx0 = np.where(whole, 0, np.floor((x0 + m) / ts))
-    tx1 = np.where(whole, nx - 1, np.floor((x1 + m) / ts))
-    ty0 = np.where(whole, 0, np.floor((y0 + m) / ts))
-    ty1 = np.where(whole, ny - 1, np.floor((y1 + m) / ts))
+    tx0 = np.where(whole, 0, np.floor((x0 + m) / tw))
+    tx1 = np.where(whole, nx - 1, np.floor((x1 + m) / tw))
+    ty0 = np.where(whole, 0, np.floor((y0 + m) / th))
+    ty1 = np.where(whole, ny - 1, np.floor((y1 + m) / th))
     seen = (state >= 0) & (tx1 >= 0) & (tx0 <= nx - 1) & (ty1 >= 0) & (ty0 <= ny - 1)
     tx0, tx1 = np.clip(tx0, 0, nx - 1).astype(np.int64), np.clip(tx1, 0, nx - 1).astype(np.int64)
     ty0, ty1 = np.clip(ty0, 0, ny - 1).astype(np.int64), np.clip(ty1, 0, ny - 1).astype(np.int64)
@@ -240,14 +249,15 @@ def _bin(cam, sil, key, ts, max_pairs):
     big = np.nonzero(((wx >= 3) | (wy >= 3))[rep] & (state[g] == 1)[rep])[0]
     if big.size:
         gg = g[rep[big]]
-        centre = np.stack([(tx[big] + 0.5) * ts - m, (ty[big] + 0.5) * ts - m], 1) - m_e[gg]
+        centre = np.stack([(tx[big] + 0.5) * tw - m, (ty[big] + 0.5) * th - m], 1) - m_e[gg]
         axes = _ellipse_axes(S_e)                          # per Gaussian, then per pair
         keep = np.ones(rep.size, bool)
-        keep[big] = _tile_meets_ellipse(centre, S_e[gg], tuple(x[gg] for x in axes), 0.5 * ts)
+        keep[big] = _tile_meets_ellipse(centre, S_e[gg], tuple(x[gg] for x in axes),
+                                        (0.5 * tw, 0.5 * th))
         ty, tx, rep = ty[keep], tx[keep], rep[keep]
     tile = ty * nx + tx
     order = _stable_order(tile)                            # ... so each tile stays in key order
     tile = tile[order]
     start = np.searchsorted(tile, np.arange(nx * ny + 1)).astype(np.uint32)
     gl = g[rep[order]]
-    return TileLists(ts, nx, ny, start, gl.astype(np.uint32), key[gl].astype(np.float32))
+    return TileLists(tw, th, nx, ny, start, gl.astype(np.uint32), key[gl].astype(np.float32))

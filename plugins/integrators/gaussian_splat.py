@@ -21,6 +21,9 @@ Gaussian splatting (:monosp:`gaussian_splat`)
    - |int|
    - Pixels per side of the candidate-list tiles used for the rays of a pinhole sensor; 0: always
      find hits through the BVH of the hull proxies. (Default: 2)
+ * - tile_height
+   - |int|
+   - Tile height in pixels if not ``tile_size``. (Default: 0)
  * - background
    - |color|
    - Linear RGB behind the Gaussians when the scene has no environment emitter. (Default: 0)
@@ -79,6 +82,7 @@ PARAMS = (
     Param("aovs", False, "alpha, depth, per-shape coverage AOVs", convert=bool),
     Param("tile_size", 2, "pixels per candidate-list tile (0: always the BVH)", low=0, high=256,
           convert=int),
+    Param("tile_height", 0, "tile height in pixels (0: tile_size)", low=0, high=256, convert=int),
 )
 
 
@@ -177,6 +181,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         self.background = [0.0, 0.0, 0.0] if bg is None else [float(bg[i]) for i in range(3)]
         self.use_aovs = cfg["aovs"]
         self.tile_size = cfg["tile_size"]
+        self.tile_shape = (self.tile_size, cfg["tile_height"] or self.tile_size)
         self.coherent = False  # measured: coherent Embree queries are slower here
         self._scene = None
         self._sensor = None
@@ -421,13 +426,13 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
     def _tile_start(self, tl, o, d, active):
         """First and one-past-last list entries of each ray's tile, and the distance ``t0`` of
         the ray origin from the camera centre (keys are distances from the centre)."""
-        cam, (nx, ny, ts) = tl["camera"], tl["grid"]
+        cam, (nx, ny, tw, th) = tl["camera"], tl["grid"]
         r = cam.rows
         comp = [r[i][0] * d.x + r[i][1] * d.y + r[i][2] * d.z for i in range(3)]
         front = active & (comp[2] > 0)
         inv_z = dr.rcp(dr.select(front, comp[2], 1.0))
-        tx = mi.Int32(dr.floor((comp[0] * inv_z + cam.margin) * (1.0 / ts)))
-        ty = mi.Int32(dr.floor((comp[1] * inv_z + cam.margin) * (1.0 / ts)))
+        tx = mi.Int32(dr.floor((comp[0] * inv_z + cam.margin) * (1.0 / tw)))
+        ty = mi.Int32(dr.floor((comp[1] * inv_z + cam.margin) * (1.0 / th)))
         tx = mi.UInt32(dr.clip(tx, 0, nx - 1))
         ty = mi.UInt32(dr.clip(ty, 0, ny - 1))
         tile = ty * nx + tx
@@ -719,7 +724,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         arrays, kept alive by the cache so that an id cannot be reused)."""
         cam = self._tile_camera
         alive = [a for v in shapes for a in (v.data, v.opacities)]
-        key = (cam.key(), self.tile_size,
+        key = (cam.key(), self.tile_shape,
                tuple((a.index, dr.width(a)) for a in alive),
                tuple((v.extent, v.footprint_filter, v.footprint_scale) for v in shapes))
         if self._tile_cache is not None and self._tile_cache[0] == key:
@@ -735,8 +740,8 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         from physhead_mi.gaussians.quaternion import quat_to_matrix_numpy
 
         rot = quat_to_matrix_numpy(q[:, [3, 0, 1, 2]])
-        lists = tiles.build_tile_lists(cam, mu, rot, sig * ext[:, None], self.tile_size)
-        tl = {"camera": cam, "grid": (lists.nx, lists.ny, lists.tile_size),
+        lists = tiles.build_tile_lists(cam, mu, rot, sig * ext[:, None], self.tile_shape)
+        tl = {"camera": cam, "grid": (lists.nx, lists.ny, lists.tile_w, lists.tile_h),
               "start": mi.UInt32(lists.start),
               # one sentinel entry: gathers never read from an empty array
               "gaussian": mi.UInt32(np.append(lists.gaussian, np.uint32(0))),
