@@ -191,6 +191,13 @@ def section_sizes(args, out):
         print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms {extra['min']:>7.2f} | {np_ms:>7.1f}ms "
               f"{np_ms / warm:>6.1f}× | {nb_txt}")
     out["sizes"], out["numba"], out["warp"] = rows, numba_rows, warp_rows
+    if not args.quick:  # a cheaper setting; section 4 shows what it costs in accuracy
+        model = build_model(dense)
+        extra = {}
+        first, warm, _ = time_solver(model, FULL, col, 10, substeps=2, iterations=2, extra=extra)
+        out["all_2x2"] = warm
+        print(f"{len(dense):>8} {'all 2×2':>7} | {first:>10.0f}ms {warm:>9.2f}ms {extra['min']:>7.2f} | "
+              f"2 substeps × 2 iterations (its error against the 64 × 16 reference: section 4)")
     return head, col, dense
 
 
@@ -221,7 +228,7 @@ def section_effects(args, col, dense, out):
             print(f"{'':>15}" + ", ".join(drop))
 
 
-def section_propagation(args, dense, out):
+def section_propagation(args, dense, out, col=None):
     import drjit as dr
     import mitsuba as mi
 
@@ -263,6 +270,36 @@ def section_propagation(args, dense, out):
     except Exception as e:  # the strands part may not be there
         print(f"strand Gaussian rebuild not measured: {type(e).__name__}: {e}")
     out["rebuild"] = rebuild
+    out["pipeline"] = time_pipeline(col, dense, idx, guides, prop) if col is not None else None
+
+
+def time_pipeline(col, dense, idx, guides, prop, frames=24):
+    """One frame as an animation runs it: 300 guides stepped (full effect set), propagated to
+    every dense strand, the strand Gaussians rebuilt as a shape's ``data``; median warm ms."""
+    import drjit as dr
+
+    from physhead_mi.gaussians.strands import strand_ellipsoid_data
+    from physhead_mi.sim.model import build_model
+    from physhead_mi.sim.scene import SolverConfig
+    from physhead_mi.sim.solver import SolverStrandXPBD
+
+    solver = SolverStrandXPBD(build_model(guides), _effects(FULL), SolverConfig(), col,
+                              backend="drjit")
+    control = _motion()
+    st, spare = solver.state(), solver.state()
+    ts = []
+    for f in range(frames):
+        c = control(f)
+        t = time.perf_counter()
+        st, spare = solver.step(st, spare, c, 1 / 24), st
+        data = strand_ellipsoid_data(prop(st, c.rotation_end, c.translation_end), len(dense), 16)
+        dr.eval(data)
+        dr.sync_thread()
+        ts.append((time.perf_counter() - t) * 1e3)
+    warm = float(np.median(ts[4:]))
+    print(f"one loop (300 guides step + propagation + strand Gaussians as shape data): first "
+          f"{ts[0]:.0f} ms, warm {warm:.2f} ms (min {min(ts[4:]):.2f})")
+    return warm
 
 
 def section_accuracy(args, col, dense, out):
@@ -370,10 +407,15 @@ def report_targets(out):
     line("propagation to 60k × 16, ms", prop, 8.0)
     if prop is None and "prop_size" in out:
         print(f"- propagation measured at {out['prop_size'][0]} × 16 only ({out['prop_size'][1]:.2f} ms, --quick)")
+    if out.get("pipeline") is not None and prop is not None:
+        line("guides + propagation + Gaussian rebuild, one loop, ms/frame", out["pipeline"], 16.0)
     if 300 in s and prop is not None:
-        line("guides + propagation + Gaussian rebuild, ms/frame", s[300] + prop + (rebuild or 0.0), 16.0)
+        print(f"  (sum of the parts measured apart: {s[300] + prop + (rebuild or 0.0):.2f} ms)")
     if 60000 in s:
         line("all 60k strands, full effect set, frames/s", 1e3 / s[60000], 30.0, "≥")
+        if "all_2x2" in out:
+            line("all 60k strands, full effect set, 2 substeps × 2 iterations (error: section 4), frames/s",
+                 1e3 / out["all_2x2"], 30.0, "≥")
     else:
         print("- all 60k strands: not run (--quick)")
     nb, wa = out.get("numba", {}), out.get("warp", {})
@@ -403,7 +445,7 @@ def main(argv=None):
     section_first_call(args, out)
     head, col, dense = section_sizes(args, out)
     section_effects(args, col, dense, out)
-    section_propagation(args, dense if not args.quick else dense, out)
+    section_propagation(args, dense, out, col)
     section_accuracy(args, col, dense, out)
     section_guides_vs_all(args, col, dense, out)
     report_targets(out)
