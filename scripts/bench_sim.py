@@ -106,7 +106,12 @@ def time_numba(model, names, col, frames, substeps=4, iterations=4):
 
     ref = SolverStrandXPBD(model, _effects(names), SolverConfig(substeps=substeps, iterations=iterations),
                            col, backend="numpy")  # its assembled config and arrays only
-    peer = NumbaFrame(ref, col)
+    ts, x = _run_peer(NumbaFrame(ref, col), frames)
+    return ts[0], float(np.median(ts[1:])), x
+
+
+def _run_peer(peer, frames):
+    """Per-frame ms of a peer frame object (``state()``, ``step(x, v, control, dt)``), and x."""
     control = _motion()
     x, v = peer.state()
     ts = []
@@ -115,7 +120,7 @@ def time_numba(model, names, col, frames, substeps=4, iterations=4):
         t = time.perf_counter()
         x, v = peer.step(x, v, c, 1 / 24)
         ts.append((time.perf_counter() - t) * 1e3)
-    return ts[0], float(np.median(ts[1:])), x
+    return ts, x
 
 
 def time_warp(model, names, col, frames, substeps=4, iterations=4):
@@ -130,15 +135,7 @@ def time_warp(model, names, col, frames, substeps=4, iterations=4):
 
     ref = SolverStrandXPBD(model, _effects(names), SolverConfig(substeps=substeps, iterations=iterations),
                            col, backend="numpy")
-    peer = WarpFrame(ref, col, device="cpu")
-    control = _motion()
-    x, v = peer.state()
-    ts = []
-    for f in range(frames):
-        c = control(f)
-        t = time.perf_counter()
-        x, v = peer.step(x, v, c, 1 / 24)
-        ts.append((time.perf_counter() - t) * 1e3)
+    ts, _ = _run_peer(WarpFrame(ref, col, device="cpu"), frames)
     return ts[0], float(np.median(ts[1:]))
 
 

@@ -60,6 +60,21 @@ def random_colours(rng, n, k=1):
     return rng.normal(0, 0.8, (n, k, 3))
 
 
+def needles(rng, n, thin=3e-4, centre=(0, 0, 0.5), spread=0.03, opacity=0.8):
+    """n thin needles (long axis σ 1 cm) in random directions around ``centre``, bright colours
+    (the image shows the hair)."""
+    t = rng.normal(size=(n, 3))
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    x = np.array([1.0, 0, 0])
+    ax = np.cross(x, t)
+    ang = np.arctan2(np.linalg.norm(ax, axis=1), t @ x)
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    quats = np.concatenate([np.cos(ang / 2)[:, None], np.sin(ang / 2)[:, None] * ax], 1)
+    means = rng.uniform(-spread, spread, (n, 3)) + centre
+    return gset(means, np.tile([0.01, thin, thin], (n, 1)), quats, np.full(n, opacity),
+                0.4 / SH_C0 + 0.3 * random_colours(rng, n))
+
+
 # ---------------------------------------------------------------------------------------------
 def test01_create():
     i = integ(max_hits=64, buffer_size=4, min_transmittance=1e-2)
@@ -382,17 +397,7 @@ def test16_render_culls_hulls_for_pinhole_sensors_only_while_rendering(rng):
     """mi.render through a perspective sensor culls the filtered hair hulls for its centre: the
     image is the one of the unculled hulls (same hits, same order) with about half the loop
     iterations; a direct sample() on arbitrary rays afterwards un-culls them."""
-    n = 150
-    t = rng.normal(size=(n, 3))
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    x = np.array([1.0, 0, 0])
-    ax = np.cross(x, t)
-    ang = np.arctan2(np.linalg.norm(ax, axis=1), t @ x)
-    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
-    quats = np.concatenate([np.cos(ang / 2)[:, None], np.sin(ang / 2)[:, None] * ax], 1)
-    means = rng.uniform(-0.02, 0.02, (n, 3)) + [0, 0, 0.5]
-    g = gset(means, np.tile([0.01, 1e-4, 1e-4], (n, 1)), quats, np.full(n, 0.9),
-             0.4 / SH_C0 + 0.3 * random_colours(rng, n))  # bright: the image shows the hair
+    g = needles(rng, 150, thin=1e-4, spread=0.02, opacity=0.9)
     sensor = perspective([0, 0, 0], [0, 0, 1], res=32, fov=8)
     out = {}
     for cull in (False, True):

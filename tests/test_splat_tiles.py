@@ -8,7 +8,8 @@ import pytest
 
 from physhead_mi.gaussians import tiles
 from physhead_mi.gaussians.quaternion import quat_to_matrix_numpy
-from test_splat import gset, integ, perspective, random_colours, random_quats, scene_of, thin_stack
+from test_splat import (gset, integ, needles, perspective, random_colours, random_quats, scene_of,
+                        thin_stack)
 from test_splat_reference import composite_ray
 
 
@@ -204,19 +205,6 @@ def test07_thin_tilted_stacks_are_complete_through_tiles(rng, distance):
         assert all(len(r[3]) == n for r in ref)
         out.append(rgb), refs.append(np.array([r[0] for r in ref]))
     assert np.abs(np.concatenate(out) - np.concatenate(refs)).max() < 2e-4
-
-
-def needles(rng, n, thin=3e-4, centre=(0, 0, 0.5), spread=0.03):
-    t = rng.normal(size=(n, 3))
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    x = np.array([1.0, 0, 0])
-    ax = np.cross(x, t)
-    ang = np.arctan2(np.linalg.norm(ax, axis=1), t @ x)
-    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
-    quats = np.concatenate([np.cos(ang / 2)[:, None], np.sin(ang / 2)[:, None] * ax], 1)
-    means = rng.uniform(-spread, spread, (n, 3)) + centre
-    return gset(means, np.tile([0.01, thin, thin], (n, 1)), quats, np.full(n, 0.8),
-                0.4 / 0.28209479 + 0.3 * random_colours(rng, n))
 
 
 def test08_footprint_filter_through_tiles_matches_the_filtered_reference(rng):
