@@ -19,8 +19,9 @@ Gaussian splatting (:monosp:`gaussian_splat`)
    - K, the hits a ray keeps pending, sorted by peak t (1..16). (Default: 8)
  * - tile_size
    - |int|
-   - Pixels per side of the candidate-list tiles used for the rays of a pinhole sensor; 0: always
-     find hits through the BVH of the hull proxies. (Default: 2)
+   - Pixels per side of the candidate-list tiles used for the rays of a pinhole sensor; -1: 2 px
+     per 256 px of the film's larger side (2 at 256², 4 at 512², at most 16); 0: always find hits
+     through the BVH of the hull proxies. (Default: -1)
  * - tile_height
    - |int|
    - Tile height in pixels if not ``tile_size``. (Default: 0)
@@ -67,6 +68,7 @@ from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from physhead_mi.gaussians import splat, tiles
 from physhead_mi.props import Param, read_props
@@ -80,7 +82,8 @@ PARAMS = (
     Param("buffer_size", 8, "pending hits per ray", low=1, high=16, convert=int),
     Param("background", None, "linear RGB background"),
     Param("aovs", False, "alpha, depth, per-shape coverage AOVs", convert=bool),
-    Param("tile_size", 2, "pixels per candidate-list tile (0: always the BVH)", low=0, high=256,
+    Param("tile_size", -1, "pixels per candidate-list tile (-1: by resolution, 0: always the BVH)",
+          low=-1, high=256,
           convert=int),
     Param("tile_height", 0, "tile height in pixels (0: tile_size)", low=0, high=256, convert=int),
 )
@@ -181,7 +184,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         self.background = [0.0, 0.0, 0.0] if bg is None else [float(bg[i]) for i in range(3)]
         self.use_aovs = cfg["aovs"]
         self.tile_size = cfg["tile_size"]
-        self.tile_shape = (self.tile_size, cfg["tile_height"] or self.tile_size)
+        self.tile_height = cfg["tile_height"]
         self.coherent = False  # measured: coherent Embree queries are slower here
         self._scene = None
         self._sensor = None
@@ -718,20 +721,29 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         δ = self._tangent_outputs(st.dacc, acc0, srgb, n_shapes)
         return δ[0], True, δ[1], None
 
+    def _tile_shape(self, cam) -> tuple:
+        """(width, height) of the tiles in pixels: ``tile_size``, or for -1 two pixels per 256 of
+        the film's larger side (measured: at 512², 4-px tiles render faster than 2-px ones and
+        halve the list building; at 256² 2 px is the faster)."""
+        ts = self.tile_size
+        if ts < 0:
+            ts = int(min(16, max(2, 2 ** round(np.log2(max(cam.width, cam.height) / 128)))))
+        return ts, self.tile_height or ts
+
     def _tile_lists(self, pack, shapes):
         """The candidate lists for ``self._tile_camera`` (cached while neither the camera nor
         any shape's parameters change: the key holds the Dr.Jit variable ids of the parameter
         arrays, kept alive by the cache so that an id cannot be reused)."""
         cam = self._tile_camera
         alive = [a for v in shapes for a in (v.data, v.opacities)]
-        key = (cam.key(), self.tile_shape,
+        shape = self._tile_shape(cam)
+        key = (cam.key(), shape,
                tuple((a.index, dr.width(a)) for a in alive),
                tuple((v.extent, v.footprint_filter, v.footprint_scale) for v in shapes))
         if self._tile_cache is not None and self._tile_cache[0] == key:
             self.last_tiles = self._tile_cache[2]["lists"]
             return self._tile_cache[2]
         records, blocks = splat.eval_records(pack)
-        import numpy as np
 
         mu = np.stack([np.asarray(dr.detach(a), np.float64) for a in pack.mu], 1)
         q = np.stack([np.asarray(dr.detach(a), np.float64) for a in pack.q], 1)  # x y z w
@@ -740,7 +752,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         from physhead_mi.gaussians.quaternion import quat_to_matrix_numpy
 
         rot = quat_to_matrix_numpy(q[:, [3, 0, 1, 2]])
-        lists = tiles.build_tile_lists(cam, mu, rot, sig * ext[:, None], self.tile_shape)
+        lists = tiles.build_tile_lists(cam, mu, rot, sig * ext[:, None], shape)
         tl = {"camera": cam, "grid": (lists.nx, lists.ny, lists.tile_w, lists.tile_h),
               "start": mi.UInt32(lists.start),
               # one sentinel entry: gathers never read from an empty array
