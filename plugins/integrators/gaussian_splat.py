@@ -83,46 +83,43 @@ PARAMS = (
     Param("background", None, "linear RGB background"),
     Param("aovs", False, "alpha, depth, per-shape coverage AOVs", convert=bool),
     Param("tile_size", -1, "pixels per candidate-list tile (-1: by resolution, 0: always the BVH)",
-          low=-1, high=256,
-          convert=int),
+          low=-1, high=256, convert=int),
     Param("tile_height", 0, "tile height in pixels (0: tile_size)", low=0, high=256, convert=int),
 )
 
 
 @dataclass
 class SplatLoopState:
-    """What flows through the traversal loop (one lane per ray)."""
+    """What flows through the primal traversal loop (one lane per ray)."""
 
-    t_off: mi.Float = None      # distance of the traversal origin from the camera along d
+    t_off: mi.Float = None      # BVH: distance of the traversal origin from the ray origin
     cur: mi.UInt32 = None       # tile lists: next candidate entry
     end: mi.UInt32 = None       # tile lists: one past the tile's last entry
-    prev_g: mi.UInt32 = None    # Gaussian entered last (a re-hit of it is skipped)
+    prev_g: mi.UInt32 = None    # BVH: Gaussian entered last (a re-hit of it is skipped)
     T: mi.Float = None          # transmittance
-    acc: list = None            # channel accumulators (primal) / remaining radiance (replay)
-    dacc: list = None           # forward-mode tangents (replay, forward mode only)
-    slot_t: list = None         # K pending peaks (global t, +inf = empty), sorted
+    acc: list = None            # channel accumulators
+    slot_t: list = None         # K pending peaks (t from the ray origin, +inf = empty), sorted
     slot_g: list = None         # K pending Gaussians
     slot_a: list = None         # K pending alphas
-    slot_i: list = None         # tile lists: K pending list entries (for a restart)
-    t_last: mi.Float = None     # tile lists: peak composited last (a restart accepts only later)
+    slot_i: list = None         # K restart points: list entry (tiles) / hull entry bits (BVH)
+    t_last: mi.Float = None     # peak composited last: a restarted pass accepts only later ones
     g_last: mi.UInt32 = None    # ... and its Gaussian: hits are ordered by (peak, index)
-    t_drop: mi.Float = None     # tile lists: earliest peak dropped from a full buffer this pass
+    t_drop: mi.Float = None     # earliest peak dropped from a full buffer in this pass
     g_drop: mi.UInt32 = None    # ... and its Gaussian
-    i_min: mi.UInt32 = None     # tile lists: first entry dropped this pass (the restart point)
-    n_iter: mi.UInt32 = None
-    n_overflow: mi.UInt32 = None
-    n_hits: mi.UInt32 = None    # tile lists: hits composited (what max_hits bounds there)
+    i_min: mi.UInt32 = None     # earliest restart point dropped in this pass (NONE: none)
+    n_iter: mi.UInt32 = None    # candidates (tiles) / proxy crossings (BVH): the cost
+    n_overflow: mi.UInt32 = None  # restarts
+    n_hits: mi.UInt32 = None    # hits composited (what max_hits bounds with tile lists)
     n_comp: mi.UInt32 = None    # hits that changed the result (T above the threshold): recorded
     flush: mi.Bool = None       # BVH: this pass found its last candidate, the buffer empties
     active: mi.Bool = None
 
-    DRJIT_STRUCT = {"t_off": mi.Float, "cur": mi.UInt32, "end": mi.UInt32, "prev_g": mi.UInt32, "T": mi.Float, "acc": list,
-                    "dacc": list, "slot_t": list, "slot_g": list, "slot_a": list,
+    DRJIT_STRUCT = {"t_off": mi.Float, "cur": mi.UInt32, "end": mi.UInt32, "prev_g": mi.UInt32,
+                    "T": mi.Float, "acc": list, "slot_t": list, "slot_g": list, "slot_a": list,
                     "slot_i": list, "t_last": mi.Float, "g_last": mi.UInt32,
                     "t_drop": mi.Float, "g_drop": mi.UInt32, "i_min": mi.UInt32,
-                    "n_iter": mi.UInt32, "n_overflow": mi.UInt32,
-                    "n_hits": mi.UInt32, "n_comp": mi.UInt32, "flush": mi.Bool,
-                    "active": mi.Bool}
+                    "n_iter": mi.UInt32, "n_overflow": mi.UInt32, "n_hits": mi.UInt32,
+                    "n_comp": mi.UInt32, "flush": mi.Bool, "active": mi.Bool}
 
 
 @dataclass
@@ -137,7 +134,7 @@ class ReplayPack:
     offsets: list
 
 
-def REPLAY_REDUCE():
+def _replay_reduce():
     """Reduction mode of the replay's gradient scatter-adds: on the CPU, Expand (per-thread
     copies, no atomics) whatever the record size; Dr.Jit's Auto falls back to atomics above
     its 1M-entry threshold."""
@@ -284,16 +281,17 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         return vals
 
     # ------------------------------------------------------------ composite
-    def _composite(self, st, pack, o, d, t_slot, g, a_slot, mask, mode, lo_sum, n_shapes,
-                   replay=False):
-        """Composite one pending hit into ``st`` where ``mask``; replay modes add to ``lo_sum``.
+    def _composite(self, st, pack, o, d, t_slot, g, a_slot, mask, mode, lo_sum, n_shapes):
+        """Composite one hit into ``st`` where ``mask``.
 
-        While ``self._record`` holds ``(offsets, count, buf_g, buf_t)`` (a primal pass before a
-        replay), every hit that changes the result is written to its ray's slice of the
-        buffers, in compositing order; ``replay=True``: a recorded hit (composited as it is).
+        Primal: a pending hit (peak ``t_slot``, alpha ``a_slot``); while ``self._record`` holds
+        ``(offsets, count, buf_g, buf_t)`` (a primal pass before a replay), every hit that
+        changes the result is written to its ray's slice of the buffers, in compositing order.
+        Replay modes: a recorded hit, re-evaluated with gradients (``pack``: a ReplayPack);
+        its differentiable contribution is added to ``lo_sum``.
         """
         primal = mode == dr.ADMode.Primal
-        if not replay:
+        if primal:
             mask = mask & (st.T >= self.min_transmittance)
             if self._record is not None:
                 offsets, count, buf_g, buf_t = self._record
@@ -306,7 +304,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
                 alpha, t = a_slot, t_slot
                 colour = splat.sh_colour(pack, g, d, mask)
             else:  # a recorded hit, re-evaluated with gradients from the records
-                red = REPLAY_REDUCE()
+                red = _replay_reduce()
                 t, _, alpha, _ = splat.peak_eval_record(pack.rec, pack.blocks, g, o, d, mask,
                                                         red)
                 colour = splat.sh_colour_record(pack.sh, pack.stride, pack.sh_degree, g, d,
@@ -461,7 +459,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             active &= cur < end
         st = SplatLoopState(
             t_off=mi.Float(0.0), cur=cur, end=end, prev_g=mi.UInt32(0xFFFFFFFF), T=mi.Float(1.0),
-            acc=[mi.Float(0.0) for _ in range(n_ch)], dacc=[],
+            acc=[mi.Float(0.0) for _ in range(n_ch)],
             slot_t=[mi.Float(INF) for _ in range(k_buf)],
             slot_g=[mi.UInt32(0) for _ in range(k_buf)],
             slot_a=[mi.Float(0.0) for _ in range(k_buf)],
@@ -611,8 +609,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             j = offsets + st.k
             g = dr.gather(mi.UInt32, buf_g, j, st.active)
             t = dr.gather(mi.Float, buf_t, j, st.active)
-            self._composite(st, pack, o, d, t, g, None, st.active, mode, lo_sum, n_shapes,
-                            replay=True)
+            self._composite(st, pack, o, d, t, g, None, st.active, mode, lo_sum, n_shapes)
             with dr.resume_grad():
                 res = self._emit(mode, lo_sum, dvec)
             if res is not None:
