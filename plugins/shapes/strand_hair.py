@@ -56,6 +56,13 @@ Strand hair (:monosp:`strand_hair`)
  * - footprint_filter
    - |bool|
    - Widen the thin Gaussians to the pixel footprint (see the ``gaussians`` shape). (Default: true)
+ * - footprint_scale
+   - |float|
+   - Footprint standard deviation in pixels; 0.29 matches a ``box`` pixel filter, with samples
+     at the pixel (stratum) centres (docs/rendering.md). (Default: 0.5)
+ * - extent
+   - |float|
+   - Truncation radius of the Gaussians in standard deviations. (Default: 3)
  * - to_world
    - |transform|
    - Applied to the strand points (thickness stays in world metres). (Default: identity)
@@ -113,6 +120,9 @@ PARAMS = (
     Param("min_length", 1e-3, "drop shorter strands (m)", low=0.0, convert=float),
     Param("seed", 0, "seed", low=0, convert=int),
     Param("footprint_filter", True, "pixel-footprint filter", convert=bool),
+    Param("footprint_scale", 0.5, "footprint std (pixels)", low=0.0, high=8.0, convert=float),
+    Param("extent", 3.0, "truncation radius (standard deviations)", low=1.0, high=10.0,
+          convert=float),
     Param("to_world", None, "object-to-world transform"),
 )
 
@@ -149,7 +159,9 @@ def make_strand_hair(props) -> mi.Shape:
                                  sh_degree=cfg["sh_degree"],
                                  long_axis_factor=cfg["long_axis_factor"])
     return make_strand_gaussian_shape(props.id() or PLUGIN_NAME, dense, gaussians,
-                                      footprint_filter=cfg["footprint_filter"])
+                                      footprint_filter=cfg["footprint_filter"],
+                                      footprint_scale=cfg["footprint_scale"],
+                                      extent=cfg["extent"])
 
 
 mi.register_shape(PLUGIN_NAME, make_strand_hair)

@@ -18,6 +18,7 @@
 
     <integrator type="gaussian_splat">
         <boolean name="aovs" value="$aovs"/>
+        <float name="min_transmittance" value="0.01"/>
     </integrator>
 
     <sensor type="perspective">
@@ -25,8 +26,11 @@
         <transform name="to_world">
             <lookat origin="0, 0, 0.6" target="0, 0, 0" up="0, 1, 0"/>
         </transform>
-        <sampler type="independent">
+        <!-- stratum centres: with the footprint filter matched to the box pixel filter (0.29 px)
+             the filter alone anti-aliases the hair (docs/rendering.md, "Sampling with the filter") -->
+        <sampler type="stratified">
             <integer name="sample_count" value="$spp"/>
+            <boolean name="jitter" value="false"/>
         </sampler>
         <film type="hdrfilm">
             <integer name="width" value="$res"/>
@@ -45,5 +49,7 @@
         <string name="frame" value="$frame"/>
         <rgb name="color" value="0.35, 0.2, 0.1"/>
         <boolean name="footprint_filter" value="$footprint"/>
+        <float name="footprint_scale" value="0.29"/>
+        <float name="extent" value="2.5"/>
     </shape>
 </scene>
