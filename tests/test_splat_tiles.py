@@ -257,3 +257,29 @@ def test10_huge_gaussians_make_the_tiles_grow_not_the_memory(rng):
     # every tile of the capped lists still holds all 50 (each covers the screen)
     counts = np.diff(capped.start.astype(np.int64))
     assert counts.min() == n and counts.max() == n
+
+
+def test11_row_intervals_of_a_tilted_ellipse():
+    """The x-range of an ellipse within horizontal strips, against dense sampling of its
+    boundary; a strip outside it is empty."""
+    from physhead_mi.gaussians.tiles import _ellipse_rows
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        ang, a, b = rng.uniform(0, np.pi), rng.uniform(0.1, 5), rng.uniform(1e-3, 2)
+        R = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+        S = R @ np.diag([a * a, b * b]) @ R.T
+        m = rng.uniform(-3, 3, 2)
+        t = np.linspace(0, 2 * np.pi, 200001)
+        pts = m[:, None] + R @ np.stack([a * np.cos(t), b * np.sin(t)])
+        ya = np.linspace(pts[1].min() - 1.0, pts[1].max(), 9)
+        yb = ya + rng.uniform(0.2, 1.5)
+        xl, xr = _ellipse_rows(np.tile(m, (9, 1)), np.tile(S, (9, 1, 1)), ya, yb)
+        for k in range(9):
+            inside = (pts[1] >= ya[k]) & (pts[1] <= yb[k])
+            if not inside.any():  # only the first strip may lie fully below
+                assert xl[k] > xr[k]
+                continue
+            # the boundary points of the strip's part of the ellipse: its x-range
+            assert np.isclose(xl[k], pts[0, inside].min(), atol=1e-3 * a)
+            assert np.isclose(xr[k], pts[0, inside].max(), atol=1e-3 * a)

@@ -4,7 +4,8 @@ Every ray of a pinhole ``perspective`` sensor passes through its centre ``c``, s
 ray can cross are known before tracing: those whose ``extent``-σ ellipsoid projects onto the
 ray's image position. :func:`build_tile_lists` bins each Gaussian into the screen tiles its
 **exact** projected silhouette bounding box overlaps (the dual quadric ``C* = P Q* Pᵀ`` of the
-ellipsoid under the camera's projective map, in float64), and sorts each tile's list by a lower
+ellipsoid under the camera's projective map, in float64; per tile row, only the tiles the
+silhouette ellipse reaches), and sorts each tile's list by a lower
 bound of the distance from ``c`` to any point of the ellipsoid,
 
     key = |μ − c| − |diag(h) Rᵀ u|,   u = (μ − c)/|μ − c|,   h = extent · σ′
@@ -148,41 +149,38 @@ def distance_keys(cam: PinholeCamera, mu, rot, h):
     return dist - np.linalg.norm(local, axis=1)
 
 
-def _ellipse_axes(S):
-    """Per ellipse ``S [N, 2, 2]``: unit major and minor axes ``[N, 2]`` and their semi-axis
-    lengths ``[N]``."""
-    a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
-    half_tr, det = 0.5 * (a + d), a * d - b * b
-    root = np.sqrt(np.maximum(half_tr ** 2 - det, 0.0))
-    l1, l2 = half_tr + root, np.maximum(half_tr - root, 0.0)
-    v1, v2 = np.stack([b, l1 - a], 1), np.stack([l1 - d, b], 1)
-    major = np.where((np.abs(v1).sum(1) >= np.abs(v2).sum(1))[:, None], v1, v2)
-    length = np.linalg.norm(major, axis=1)
-    major = np.where(length[:, None] > 1e-300, major / np.maximum(length, 1e-300)[:, None],
-                     np.array([1.0, 0.0]))
-    minor = np.stack([-major[:, 1], major[:, 0]], 1)
-    return major, minor, np.sqrt(np.maximum(l1, 0.0)), np.sqrt(l2)
+def _ellipse_rows(m, S, ya, yb):
+    """x-range ``(left, right)`` of the ellipses ``(x − m)ᵀ S⁻¹ (x − m) ≤ 1`` (``m [R, 2]``,
+    ``S [R, 2, 2]``) within the strips ``ya ≤ y ≤ yb``; left > right where a strip misses.
 
-
-def _tile_meets_ellipse(c, S, axes, half):
-    """May the axis-aligned rectangle of half-sizes ``half = (hx, hy)`` centred at ``c [M, 2]`` (relative to
-    the ellipse centres) meet the ellipses ``xᵀ S⁻¹ x ≤ 1`` (``S [M, 2, 2]``, ``axes`` their
-    :func:`_ellipse_axes` per pair)? False only where a separating axis proves they do not:
-    the ellipse's two axes and its normal towards the square (x and y: the box test)."""
-    major, minor, r1, r2 = axes
-    hx, hy = half
-    cx, cy = c[:, 0], c[:, 1]
-    meets = np.ones(len(c), bool)
-    for u, r in ((major, r1), (minor, r2)):
-        reach = r + np.abs(u[:, 0]) * hx + np.abs(u[:, 1]) * hy + BOX_SLACK
-        meets &= np.abs(u[:, 0] * cx + u[:, 1] * cy) <= reach
+    The left boundary is a convex function of y (the right one concave): its extreme over the
+    strip is the ellipse's leftmost point if that lies in the strip, else a strip edge."""
     a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
-    nx, ny = d * cx - b * cy, a * cy - b * cx            # adj(S)·c, not normalised: both sides
-    norm = np.sqrt(nx * nx + ny * ny)                    # of the test scale with |n|
-    reach = np.sqrt(np.maximum(a * nx * nx + 2 * b * nx * ny + d * ny * ny, 0.0)) + \
-        np.abs(nx) * hx + np.abs(ny) * hy + BOX_SLACK * norm
-    meets &= np.abs(nx * cx + ny * cy) <= reach
-    return meets
+    mx, my = m[:, 0], m[:, 1]
+    sd = np.sqrt(np.maximum(d, 0.0))
+    yl, yh = np.maximum(ya, my - sd), np.minimum(yb, my + sd)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        flat = d <= 1e-30                                   # a horizontal segment: its box
+        slope = np.where(flat, 0.0, b / d)
+        w2 = np.where(flat, 0.0, np.maximum(a - b * slope, 0.0))  # (a − b²/d)
+        sa = np.sqrt(np.maximum(a, 0.0))
+
+        def edges(y):
+            u = np.where(flat, 0.0, 1.0 - (y - my) ** 2 / np.where(flat, 1.0, d))
+            half = np.sqrt(w2 * np.maximum(u, 0.0))
+            c = mx + slope * (y - my)
+            return c - half, c + half
+
+        l0, r0 = edges(yl)
+        l1, r1 = edges(yh)
+        y_left = my - np.where(sa > 0, b / np.where(sa > 0, sa, 1.0), 0.0)  # leftmost point's y
+        y_right = 2 * my - y_left
+        left = np.where((y_left >= yl) & (y_left <= yh), mx - sa, np.minimum(l0, l1))
+        right = np.where((y_right >= yl) & (y_right <= yh), mx + sa, np.maximum(r0, r1))
+        left = np.where(flat, mx - sa, left)
+        right = np.where(flat, mx + sa, right)
+    miss = yl > yh
+    return np.where(miss, np.inf, left), np.where(miss, -np.inf, right)
 
 
 MAX_PAIRS = 64_000_000  # list entries (≈ 512 MB while binning): beyond, the tiles grow
@@ -235,26 +233,32 @@ def _bin(cam, sil, key, tw, th, max_pairs):
     ty0, ty1 = np.clip(ty0, 0, ny - 1).astype(np.int64), np.clip(ty1, 0, ny - 1).astype(np.int64)
     g = np.nonzero(seen)[0]
     g = g[np.argsort(key[g], kind="stable")]               # emitted in key order ...
-    wx, wy = tx1[g] - tx0[g] + 1, ty1[g] - ty0[g] + 1
-    count = wx * wy
-    total = int(count.sum())
+    # one entry per (Gaussian, tile row) of its box, then the row's tiles that the silhouette
+    # ellipse reaches (exact per row: thin needles seen diagonally fill little of their box)
+    wy = ty1[g] - ty0[g] + 1
+    rows = int(wy.sum())
+    row_g = np.repeat(np.arange(g.size, dtype=np.int32), wy)
+    ty = ty0[g][row_g] + (np.arange(rows, dtype=np.int64) -
+                          np.repeat(np.cumsum(wy) - wy, wy))
+    gg = g[row_g]
+    lo, hi = tx0[gg], tx1[gg]
+    front = np.nonzero(state[gg] == 1)[0]
+    if front.size:
+        ya = ty[front] * th - m - BOX_SLACK
+        xl, xr = _ellipse_rows(m_e[gg[front]], S_e[gg[front]], ya, ya + th + 2 * BOX_SLACK)
+        lo, hi = lo.copy(), hi.copy()
+        # a strip the ellipse misses gives ±inf: clip before the integer cast (lo > hi then)
+        fl = np.clip(np.floor((xl - BOX_SLACK + m) / tw), -1, nx).astype(np.int64)
+        fh = np.clip(np.floor((xr + BOX_SLACK + m) / tw), -1, nx).astype(np.int64)
+        lo[front] = np.maximum(lo[front], fl)
+        hi[front] = np.minimum(hi[front], fh)
+    wx = np.maximum(hi - lo + 1, 0)
+    total = int(wx.sum())
     if total > max_pairs and nx * ny > 1:
         return None
-    rep = np.repeat(np.arange(g.size, dtype=np.int32), count)
-    local = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(count) - count, count)
-    ty = ty0[g][rep] + local // wx[rep]
-    tx = tx0[g][rep] + local % wx[rep]
-    # drop the tiles of the box that the silhouette ellipse provably misses (thin needles seen
-    # diagonally fill a small part of their box); boxes under 3 tiles a side keep every tile
-    big = np.nonzero(((wx >= 3) | (wy >= 3))[rep] & (state[g] == 1)[rep])[0]
-    if big.size:
-        gg = g[rep[big]]
-        centre = np.stack([(tx[big] + 0.5) * tw - m, (ty[big] + 0.5) * th - m], 1) - m_e[gg]
-        axes = _ellipse_axes(S_e)                          # per Gaussian, then per pair
-        keep = np.ones(rep.size, bool)
-        keep[big] = _tile_meets_ellipse(centre, S_e[gg], tuple(x[gg] for x in axes),
-                                        (0.5 * tw, 0.5 * th))
-        ty, tx, rep = ty[keep], tx[keep], rep[keep]
+    rep_row = np.repeat(np.arange(rows, dtype=np.int64), wx)
+    tx = lo[rep_row] + (np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(wx) - wx, wx))
+    ty, rep = ty[rep_row], row_g[rep_row]
     tile = ty * nx + tx
     order = _stable_order(tile)                            # ... so each tile stays in key order
     tile = tile[order]
