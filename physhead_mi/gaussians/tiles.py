@@ -29,6 +29,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import os
+
 import numpy as np
 
 BOX_SLACK = 1e-3  # pixels added to each silhouette box (float32 ray → tile mapping)
@@ -123,8 +125,8 @@ def silhouettes(cam: PinholeCamera, mu, rot, h):
     rows = np.asarray(cam.rows, np.float64)                # [3, 3]; rows · (X − c)
     rel = mu - c
     e = rel @ rows.T                                       # [N, 3] homogeneous image of μ
-    u = np.einsum("ij,njk->nik", rows, rot) * h[:, None, :]   # [N, 3, 3]: (R diag h)ᵀ row_i
-    uu = np.einsum("nik,njk->nij", u, u)
+    u = np.matmul(rows, rot) * h[:, None, :]               # [N, 3, 3]: (R diag h)ᵀ row_i
+    uu = np.matmul(u, u.transpose(0, 2, 1))
     C = uu - e[:, :, None] * e[:, None, :]                  # dual conic, [N, 3, 3]
     half_z = np.sqrt(uu[:, 2, 2])
     state = np.where(e[:, 2] > half_z, 1, np.where(e[:, 2] < -half_z, -1, 0))
@@ -145,7 +147,7 @@ def distance_keys(cam: PinholeCamera, mu, rot, h):
     rel = mu - np.asarray(cam.centre, np.float64)
     dist = np.linalg.norm(rel, axis=1)
     u = rel / np.maximum(dist, 1e-30)[:, None]
-    local = np.einsum("nji,nj->ni", rot, u) * h           # diag(h) Rᵀ u
+    local = np.matmul(u[:, None, :], rot)[:, 0] * h       # diag(h) Rᵀ u
     return dist - np.linalg.norm(local, axis=1)
 
 
@@ -196,15 +198,36 @@ def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size=8,
     would need an entry in every tile: while the boxes hold more than ``max_pairs`` entries the
     tile size doubles (the result's ``tile_size`` says which was used)."""
     mu, rot, h = (np.asarray(a, np.float64) for a in (mu, rot, h))
-    sil = silhouettes(cam, mu, rot, h)
+    sil, key = _per_gaussian(cam, mu, rot, h)
     tw, th = (int(tile_size), int(tile_size)) if np.isscalar(tile_size) else \
         (int(tile_size[0]), int(tile_size[1]))
-    key = distance_keys(cam, mu, rot, h)
     while True:
         lists = _bin(cam, sil, key, tw, th, max_pairs)
         if lists is not None:
             return lists
         tw, th = 2 * tw, 2 * th
+
+
+def _threads(n: int) -> int:
+    """Worker threads for ``n`` items (NumPy drops the GIL in its array loops)."""
+    return max(1, min(os.cpu_count() or 1, 8, n // 20000))
+
+
+def _per_gaussian(cam, mu, rot, h):
+    """:func:`silhouettes` and :func:`distance_keys`, in chunks on worker threads."""
+    parts = np.array_split(np.arange(len(mu)), _threads(len(mu)))
+
+    def work(i):
+        return silhouettes(cam, mu[i], rot[i], h[i]), distance_keys(cam, mu[i], rot[i], h[i])
+
+    if len(parts) == 1:
+        return work(parts[0])
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(parts)) as pool:
+        out = list(pool.map(work, parts))
+    sil = tuple(np.concatenate([o[0][k] for o in out]) for k in range(7))
+    return sil, np.concatenate([o[1] for o in out])
 
 
 def _stable_order(values):
@@ -219,6 +242,10 @@ def _stable_order(values):
 
 
 def _bin(cam, sil, key, tw, th, max_pairs):
+    """Tile lists for tiles of ``tw × th`` pixels, or None beyond ``max_pairs`` entries. The
+    Gaussians, sorted by key, are binned in contiguous chunks on worker threads (NumPy drops
+    the GIL in its array loops); a chunk's keys all precede the next chunk's, so each tile's
+    merged list is its entries of chunk 0, then of chunk 1, ... and stays sorted."""
     m = cam.margin
     nx = int(np.ceil((cam.width + 2 * m) / tw))
     ny = int(np.ceil((cam.height + 2 * m) / th))
@@ -229,10 +256,41 @@ def _bin(cam, sil, key, tw, th, max_pairs):
     ty0 = np.where(whole, 0, np.floor((y0 + m) / th))
     ty1 = np.where(whole, ny - 1, np.floor((y1 + m) / th))
     seen = (state >= 0) & (tx1 >= 0) & (tx0 <= nx - 1) & (ty1 >= 0) & (ty0 <= ny - 1)
-    tx0, tx1 = np.clip(tx0, 0, nx - 1).astype(np.int64), np.clip(tx1, 0, nx - 1).astype(np.int64)
-    ty0, ty1 = np.clip(ty0, 0, ny - 1).astype(np.int64), np.clip(ty1, 0, ny - 1).astype(np.int64)
+    box = (np.clip(tx0, 0, nx - 1).astype(np.int64), np.clip(tx1, 0, nx - 1).astype(np.int64),
+           np.clip(ty0, 0, ny - 1).astype(np.int64), np.clip(ty1, 0, ny - 1).astype(np.int64))
     g = np.nonzero(seen)[0]
     g = g[np.argsort(key[g], kind="stable")]               # emitted in key order ...
+    n_chunks = _threads(g.size)
+    chunks = np.array_split(g, n_chunks)
+    work = lambda gc: _bin_chunk(gc, box, state, m_e, S_e, m, tw, th, nx, ny,  # noqa: E731
+                                 max_pairs // n_chunks)
+    if n_chunks == 1:
+        parts = [work(chunks[0])]
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(n_chunks) as pool:
+            parts = list(pool.map(work, chunks))
+    if any(p is None for p in parts) and nx * ny > 1:
+        return None
+    n_tiles = nx * ny
+    counts = [np.diff(p[0]).astype(np.int64) for p in parts]      # per chunk, per tile
+    start = np.zeros(n_tiles + 1, np.int64)
+    start[1:] = np.cumsum(np.sum(counts, axis=0))
+    gl = np.empty(int(start[-1]), np.int64)
+    placed = np.zeros(n_tiles, np.int64)                   # entries of earlier chunks per tile
+    for (st_c, gl_c), cnt in zip(parts, counts):
+        # entry i of the chunk's tile t lands at start[t] + placed[t] + (i − st_c[t])
+        tile_of = np.repeat(np.arange(n_tiles), cnt)
+        gl[start[tile_of] + placed[tile_of] + np.arange(gl_c.size) - st_c[tile_of]] = gl_c
+        placed += cnt
+    return TileLists(tw, th, nx, ny, start.astype(np.uint32), gl.astype(np.uint32),
+                     key[gl].astype(np.float32))
+
+
+def _bin_chunk(g, box, state, m_e, S_e, m, tw, th, nx, ny, max_pairs):
+    """(start [nx·ny+1], Gaussians) of one key-sorted chunk ``g`` of Gaussians, or None."""
+    tx0, tx1, ty0, ty1 = box
     # one entry per (Gaussian, tile row) of its box, then the row's tiles that the silhouette
     # ellipse reaches (exact per row: thin needles seen diagonally fill little of their box)
     wy = ty1[g] - ty0[g] + 1
@@ -258,10 +316,7 @@ def _bin(cam, sil, key, tw, th, max_pairs):
         return None
     rep_row = np.repeat(np.arange(rows, dtype=np.int64), wx)
     tx = lo[rep_row] + (np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(wx) - wx, wx))
-    ty, rep = ty[rep_row], row_g[rep_row]
-    tile = ty * nx + tx
+    tile = ty[rep_row] * nx + tx
     order = _stable_order(tile)                            # ... so each tile stays in key order
-    tile = tile[order]
-    start = np.searchsorted(tile, np.arange(nx * ny + 1)).astype(np.uint32)
-    gl = g[rep[order]]
-    return TileLists(tw, th, nx, ny, start, gl.astype(np.uint32), key[gl].astype(np.float32))
+    start = np.searchsorted(tile[order], np.arange(nx * ny + 1))
+    return start, g[row_g[rep_row[order]]]
