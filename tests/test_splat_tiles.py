@@ -283,3 +283,18 @@ def test11_row_intervals_of_a_tilted_ellipse():
             # the boundary points of the strip's part of the ellipse: its x-range
             assert np.isclose(xl[k], pts[0, inside].min(), atol=1e-3 * a)
             assert np.isclose(xr[k], pts[0, inside].max(), atol=1e-3 * a)
+
+
+def test12_threaded_binning_gives_the_same_lists(rng, monkeypatch):
+    """Chunks of Gaussians binned on worker threads and merged per tile in key order: the same
+    lists as one chunk (the merge keeps every tile sorted)."""
+    cam = tiles.pinhole_camera(sensor_of(res=(96, 80)))
+    mu, rot, h = random_ellipsoids(rng, 60000, centre_z=(0.5, 3.0), spread=0.6)
+    h *= 0.2
+    monkeypatch.setattr(tiles, "_threads", lambda n: 3)
+    many = tiles.build_tile_lists(cam, mu, rot, h, 2)
+    monkeypatch.setattr(tiles, "_threads", lambda n: 1)
+    one = tiles.build_tile_lists(cam, mu, rot, h, 2)
+    assert one.pairs > 60000  # not vacuous: many Gaussians span several tiles
+    assert (many.start == one.start).all() and (many.gaussian == one.gaussian).all()
+    assert (many.key == one.key).all()
