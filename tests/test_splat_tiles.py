@@ -298,3 +298,20 @@ def test12_threaded_binning_gives_the_same_lists(rng, monkeypatch):
     assert one.pairs > 60000  # not vacuous: many Gaussians span several tiles
     assert (many.start == one.start).all() and (many.gaussian == one.gaussian).all()
     assert (many.key == one.key).all()
+
+
+def test13_lists_are_cached_per_camera_until_the_gaussians_change(rng):
+    """Views rendered in turn reuse their lists; changing the Gaussians rebuilds them."""
+    g = needles(rng, 40)
+    sc = scene_of(g, perspective([0, 0, 0], [0, 0, 1], res=16, fov=10))
+    views = [mi.load_dict(perspective([x, 0, 0], [0, 0, 1], res=16, fov=10)) for x in (0.0, 0.01)]
+    i = integ()
+    imgs = [np.array(mi.render(sc, sensor=views[k % 2], integrator=i, spp=1)) for k in range(4)]
+    assert i.lists_built == 2 and np.allclose(imgs[0], imgs[2]) and np.allclose(imgs[1], imgs[3])
+    params = mi.traverse(sc)
+    data = np.array(params["g.data"])
+    data[2::10] += 0.01
+    params["g.data"] = mi.Float(data)
+    params.update()
+    moved = np.array(mi.render(sc, sensor=views[0], integrator=i, spp=1))
+    assert i.lists_built == 3 and np.abs(moved - imgs[0]).max() > 1e-3  # rebuilt, and it moved

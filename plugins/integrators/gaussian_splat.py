@@ -158,6 +158,8 @@ class ReplayState:
 INF = float("inf")
 NUDGE = 2.0 ** -22  # relative: a few ulps of the coordinates, not a metric offset
 NONE = 0xFFFFFFFF
+TILE_CACHE = 8  # cameras whose tile lists are kept while the Gaussians do not change ...
+TILE_CACHE_PAIRS = 32_000_000  # ... within this many list entries (~8 bytes each)
 RECORD_CAP = 64  # hits per ray the primal pass of a derivative render records (8 bytes each)
 RECORD_BYTES = 256 << 20  # ... within this memory (fewer per ray for very many rays)
 
@@ -187,7 +189,8 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         self._sensor = None
         self._cull_origin = None  # set only while render*() traces the sensor's own rays
         self._tile_camera = None  # likewise: the pinhole camera the tile lists are built for
-        self._tile_cache = None   # (key, arrays kept alive so that the key stays unique, lists)
+        self._tile_cache = {}     # key -> (arrays kept alive so that the key stays unique, lists)
+        self.lists_built = 0      # tile-list builds so far (the cache keeps TILE_CACHE cameras)
         self.last_tiles = None    # the TileLists of the last render through tile lists
         self.last_overflows = None
         self.last_iterations = None
@@ -728,18 +731,23 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         return ts, self.tile_height or ts
 
     def _tile_lists(self, pack, shapes):
-        """The candidate lists for ``self._tile_camera`` (cached while neither the camera nor
-        any shape's parameters change: the key holds the Dr.Jit variable ids of the parameter
-        arrays, kept alive by the cache so that an id cannot be reused)."""
+        """The candidate lists for ``self._tile_camera``, cached per camera (the last TILE_CACHE
+        cameras: views rendered in turn) while no shape's parameters change. The key holds the
+        Dr.Jit variable ids of the parameter arrays, kept alive by the cache so that an id
+        cannot be reused."""
         cam = self._tile_camera
         alive = [a for v in shapes for a in (v.data, v.opacities)]
         shape = self._tile_shape(cam)
         key = (cam.key(), shape,
                tuple((a.index, dr.width(a)) for a in alive),
                tuple((v.extent, v.footprint_filter, v.footprint_scale) for v in shapes))
-        if self._tile_cache is not None and self._tile_cache[0] == key:
-            self.last_tiles = self._tile_cache[2]["lists"]
-            return self._tile_cache[2]
+        hit = self._tile_cache.pop(key, None)
+        if hit is not None:
+            self._tile_cache[key] = hit  # most recently used last
+            self.last_tiles = hit[1]["lists"]
+            return hit[1]
+        if any(k[2] != key[2] for k in self._tile_cache):
+            self._tile_cache.clear()  # the Gaussians changed: every camera's lists are stale
         records, blocks = splat.eval_records(pack)
 
         mu = np.stack([np.asarray(dr.detach(a), np.float64) for a in pack.mu], 1)
@@ -756,7 +764,11 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
               "gaussian": mi.UInt32(np.append(lists.gaussian, np.uint32(0))),
               "key": mi.Float(np.append(lists.key, np.float32(np.inf))), "lists": lists,
               "records": records, "blocks": blocks}
-        self._tile_cache = (key, alive, tl)
+        self._tile_cache[key] = (alive, tl)
+        while len(self._tile_cache) > 1 and (len(self._tile_cache) > TILE_CACHE or sum(
+                e[1]["lists"].pairs for e in self._tile_cache.values()) > TILE_CACHE_PAIRS):
+            self._tile_cache.pop(next(iter(self._tile_cache)))  # least recently used first
+        self.lists_built += 1
         self.last_tiles = lists
         return tl
 
