@@ -387,8 +387,9 @@ def eval_records(pack: SplatPack):
 
 
 def sh_colour_record(records, stride: int, degree: int, g, d, active, mode=None):
-    """:func:`sh_colour` from :func:`sh_records` (gathers of 4 consecutive floats; ``mode``:
-    the reduction mode of their adjoint scatter-adds)."""
+    """:func:`sh_colour` from a flat SH record array (:func:`sh_columns` flattened by
+    :func:`flatten_columns`): gathers of 4 consecutive floats; ``mode``: the reduction mode of
+    their adjoint scatter-adds."""
     import drjit as dr
     import mitsuba as mi
 
@@ -404,15 +405,17 @@ def sh_colour_record(records, stride: int, degree: int, g, d, active, mode=None)
     return eval_sh(d, coeffs, degree)
 
 
-def _rows_dot(m, v, row_offset=0):
+def _rows_dot(m, v):
+    """The first three rows of the 4×4 block ``m`` (their 3×3 part) times the vector ``v``."""
     import mitsuba as mi
 
     return mi.Vector3f(*[m[i][0] * v.x + m[i][1] * v.y + m[i][2] * v.z for i in range(3)])
 
 
 def peak_eval_record(records, blocks: int, g, o, d, active, mode=None):
-    """Primal :func:`peak_eval` from :func:`eval_records`, evaluated from the point of the ray
-    nearest the centre (float32 accuracy for thin Gaussians far away).
+    """:func:`peak_eval` from the records of :func:`eval_records` (or their differentiable
+    copy in a replay), evaluated from the point of the ray nearest the centre (float32 accuracy
+    for thin Gaussians far away).
 
     Returns ``(t_peak, m2, alpha, extent²)``, ``t_peak`` relative to ``o`` (metres).
     """

@@ -213,19 +213,21 @@ def _threads(n: int) -> int:
     return max(1, min(os.cpu_count() or 1, 8, n // 20000))
 
 
+def _map_chunks(work, chunks) -> list:
+    """``[work(c) for c in chunks]``, on worker threads when there are several."""
+    if len(chunks) == 1:
+        return [work(chunks[0])]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(chunks)) as pool:
+        return list(pool.map(work, chunks))
+
+
 def _per_gaussian(cam, mu, rot, h):
     """:func:`silhouettes` and :func:`distance_keys`, in chunks on worker threads."""
     parts = np.array_split(np.arange(len(mu)), _threads(len(mu)))
-
-    def work(i):
-        return silhouettes(cam, mu[i], rot[i], h[i]), distance_keys(cam, mu[i], rot[i], h[i])
-
-    if len(parts) == 1:
-        return work(parts[0])
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(len(parts)) as pool:
-        out = list(pool.map(work, parts))
+    out = _map_chunks(lambda i: (silhouettes(cam, mu[i], rot[i], h[i]),
+                                 distance_keys(cam, mu[i], rot[i], h[i])), parts)
     sil = tuple(np.concatenate([o[0][k] for o in out]) for k in range(7))
     return sil, np.concatenate([o[1] for o in out])
 
@@ -261,17 +263,10 @@ def _bin(cam, sil, key, tw, th, max_pairs):
     g = np.nonzero(seen)[0]
     g = g[np.argsort(key[g], kind="stable")]               # emitted in key order ...
     n_chunks = _threads(g.size)
-    chunks = np.array_split(g, n_chunks)
-    work = lambda gc: _bin_chunk(gc, box, state, m_e, S_e, m, tw, th, nx, ny,  # noqa: E731
-                                 max_pairs // n_chunks)
-    if n_chunks == 1:
-        parts = [work(chunks[0])]
-    else:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(n_chunks) as pool:
-            parts = list(pool.map(work, chunks))
-    if any(p is None for p in parts) and nx * ny > 1:
+    parts = _map_chunks(lambda gc: _bin_chunk(gc, box, state, m_e, S_e, m, tw, th, nx, ny,
+                                              max_pairs // n_chunks),
+                        np.array_split(g, n_chunks))
+    if any(p is None for p in parts):  # (a chunk of a one-tile grid never gives up)
         return None
     n_tiles = nx * ny
     counts = [np.diff(p[0]).astype(np.int64) for p in parts]      # per chunk, per tile

@@ -333,22 +333,22 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         st.slot_t = [dr.select(mask, nxt(st.slot_t, INF, i), st.slot_t[i]) for i in range(k_buf)]
         st.slot_g = [dr.select(mask, nxt(st.slot_g, 0, i), st.slot_g[i]) for i in range(k_buf)]
         st.slot_a = [dr.select(mask, nxt(st.slot_a, 0.0, i), st.slot_a[i]) for i in range(k_buf)]
-        if st.slot_i:
-            st.slot_i = [dr.select(mask, nxt(st.slot_i, 0, i), st.slot_i[i]) for i in range(k_buf)]
+        st.slot_i = [dr.select(mask, nxt(st.slot_i, 0, i), st.slot_i[i]) for i in range(k_buf)]
 
     def _flush_all(self, st, pack, o, d, lo_sum, n_shapes):
         """After the loop (max_hits reached): composite every pending hit, in order."""
         for _ in range(self.buffer_size):
-            ready = st.slot_t[0] < INF  # the loop has ended: st.active is False everywhere
-            self._composite(st, pack, o, d, st.slot_t[0], st.slot_g[0], st.slot_a[0], ready,
-                            dr.ADMode.Primal, lo_sum, n_shapes)
-            self._shift(st, ready)
-
+            # the loop has ended: st.active is False everywhere
+            self._pop(st, pack, o, d, st.slot_t[0] < INF, lo_sum, n_shapes)
 
     def _pop_ready(self, st, pack, o, d, limit, lo_sum, n_shapes):
         """Composite the earliest pending hit if it peaks before ``limit`` (the next candidate's
         bound: no later candidate can peak earlier; +inf empties the buffer)."""
         ready = st.active & (st.slot_t[0] < INF) & (st.slot_t[0] <= limit)
+        self._pop(st, pack, o, d, ready, lo_sum, n_shapes)
+
+    def _pop(self, st, pack, o, d, ready, lo_sum, n_shapes):
+        """Composite the buffer's earliest hit where ``ready`` and drop it from the buffer."""
         st.t_last = dr.select(ready, st.slot_t[0], st.t_last)
         st.g_last = dr.select(ready, st.slot_g[0], st.g_last)
         st.n_hits += dr.select(ready, 1, 0)
@@ -357,9 +357,13 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         self._shift(st, ready)
 
     def _insert_or_drop(self, st, t_new, g_new, a_new, i_new, accept):
-        """Tile lists: insert a hit into the sorted buffer; when it is full, drop the latest of
-        (buffer, new hit) instead of compositing out of order, and remember it: this pass then
-        composites only peaks before it, and the next pass restarts at the first dropped entry."""
+        """Insert a hit (restart point ``i_new``) into the sorted buffer where ``accept`` and it
+        lies in this pass's window: after the last composited hit, before the earliest dropped
+        one. When the buffer is full, drop the latest of (buffer, new hit) instead of compositing
+        out of order, and remember it: this pass then composites only peaks before it, and the
+        next pass restarts at the earliest dropped restart point."""
+        accept = accept & _before(st.t_last, st.g_last, t_new, g_new) & \
+            _before(t_new, g_new, st.t_drop, st.g_drop)
         k_buf = self.buffer_size
         last = k_buf - 1
         full = accept & (st.slot_t[last] < INF)
@@ -386,6 +390,16 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             for arr, o_, n_, e_ in zip(out, old, new, empty):
                 arr.append(dr.select(here, n_, dr.select(after, o_[i - 1] if i else e_, o_[i])))
         st.slot_t, st.slot_g, st.slot_a, st.slot_i = (list(a) for a in out)
+
+    def _restart(self, st, idle):
+        """Where a pass is over and its buffer empty (``idle``), lanes that dropped a hit start
+        a new pass: returns (those lanes, their restart point); the drop window is reset."""
+        restart = idle & (st.i_min != NONE)
+        point = st.i_min
+        st.n_overflow += dr.select(restart, 1, 0)
+        st.t_drop = dr.select(restart, INF, st.t_drop)
+        st.i_min = dr.select(restart, NONE, st.i_min)
+        return restart, point
 
     def _emit(self, mode, lo_sum, dvec):
         """Replay: push one iteration's differentiable contributions."""
@@ -461,7 +475,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             cur, end, t0 = self._tile_start(tl, o, d, active)
             active &= cur < end
         st = SplatLoopState(
-            t_off=mi.Float(0.0), cur=cur, end=end, prev_g=mi.UInt32(0xFFFFFFFF), T=mi.Float(1.0),
+            t_off=mi.Float(0.0), cur=cur, end=end, prev_g=mi.UInt32(NONE), T=mi.Float(1.0),
             acc=[mi.Float(0.0) for _ in range(n_ch)],
             slot_t=[mi.Float(INF) for _ in range(k_buf)],
             slot_g=[mi.UInt32(0) for _ in range(k_buf)],
@@ -488,17 +502,13 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             g = dr.gather(mi.UInt32, tl["gaussian"], st.cur, scan)
             t_peak, m2, alpha, e2 = splat.peak_eval_record(tl["records"], tl["blocks"], g, o, d,
                                                            scan)
-            accept = scan & (m2 <= e2) & (alpha > 0) & (t_peak >= 0) & \
-                _before(st.t_last, st.g_last, t_peak, g) & _before(t_peak, g, st.t_drop, st.g_drop)
+            accept = scan & (m2 <= e2) & (alpha > 0) & (t_peak >= 0)
             self._insert_or_drop(st, t_peak, g, alpha, st.cur, accept)
             st.cur = dr.select(scan, st.cur + 1, st.cur)
             # ----------------------------- pass over, buffer empty: restart where it dropped
             idle = st.active & ~scan & (st.slot_t[0] == INF)
-            restart = idle & (st.i_min != NONE)
-            st.n_overflow += dr.select(restart, 1, 0)
-            st.cur = dr.select(restart, st.i_min, st.cur)
-            st.t_drop = dr.select(restart, INF, st.t_drop)
-            st.i_min = dr.select(restart, NONE, st.i_min)
+            restart, point = self._restart(st, idle)
+            st.cur = dr.select(restart, point, st.cur)
             st.n_iter += 1
             st.active = st.active & ~(idle & ~restart) & (st.T >= self.min_transmittance) & \
                 (st.n_hits < self.max_hits)
@@ -521,8 +531,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             g, is_g, entry, e2, t_rel, m2, alpha = self._classify(pack, shapes, ptrs, pi, scan,
                                                                   o, d, t_hit)
             t_peak = t_hit + dr.maximum(t_rel, 0.0)
-            accept = entry & (g != st.prev_g) & (m2 <= e2) & (alpha > 0) & \
-                _before(st.t_last, st.g_last, t_peak, g) & _before(t_peak, g, st.t_drop, st.g_drop)
+            accept = entry & (g != st.prev_g) & (m2 <= e2) & (alpha > 0)
             st.prev_g = dr.select(entry, g, st.prev_g)
             # the restart point of a dropped hit is its hull entry (float bits of a positive t
             # order as unsigned integers: i_min is the earliest dropped entry)
@@ -535,14 +544,11 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
             # ----------------------------- pass over, buffer empty: restart just before the
             # earliest entry dropped (every hull entered before it was composited or missed)
             idle = st.active & st.flush & (st.slot_t[0] == INF)
-            restart = idle & (st.i_min != NONE)
-            st.n_overflow += dr.select(restart, 1, 0)
-            t_r = dr.reinterpret_array(mi.Float, st.i_min)
+            restart, point = self._restart(st, idle)
+            t_r = dr.reinterpret_array(mi.Float, point)
             st.t_off = dr.select(restart, dr.maximum(t_r - NUDGE * (omax + t_r), 0.0), st.t_off)
             st.prev_g = dr.select(restart, NONE, st.prev_g)
             st.flush &= ~restart
-            st.t_drop = dr.select(restart, INF, st.t_drop)
-            st.i_min = dr.select(restart, NONE, st.i_min)
             st.n_iter += dr.select(query, 1, 0)  # proxy crossings (BVH queries)
             st.active = st.active & ~(idle & ~restart) & (st.T >= self.min_transmittance) & \
                 (st.n_iter < self.max_hits)
@@ -565,7 +571,7 @@ class GaussianSplatIntegrator(mi.ad.integrators.common.RBIntegrator):
         its slice ``offsets[ray] .. + count[ray]`` of two flat buffers."""
         offsets = dr.prefix_sum(count)
         total = max(int(dr.sum(count)[0]), 1)
-        buf_g, buf_t = dr.zeros(mi.UInt32, total), dr.zeros(mi.Float, total)
+        buf_g, buf_t = dr.empty(mi.UInt32, total), dr.empty(mi.Float, total)  # all written
         dpack = pack.with_leaves([dr.detach(a) for a in pack.leaves()])
         self._record = (offsets, count, buf_g, buf_t)
         try:
