@@ -100,6 +100,18 @@ def _grid_sample(grid: wp.array3d(dtype=float), gi: wp.array(dtype=int), gf: wp.
 
 
 @wp.func
+def _push(q: wp.vec3, nrm: wp.vec3, hit: int, depth: float, nd: float, nk: wp.vec3, sphere: int,
+          P: wp.vec3, L: float):
+    """numba_step._push: a contact of depth ``nd`` along unit ``nk`` moves q out (onto the
+    length sphere around P if ``sphere``); returns (q, normal, hit, depth)."""
+    if nd > 0.0:
+        if sphere != 0:
+            return _on_sphere(q, nk, nd, P, L), nk, 1, nd
+        return q + nk * nd, nk, 1, nd
+    return q, nrm, hit, depth
+
+
+@wp.func
 def _contacts(x: wp.vec3, xp: wp.vec3, rows: wp.array2d(dtype=float), s: int, friction_pass: int, flags: int,
               sc: wp.array(dtype=float), spheres: wp.array2d(dtype=float), capsules: wp.array2d(dtype=float),
               grid: wp.array3d(dtype=float), gi: wp.array(dtype=int), gf: wp.array(dtype=float),
@@ -117,16 +129,8 @@ def _contacts(x: wp.vec3, xp: wp.vec3, rows: wp.array2d(dtype=float), s: int, fr
             d = q - wp.vec3(spheres[k, 0], spheres[k, 1], spheres[k, 2])
             l2 = wp.dot(d, d)
             inv = _rsqrt(wp.max(l2, 1e-24))
-            nd = spheres[k, 3] + th - l2 * inv
-            if nd > 0.0:
-                nk = d * inv
-                if sphere != 0:
-                    q = _on_sphere(q, nk, nd, P, L)
-                else:
-                    q = q + nk * nd
-                nrm = nk
-                hit = 1
-                depth = nd
+            q, nrm, hit, depth = _push(q, nrm, hit, depth, spheres[k, 3] + th - l2 * inv, d * inv,
+                                       sphere, P, L)
         for k in range(capsules.shape[0]):
             a = wp.vec3(capsules[k, 0], capsules[k, 1], capsules[k, 2])
             ab = wp.vec3(capsules[k, 3], capsules[k, 4], capsules[k, 5]) - a
@@ -135,29 +139,13 @@ def _contacts(x: wp.vec3, xp: wp.vec3, rows: wp.array2d(dtype=float), s: int, fr
             d = q - (a + ab * t)
             l2 = wp.dot(d, d)
             inv = _rsqrt(wp.max(l2, 1e-24))
-            nd = capsules[k, 6] + th - l2 * inv
-            if nd > 0.0:
-                nk = d * inv
-                if sphere != 0:
-                    q = _on_sphere(q, nk, nd, P, L)
-                else:
-                    q = q + nk * nd
-                nrm = nk
-                hit = 1
-                depth = nd
+            q, nrm, hit, depth = _push(q, nrm, hit, depth, capsules[k, 6] + th - l2 * inv, d * inv,
+                                       sphere, P, L)
         if gi[3] != 0:
             g = _grid_sample(grid, gi, gf, q)
             gv = wp.vec3(g[1], g[2], g[3])
-            nk = gv * _rsqrt(wp.max(wp.dot(gv, gv), 1e-24))
-            nd = th - g[0]
-            if nd > 0.0:
-                if sphere != 0:
-                    q = _on_sphere(q, nk, nd, P, L)
-                else:
-                    q = q + nk * nd
-                nrm = nk
-                hit = 1
-                depth = nd
+            q, nrm, hit, depth = _push(q, nrm, hit, depth, th - g[0],
+                                       gv * _rsqrt(wp.max(wp.dot(gv, gv), 1e-24)), sphere, P, L)
         if friction_pass != 0 and mu > 0.0 and hit != 0:
             disp = q - _to_head(rows, s - 1, xp)
             tang = disp - nrm * wp.dot(disp, nrm)
