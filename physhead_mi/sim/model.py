@@ -120,6 +120,27 @@ def build_model(strands, *, pinned: np.ndarray | None = None, points: int | None
                  kept=kept, dropped=dropped)
 
 
+def spatial_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
+    """A permutation ``[m]`` of points ``[m, 3]`` (strand roots) along a Morton (Z-order) curve.
+
+    The Dr.Jit step runs one strand per SIMD lane, 16 lanes a packet, and skips contact work for a
+    packet none of whose strands needs it; strands that are neighbours on the head move alike, so
+    simulating them in this order keeps packets coherent (60k strands: 63 % of packets had a
+    contact candidate in this order, 98 % in the groom's random order). Deterministic.
+    """
+    p = check_finite("points", points).reshape(-1, 3)
+    if len(p) == 0:
+        return np.zeros(0, np.int64)
+    lo = p.min(axis=0)
+    extent = float((p.max(axis=0) - lo).max()) or 1.0
+    cells = np.minimum(((p - lo) / extent * (1 << bits)).astype(np.int64), (1 << bits) - 1)
+    key = np.zeros(len(p), np.int64)
+    for b in range(bits):
+        for a in range(3):
+            key |= ((cells[:, a] >> b) & 1) << (3 * b + a)
+    return np.argsort(key, kind="stable")
+
+
 class State:
     """Positions ``x[j]`` and velocities ``v[j]`` by particle column (world frame, m and m/s).
 

@@ -149,6 +149,9 @@ class CollisionConfig:
         "segment-length sphere inside the contact plane)", 1, 16))
     linear_rounds: bool = field(default=False, metadata=_p(
         "rounds after the first reuse its SDF sample, linearised (≈20 % faster frame, more penetration in concave spots)"))
+    skip: bool = field(default=True, metadata=_p(
+        "skip the contact rounds of the follow-the-leader pass for packets of 16 strands none of which can touch "
+        "(SDF cell lower bounds; exact: the results do not change)"))
     colliders: list = field(default_factory=list)
 
 

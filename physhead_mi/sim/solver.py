@@ -115,6 +115,8 @@ def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) ->
             gr = colliders.grid
             kw["grid"] = (tuple(map(float, gr.origin)), float(gr.spacing), tuple(int(x) for x in gr.shape))
             kw["grid_packed"] = gr.values.size * 8 * 4 <= PACKED_GRID_BYTES
+            kw["grid_lower_offset"] = gr.values.size * (8 if kw["grid_packed"] else 1)
+        kw["contact_skip"] = bool(c.skip)
     bd: BodyConfig | None = effects.get("body")
     if bd is not None:
         nrm = tuple(map(float, _unit(bd.normal)))
@@ -290,8 +292,8 @@ class SolverStrandXPBD:
         arc = m.arc_length
         grid = None
         if colliders is not None and colliders.grid is not None and "collision" in self.config.terms:
-            values = colliders.grid.values  # packed: one packet load per SDF sample
-            flat = _step.grid_corners(values) if self.config.grid_packed else values.reshape(-1)
+            # packed: one packet load per SDF sample; then the cells' lower bounds (contact skipping)
+            flat = _step.grid_array(colliders.grid.values, self.config.grid_packed)
             grid = flat.copy() if self.backend == "numpy" else self._column(flat)
         if self.backend == "numpy":
             return _step.Arrays(

@@ -76,6 +76,19 @@ class NumpyBackend:
             state = body(*state)
         return state
 
+    @staticmethod
+    def false_like(x):
+        return np.zeros(np.shape(x), bool)
+
+    @staticmethod
+    def cond(mask, state: tuple, body) -> tuple:
+        """``body(*state)`` where ``mask``, ``state`` elsewhere; nothing runs where no lane is set
+        (Dr.Jit skips the body per packet of lanes)."""
+        if not np.any(mask):
+            return tuple(state)
+        new = body(*state)
+        return tuple(np.where(mask, a, b) for a, b in zip(new, state))
+
 
 class DrJitBackend:
     """Dr.Jit (the current Mitsuba variant); a vector is ``mi.Vector3f``."""
@@ -127,6 +140,15 @@ class DrJitBackend:
 
         out = self.dr.while_loop(state=(mi.UInt32(0), *state), cond=lambda i, *rest: i < count, body=step)
         return tuple(out[1:])
+
+    def false_like(self, x):
+        return self.dr.zeros(self.mi.Bool, self.dr.width(x))
+
+    def cond(self, mask, state: tuple, body) -> tuple:
+        """``body(*state)`` where ``mask``, ``state`` elsewhere: a symbolic ``dr.if_stmt``, whose
+        body the LLVM backend skips for a packet of lanes none of which is set."""
+        return tuple(self.dr.if_stmt(args=tuple(state), cond=mask, true_fn=body,
+                                     false_fn=lambda *a: tuple(a)))
 
 
 #: Dr.Jit: loops of at most this many passes (constraint sweeps) are unrolled, longer ones symbolic
@@ -220,6 +242,8 @@ class FrameConfig:
     capsules: tuple = ()          # ((a, b, radius), ...)
     grid: tuple | None = None     # (origin [3], spacing, shape [3])
     grid_packed: bool = True      # SDF values as grid_corners (8 per cell, one packet load)
+    grid_lower_offset: int = 0    # where the cells' lower bounds start in the grid array
+    contact_skip: bool = True     # FTL contact rounds only for packets that may have a contact
     body: tuple | None = None     # (normal [3], offset, friction)
     max_speed: float = 0.0
     trace_log: "TraceLog" = field(default_factory=lambda: TraceLog(), compare=False)
@@ -395,18 +419,42 @@ def grid_corners(values: np.ndarray) -> np.ndarray:
     return np.stack(corners, axis=-1).reshape(-1)
 
 
-def _grid_sample(B, cfg, values, q):
-    """Trilinear SDF value and gradient at head-frame point q (clamped to the grid).
+def grid_lower_bounds(values: np.ndarray) -> np.ndarray:
+    """Per cell ``[nx·ny·nz]`` the smallest of its 8 corner values: the trilinear interpolant is a
+    convex combination of the corners, so no point of the cell has a smaller signed distance — the
+    follow-the-leader pass skips the contact work of a packet whose cells all lie farther away than
+    the contact thickness (:func:`_contact_mask`), with unchanged results."""
+    return grid_corners(values).reshape(-1, 8).min(axis=1)
 
-    ``values``: the packed corners of :func:`grid_corners` (``cfg.grid_packed``), or the nodes
-    ``[nx·ny·nz]`` (8 gathers: grids too large to store 8× over)."""
+
+def grid_array(values: np.ndarray, packed: bool) -> np.ndarray:
+    """The flat SDF array the step reads: the cells' corners (:func:`grid_corners`; ``packed``) or
+    the nodes, then the cells' lower bounds (:func:`grid_lower_bounds`) at ``grid_lower_offset``."""
+    v = np.asarray(values)
+    main = grid_corners(v) if packed else v.reshape(-1)
+    return np.concatenate([main, grid_lower_bounds(v)])
+
+
+def _grid_cell(B, cfg, q):
+    """(flat cell index, fractions [3]) of head-frame point q in the SDF grid (clamped to it)."""
     origin, spacing, shape = cfg.grid
     u = [B.minimum(B.maximum((q[a] - origin[a]) * (1.0 / spacing), 0.0), shape[a] - 1.000001) for a in range(3)]
     i0 = [B.floor(u[a]) for a in range(3)]
     f = [u[a] - i0[a] for a in range(3)]
     ii = [B.to_int(i0[a]) for a in range(3)]
+    base = ii[0] * (shape[1] * shape[2]) + ii[1] * shape[2] + ii[2]
+    return base, f
+
+
+def _grid_sample(B, cfg, values, q, cell=None):
+    """Trilinear SDF value and gradient at head-frame point q (clamped to the grid).
+
+    ``values``: :func:`grid_array` — the packed corners of :func:`grid_corners` (``cfg.grid_packed``)
+    or the nodes ``[nx·ny·nz]`` (8 gathers: grids too large to store 8× over). ``cell``: q's
+    :func:`_grid_cell`, when already computed."""
+    origin, spacing, shape = cfg.grid
+    base, f = _grid_cell(B, cfg, q) if cell is None else cell
     sy, sx = shape[2], shape[1] * shape[2]
-    base = ii[0] * sx + ii[1] * sy + ii[2]
     if cfg.grid_packed:
         corner = B.gather_packet(values, base, 8)
         c = {(a, b, e): corner[4 * a + 2 * b + e] for a in (0, 1) for b in (0, 1) for e in (0, 1)}
@@ -426,16 +474,17 @@ def _grid_sample(B, cfg, values, q):
     return dist, B.vec(gx, gy, gz)
 
 
-def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None, sphere=None):
-    """Point ``x`` pushed out of every head collider (head frame); Coulomb friction if asked.
+def _head_contacts(B, cfg, arr, q, x_prev, Tp, friction_pass, lin=None, sphere=None, cell=None):
+    """Head-frame point ``q`` pushed out of every head collider; Coulomb friction if asked.
+    Returns ``(q, hit)`` (``hit``: a contact was found).
 
-    ``x_prev`` is the particle's position at the start of the substep (friction acts on the
-    motion relative to the head over the substep). ``lin``: a dict; empty, it receives the SDF
-    sample (point, distance, normal) taken here; filled, the SDF is not sampled again but
-    linearised about that sample (d ≈ d₀ + n₀·(q − q₀): one SDF load saved per later round).
-    ``sphere = (parent, L)`` in the head frame: contacts land on that length sphere.
+    ``x_prev`` is the particle's world position at the start of the substep (friction acts on the
+    motion relative to the head over the substep, so it is carried to the head frame of ``Tp``).
+    ``lin``: a dict; empty, it receives the SDF sample (point, distance, normal) taken here;
+    filled, the SDF is not sampled again but linearised about that sample (d ≈ d₀ + n₀·(q − q₀):
+    one SDF load saved per later round). ``sphere = (parent, L)`` in the head frame: contacts land
+    on that length sphere. ``cell``: q's :func:`_grid_cell`, when already computed.
     """
-    q = to_head(B, Tc, x)
     hit, normal, depth = None, B.vec(0.0, 0.0, 0.0), 0.0 * q[0]
     th = cfg.thickness
     for c, r in cfg.spheres:
@@ -454,7 +503,7 @@ def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None, spher
             g = lin["g"]
             dist = lin["d"] + B.dot(g, q - lin["q"])
         else:
-            dist, g = _grid_sample(B, cfg, arr.grid, q)
+            dist, g = _grid_sample(B, cfg, arr.grid, q, cell)
             g = g * _norm_inv(B, g)[1]
             if lin is not None:
                 lin.update(q=q, d=dist, g=g)
@@ -464,13 +513,32 @@ def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None, spher
         tang = disp - normal * B.dot(disp, normal)
         scale = B.minimum(cfg.friction * depth * _norm_inv(B, tang)[1], 1.0)
         q = B.select(hit, q - tang * scale, q)
+    return q, hit
+
+
+def _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None, sphere=None):
+    """World point ``x`` pushed out of every head collider (:func:`_head_contacts` in the head
+    frame of ``Tc``)."""
+    q, _ = _head_contacts(B, cfg, arr, to_head(B, Tc, x), x_prev, Tp, friction_pass, lin, sphere)
     return to_world(B, Tc, q)
 
 
-def _collide_body(B, cfg, x, x_prev, friction_pass):
-    """Point ``x`` pushed above the body plane (world frame), with friction if asked."""
+def _body_plane(B, cfg, T=None):
+    """The body half-space ``(n, offset, friction)``, n·x ≥ offset: in the world, or in the head
+    frame of ``T`` (n' = Rᵀn, offset' = offset − n·t: uniform values, once per substep)."""
     nrm, offset, mu = cfg.body
+    if T is None:
+        return B.vec(*nrm), offset, mu
+    R, t = T
     n = B.vec(*nrm)
+    return _rot_t(B, R, n), offset - B.dot(n, t), mu
+
+
+def _collide_body(B, cfg, x, x_prev, friction_pass, plane=None):
+    """Point ``x`` pushed above the body plane, with friction if asked; returns ``(x, inside)``.
+
+    ``plane``: :func:`_body_plane` (default: the world frame); ``x_prev`` in the same frame."""
+    n, offset, mu = _body_plane(B, cfg) if plane is None else plane
     depth = cfg.thickness + offset - B.dot(x, n)
     inside = depth > 0.0
     # a plane: push-out then the rescale converge in the rounds (a projection onto the length
@@ -481,18 +549,18 @@ def _collide_body(B, cfg, x, x_prev, friction_pass):
         tang = disp - n * B.dot(disp, n)
         scale = B.minimum(mu * depth * _norm_inv(B, tang)[1], 1.0)
         q = B.select(inside, q - tang * scale, q)
-    return q
+    return q, inside
 
 
 def _contacts(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin=None, sphere=None):
-    """Contacts of point x (world): head colliders, then the body plane; ``sphere = (parent, L)``
-    moves contacts onto the parent's length sphere (the follow-the-leader pass)."""
+    """Contacts of point x (world): head colliders, then the body plane (the constraint sweeps
+    and a free first particle; the follow-the-leader pass uses :func:`_ftl_contacts`)."""
     if _has_head_colliders(cfg):
         cfg.trace_log.append("collision")
         x = _collide_head(B, cfg, arr, x, x_prev, Tp, Tc, friction_pass, lin, sphere)
     if "body" in cfg.terms:
         cfg.trace_log.append("body")
-        x = _collide_body(B, cfg, x, x_prev, friction_pass)
+        x = _collide_body(B, cfg, x, x_prev, friction_pass)[0]
     return x
 
 
@@ -500,12 +568,78 @@ def _has_head_colliders(cfg) -> bool:
     return "collision" in cfg.terms and bool(cfg.spheres or cfg.capsules or cfg.grid is not None)
 
 
+#: margin (m) on the cells' lower bounds in :func:`_contact_mask`: the float32 rounding of a
+#: trilinear interpolation of values below 1 m stays orders of magnitude below it
+LOWER_BOUND_MARGIN = 1e-6
+
+
+def _contact_mask(B, cfg, arr, q, body):
+    """``(mask, cell)``: the lanes whose head-frame point ``q`` may touch a collider (None: every
+    lane) — its SDF cell's lower bound (:func:`grid_lower_bounds`) within the contact thickness,
+    or below the body plane — and q's :func:`_grid_cell`. Spheres and capsules (cheap, and no
+    bound is kept for them) and linearised rounds (whose first sample must reach the later rounds)
+    turn the test off, as does ``contact_skip = False``."""
+    if not cfg.contact_skip or cfg.spheres or cfg.capsules or cfg.sdf_linear_rounds:
+        return None, None
+    mask, cell = None, None
+    if _has_head_colliders(cfg):  # the grid alone
+        cell = _grid_cell(B, cfg, q)
+        lower = B.gather(arr.grid, cell[0] + cfg.grid_lower_offset)
+        mask = lower < cfg.thickness + LOWER_BOUND_MARGIN
+    if body is not None:
+        n, offset, _ = body
+        below = cfg.thickness + offset - B.dot(q, n) > 0.0
+        mask = below if mask is None else mask | below
+    return mask, cell
+
+
+def _ftl_contacts(B, cfg, arr, q, parent, L, x_prev, Tp, Tc, body):
+    """The contact rounds of one particle of the follow-the-leader pass (head frame of Tc).
+
+    ``q`` (on the length sphere ``(parent, L)``) is pushed out of the head colliders — to the
+    closest point of the sphere inside the contact plane (:func:`_on_sphere`; ``contact_on_sphere``)
+    — and above the body plane ``body`` (:func:`_body_plane` in the head frame), with friction in
+    the first round, then rescaled onto the sphere; ``ftl_contact_rounds`` times. Each round is a
+    conditional (``B.cond``) over the lanes that may have a contact: the first over those whose SDF
+    cell or body plane lies within the contact thickness (:func:`_contact_mask`), a later one over
+    those that had a contact in the round before (the others have not moved). Dr.Jit skips a round
+    for a packet of 16 strands none of which needs it; the results are those of every round on
+    every lane (to rounding).
+    """
+    sphere = (parent, L) if cfg.contact_on_sphere and _has_head_colliders(cfg) else None
+    lin = {} if cfg.sdf_linear_rounds else None  # later rounds reuse the first SDF sample
+    mask, cell = _contact_mask(B, cfg, arr, q, body)
+    hit = None
+    for r in range(cfg.ftl_contact_rounds):
+        def round_(q_, hit_, r=r):
+            hits = []
+            if _has_head_colliders(cfg):
+                cfg.trace_log.append("collision")
+                q_, h = _head_contacts(B, cfg, arr, q_, x_prev, Tp, r == 0, lin, sphere,
+                                       cell if r == 0 else None)
+                hits.append(h)
+            if body is not None:
+                cfg.trace_log.append("body")
+                xp = to_head(B, Tc, x_prev) if r == 0 and body[2] > 0.0 else None
+                q_, h = _collide_body(B, cfg, q_, xp, r == 0, body)
+                hits.append(h)
+            return _rescale(B, parent, q_, L), (hits[0] if len(hits) == 1 else hits[0] | hits[1])
+
+        if mask is None:  # every lane, every round
+            q, hit = round_(q, hit)
+        else:
+            q, hit = B.cond(mask, (q, B.false_like(q[0]) if hit is None else hit), round_)
+            mask = hit
+    return q
+
+
 def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
     """Final root → tip pass: each particle at exactly its rest distance from its parent.
 
-    Contacts are resolved per particle inside the pass, ``ftl_contact_rounds`` times: sample
-    the colliders, move the particle to the closest point of its parent's length sphere inside
-    the contact plane (:func:`_on_sphere`; ``contact_on_sphere``), friction, back onto the
+    Contacts are resolved per particle inside the pass (:func:`_ftl_contacts`, in the head frame
+    of Tc: every particle is carried there once and back once), ``ftl_contact_rounds`` times:
+    sample the colliders, move the particle to the closest point of its parent's length sphere
+    inside the contact plane (:func:`_on_sphere`; ``contact_on_sphere``), friction, back onto the
     sphere — segment lengths stay exact and a second round corrects the surface's curvature
     (Müller et al. 2012; the DFTL velocity correction is applied in :func:`substep`). Measured on
     the shipped scenes: 2 rounds leave no penetration, where 3 rounds of push-out along the
@@ -518,19 +652,26 @@ def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
         for r in range(cfg.ftl_contact_rounds):  # no parent: push-out rounds (curved surfaces)
             new = _contacts(B, cfg, arr, new, xs[0], Tp, Tc, r == 0)
         p[0] = new if _is_const(arr.w[0], 1.0) else B.select(arr.w[0] == 0, p[0], new)
+    if not contacts:
+        for j in range(1, cfg.n):
+            if not _is_const(arr.w[j], 0.0):
+                new = _rescale(B, p[j - 1], p[j], arr.seg[j - 1])
+                p[j] = new if _is_const(arr.w[j], 1.0) else B.select(arr.w[j] == 0, p[j], new)
+        return
+    body = _body_plane(B, cfg, Tc) if "body" in cfg.terms else None
+    parent = to_head(B, Tc, p[0])
     for j in range(1, cfg.n):
+        q = to_head(B, Tc, p[j])
         if _is_const(arr.w[j], 0.0):
+            parent = q
             continue
         L = arr.seg[j - 1]
-        new = _rescale(B, p[j - 1], p[j], L)
-        lin = {} if cfg.sdf_linear_rounds else None  # later rounds reuse the first SDF sample
-        sphere = None  # the parent's length sphere in the head frame (computed once per particle)
-        if cfg.contact_on_sphere and _has_head_colliders(cfg):
-            sphere = (to_head(B, Tc, p[j - 1]), L)
-        for r in range(cfg.ftl_contact_rounds if contacts else 0):
-            # contact, back onto the length sphere: penetration shrinks each round, length exact
-            new = _rescale(B, p[j - 1], _contacts(B, cfg, arr, new, xs[j], Tp, Tc, r == 0, lin, sphere), L)
-        p[j] = new if _is_const(arr.w[j], 1.0) else B.select(arr.w[j] == 0, p[j], new)
+        new = _ftl_contacts(B, cfg, arr, _rescale(B, parent, q, L), parent, L, xs[j], Tp, Tc, body)
+        if _is_const(arr.w[j], 1.0):
+            p[j], parent = to_world(B, Tc, new), new
+        else:
+            pinned = arr.w[j] == 0
+            p[j], parent = B.select(pinned, p[j], to_world(B, Tc, new)), B.select(pinned, q, new)
 
 
 def _rescale(B, parent, x, L):
