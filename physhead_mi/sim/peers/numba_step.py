@@ -259,12 +259,15 @@ def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations
                 last = it == iterations - 1
                 if flags & STRETCH:
                     alpha = s_comp / (h * h)
-                    for j in range(n - 1):
+                    for k in range(n - 1):  # step.stretch_order: even segments, then odd
+                        j = 2 * k if 2 * k < n - 1 else 2 * (k - n // 2) + 1
                         _distance(p, j, j + 1, seg[i, j], w[i, j], w[i, j + 1], alpha, lam[0], j, xpbd_s)
                 if flags & BENDING:
                     alpha = b_comp / (h * h)
-                    for j in range(n - 2):
-                        _distance(p, j, j + 2, bend[i, j], w[i, j], w[i, j + 2], alpha, lam[1], j, True)
+                    for colour in range(2):  # step.bend_order
+                        for j in range(n - 2):
+                            if (j // 2) % 2 == colour:
+                                _distance(p, j, j + 2, bend[i, j], w[i, j], w[i, j + 2], alpha, lam[1], j, True)
                 if flags & SHAPE:
                     for j in range(n):
                         comp = shape_comp[j]

@@ -249,12 +249,16 @@ def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.
         for it in range(iterations):
             if (flags & _STRETCH) != 0:
                 alpha = s_comp / (h * h)
-                for j in range(n - 1):
-                    _distance(p, i, j, j + 1, seg[i, j], w[i, j], w[i, j + 1], alpha, lam, 0, j, xpbd_s)
+                for parity in range(2):  # step.stretch_order: even segments, then odd
+                    for j in range(n - 1):
+                        if j % 2 == parity:
+                            _distance(p, i, j, j + 1, seg[i, j], w[i, j], w[i, j + 1], alpha, lam, 0, j, xpbd_s)
             if (flags & _BENDING) != 0:
                 alpha = b_comp / (h * h)
-                for j in range(n - 2):
-                    _distance(p, i, j, j + 2, bend[i, j], w[i, j], w[i, j + 2], alpha, lam, 1, j, 1)
+                for colour in range(2):  # step.bend_order
+                    for j in range(n - 2):
+                        if (j // 2) % 2 == colour:
+                            _distance(p, i, j, j + 2, bend[i, j], w[i, j], w[i, j + 2], alpha, lam, 1, j, 1)
             if (flags & _SHAPE) != 0:
                 for j in range(n):
                     comp = shape_comp[j]
