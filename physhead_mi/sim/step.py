@@ -64,6 +64,7 @@ class NumpyBackend:
         return x.astype(np.int64)
 
     floor = staticmethod(np.floor)
+    round = staticmethod(np.rint)
 
     @staticmethod
     def copy(x):
@@ -100,7 +101,7 @@ class DrJitBackend:
 
         self.dr, self.mi = dr, mi
         self.select, self.maximum, self.minimum = dr.select, dr.maximum, dr.minimum
-        self.sqrt, self.sin, self.floor, self.dot = dr.sqrt, dr.sin, dr.floor, dr.dot
+        self.sqrt, self.sin, self.floor, self.dot, self.round = dr.sqrt, dr.sin, dr.floor, dr.dot, dr.round
         # rsqrt: one approximate reciprocal square root + a Newton step on AVX-512 (relative
         # error 1.3e-7), where sqrt then a division cost ≈5× more (both unpipelined)
         self.rsqrt = dr.rsqrt
@@ -275,20 +276,49 @@ def _air_velocity(B, cfg, x, wind, time):
     if cfg.turbulence > 0.0:
         speed = _norm(B, wind)
         for k, e, omega, phase in cfg.turbulence_modes:
-            s = B.sin(k[0] * x[0] + k[1] * x[1] + k[2] * x[2] + omega * time + phase)
+            s = _sin(B, B.fma(k[2], x[2], B.fma(k[1], x[1], B.fma(k[0], x[0], omega * time + phase))))
             v = v + B.vec(e[0], e[1], e[2]) * (cfg.turbulence * speed * s)
     return v
 
 
-def _predict_velocity(B, cfg, arr, j, x, v, Tp, Tc, wind, time, h):
-    """Velocity of free particle ``j`` after the explicit forces and the implicit drag."""
+#: odd polynomial r·P(r²) for sin on [−π, π] (least squares on Chebyshev nodes; error 6e-6)
+_SIN_POLY = (9.99979111e-01, -1.66624009e-01, 8.30884741e-03, -1.92631310e-04, 2.14702990e-06)
+
+
+def _sin(B, x):
+    """sin x to 6e-6 in 8 operations (reduction by 2π, then :data:`_SIN_POLY`), where the
+    library sine takes ≈30 (three per particle and substep with turbulence). Any periodic
+    profile keeps the turbulence divergence free (its modes are transverse plane waves)."""
+    r = B.fma(B.round(x * (0.5 / math.pi)), -2.0 * math.pi, x)
+    r2 = r * r
+    c = _SIN_POLY
+    return r * B.fma(B.fma(B.fma(B.fma(c[4], r2, c[3]), r2, c[2]), r2, c[1]), r2, c[0])
+
+
+def _head_velocity_map(B, Tp, Tc, h):
+    """``(A, c)``: the velocity the head's motion from Tp to Tc over h gives the point x of the
+    world, ``A·x + c`` — ((to_world(Tc, to_head(Tp, x)) − x) / h as one affine map: with
+    M = R_c R_pᵀ, A = (M − I) / h, c = (t_c − M t_p) / h; uniform, once per substep)."""
+    (Rp, tp), (Rc, tc) = Tp, Tc
+    M = [[B.fma(Rc[i][2], Rp[k][2], B.fma(Rc[i][1], Rp[k][1], Rc[i][0] * Rp[k][0])) for k in range(3)]
+         for i in range(3)]
+    Mt = _rot(B, M, tp)
+    inv_h = 1.0 / h
+    A = [[(M[i][k] - (1.0 if i == k else 0.0)) * inv_h for k in range(3)] for i in range(3)]
+    return A, (tc - Mt) * inv_h
+
+
+def _predict_velocity(B, cfg, arr, j, x, v, Tp, Tc, wind, time, h, head_motion=None):
+    """Velocity of free particle ``j`` after the explicit forces and the implicit drag
+    (``head_motion``: :func:`_head_velocity_map`, when already computed)."""
     t = cfg.terms
     if "gravity" in t:
         cfg.trace_log.append("gravity")
         v = v + B.vec(*[h * g for g in cfg.gravity])
     if "damping" in t:  # relative to the head's own velocity at x: rigid motion is not damped
         cfg.trace_log.append("damping")
-        v_head = (to_world(B, Tc, to_head(B, Tp, x)) - x) * (1.0 / h)
+        A, c = head_motion if head_motion is not None else _head_velocity_map(B, Tp, Tc, h)
+        v_head = _rot(B, A, x) + c
         v = v_head + (v - v_head) * math.exp(-cfg.damping_rate * h)
     k_air = (cfg.drag if "drag" in t else 0.0) + (cfg.wind_coupling if "wind" in t else 0.0)
     if k_air > 0.0:  # implicit: v' = (v + h·k_w·v_air) / (1 + h·(k_w + k_d)), stable for any h
@@ -703,12 +733,13 @@ def _rescale(B, parent, x, L):
 def _predict(B, cfg, arr, xs, vs, Tp, Tc, wind, time, h):
     """Predicted positions ``p`` and velocities after the forces; pinned particles on the head."""
     p, new_v = list(xs), list(vs)
+    head_motion = _head_velocity_map(B, Tp, Tc, h) if "damping" in cfg.terms else None
     for j in range(cfg.n):
         target = None if _is_const(arr.w[j], 1.0) else to_world(B, Tc, arr.rest[j])  # pinned
         if _is_const(arr.w[j], 0.0):
             p[j] = target
             continue
-        new_v[j] = _predict_velocity(B, cfg, arr, j, xs[j], vs[j], Tp, Tc, wind, time, h)
+        new_v[j] = _predict_velocity(B, cfg, arr, j, xs[j], vs[j], Tp, Tc, wind, time, h, head_motion)
         p[j] = xs[j] + new_v[j] * h
         if target is not None:
             p[j] = B.select(arr.w[j] == 0, target, p[j])

@@ -37,6 +37,8 @@ try:
 except ImportError as e:  # pragma: no cover - the peer is optional
     raise ImportError("physhead_mi.sim.peers.numba_step needs numba (pip install 'physhead-mi[bench]')") from e
 
+from ..step import _SIN_POLY
+
 __all__ = ["NumbaFrame"]
 
 # flags (bit mask) of the declared terms
@@ -46,6 +48,17 @@ GRAVITY, DAMPING, DRAG, WIND, STRETCH, BENDING, SHAPE, COLLISION, BODY, FTL, LRA
 @njit(inline="always")
 def _rsqrt(x):
     return 1.0 / math.sqrt(x)
+
+
+_S0, _S1, _S2, _S3, _S4 = _SIN_POLY
+
+
+@njit(inline="always")
+def _sin(x):
+    """step._sin: reduction by 2π, then the odd polynomial step._SIN_POLY."""
+    r = x - 2.0 * math.pi * np.rint(x * (0.5 / math.pi))
+    r2 = r * r
+    return r * ((((_S4 * r2 + _S3) * r2 + _S2) * r2 + _S1) * r2 + _S0)
 
 
 @njit(inline="always")
@@ -245,7 +258,7 @@ def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations
                         if turb > 0.0:
                             speed = math.sqrt(Tc[12] * Tc[12] + Tc[13] * Tc[13] + Tc[14] * Tc[14])
                             for k in range(modes.shape[0]):
-                                sn = math.sin(modes[k, 0] * x0 + modes[k, 1] * x1 + modes[k, 2] * x2
+                                sn = _sin(modes[k, 0] * x0 + modes[k, 1] * x1 + modes[k, 2] * x2
                                               + modes[k, 6] * time + modes[k, 7])
                                 f = turb * speed * sn
                                 a0, a1, a2 = a0 + modes[k, 3] * f, a1 + modes[k, 4] * f, a2 + modes[k, 5] * f

@@ -25,6 +25,8 @@ except ImportError as e:  # pragma: no cover - the peer is optional
 from .numba_step import (BENDING, BODY, COLLISION, DAMPING, DRAG, FTL, GRAVITY, LRA, SHAPE, SPHERE,
                          STRETCH, WIND, NumbaFrame)
 
+from ..step import _SIN_POLY  # noqa: E402
+
 __all__ = ["WarpFrame"]
 
 import logging  # noqa: E402
@@ -36,6 +38,17 @@ _GRAVITY, _DAMPING, _DRAG, _WIND = wp.constant(GRAVITY), wp.constant(DAMPING), w
 _STRETCH, _BENDING, _SHAPE = wp.constant(STRETCH), wp.constant(BENDING), wp.constant(SHAPE)
 _COLLISION, _BODY, _FTL, _LRA, _SPHERE = (wp.constant(COLLISION), wp.constant(BODY), wp.constant(FTL),
                                           wp.constant(LRA), wp.constant(SPHERE))
+
+
+_S0, _S1, _S2, _S3, _S4 = (wp.constant(float(c)) for c in _SIN_POLY)
+
+
+@wp.func
+def _sin(x: float):
+    """step._sin: reduction by 2π, then the odd polynomial step._SIN_POLY."""
+    r = x - 6.283185307179586 * wp.round(x * 0.15915494309189535)
+    r2 = r * r
+    return r * ((((_S4 * r2 + _S3) * r2 + _S2) * r2 + _S1) * r2 + _S0)
 
 
 @wp.func
@@ -236,7 +249,7 @@ def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.
                     if turb > 0.0:
                         speed = wp.length(wind)
                         for k in range(modes.shape[0]):
-                            sn = wp.sin(modes[k, 0] * xj[0] + modes[k, 1] * xj[1] + modes[k, 2] * xj[2]
+                            sn = _sin(modes[k, 0] * xj[0] + modes[k, 1] * xj[1] + modes[k, 2] * xj[2]
                                         + modes[k, 6] * time + modes[k, 7])
                             air = air + wp.vec3(modes[k, 3], modes[k, 4], modes[k, 5]) * (turb * speed * sn)
                     vj = vj + air * (h * kw)
