@@ -233,7 +233,7 @@ def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: 
         sim = Simulation(scene, backend=cfg.motion.sim_backend, dense=dense)
         sim.dt = 1.0 / cfg.motion.fps       # one simulator frame per capture timestep
         sim.motion = _interpolated_motion(transforms, sim.dt)
-        rest = sim.model.rest if scene.guides.type == "all" else sim.dense_rest
+        rest = sim.rest()
         out = [rest @ transforms[0][0].T + transforms[0][1]]
         for dense_t, _ in sim.run(len(params) - 1):
             out.append(np.asarray(dense_t, np.float64))

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..flame.lbs_reference import rodrigues
 
-__all__ = ["Model", "State", "Control", "build_model", "check_finite", "HAIR_LINEAR_DENSITY"]
+__all__ = ["Model", "State", "Control", "build_model", "check_finite", "spatial_order", "HAIR_LINEAR_DENSITY"]
 
 #: kg/m of a 70 µm hair (π·35e-6² m² · 1300 kg/m³)
 HAIR_LINEAR_DENSITY = 5.0e-6

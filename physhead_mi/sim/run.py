@@ -16,7 +16,7 @@ import numpy as np
 from .colliders import Colliders, build_colliders, signed_distance
 from .guides import Propagator, select_guides
 from .head import HeadGeometry, head_motion, load_head
-from .model import Control, Model, build_model
+from .model import Control, Model, build_model, spatial_order
 from .scene import SimScene, SolverConfig, WindConfig, load_sim_scene
 from .solver import SolverStrandXPBD
 
@@ -84,15 +84,19 @@ class Simulation:
         self.dropped_input = np.zeros(0, np.int64)  # input strands with < 2 points (file grooms)
         self.dense_rest = self._groom() if dense is None else np.asarray(dense, np.float64)
         g = scene.guides
+        # simulated strands in Morton order of their roots: neighbours share a SIMD packet, whose
+        # contact work the solver skips when none of them needs it (model.spatial_order)
         if g.type == "all":
-            self.guide_index = np.arange(len(self.dense_rest))
-            guides = self.dense_rest
+            self.guide_index = spatial_order(self.dense_rest[:, 0])
+            guides = self.dense_rest[self.guide_index]
             if g.points != guides.shape[1]:
                 from ..hair.resample import resample_arclength
 
                 guides = resample_arclength(guides, g.points)
         else:
             self.guide_index, guides = select_guides(self.dense_rest, min(g.count, len(self.dense_rest)), g.points)
+            order = spatial_order(self.dense_rest[self.guide_index, 0])
+            self.guide_index, guides = self.guide_index[order], guides[order]
         self.model = build_model(guides)
         coll = scene.effects.get("collision")
         self.colliders = build_colliders(coll.colliders, self.head) if coll is not None else None
@@ -113,7 +117,7 @@ class Simulation:
         old = self.model.rest
         self.model = settle(self.model, self.scene, self.colliders, seconds)
         if g.type == "all":
-            self.dense_rest = self.model.rest
+            self.dense_rest = self._unsort(self.model.rest)
         else:
             idx, w = knn_weights(old[:, 0], self.dense_rest[:, 0], g.k, g.power)
             self.dense_rest = propagate_numpy(old, self.model.rest, self.dense_rest, idx, w)
@@ -171,9 +175,20 @@ class Simulation:
         R, t = self.motion(frame * self.dt)
         return self.model.rest @ R.T + t
 
+    def rest(self) -> np.ndarray:
+        """The dense strands' rest pose ``[M, n, 3]`` (head frame) in the groom's order, with the
+        point count of the frames :meth:`run` yields."""
+        return self._unsort(self.model.rest) if self.scene.guides.type == "all" else self.dense_rest
+
+    def _unsort(self, simulated: np.ndarray) -> np.ndarray:
+        """``[M, n, 3]`` in the simulation's strand order → the groom's order (guides ``all``)."""
+        out = np.empty_like(simulated)
+        out[self.guide_index] = simulated
+        return out
+
     def _dense(self, state, R, t) -> np.ndarray:
         if self.scene.guides.type == "all":
-            return state.positions()
+            return self._unsort(state.positions())
         if self.propagator is not None:
             return self.propagator.numpy(self.propagator(state, R, t))
         from .guides import knn_weights, propagate_numpy
