@@ -238,7 +238,7 @@ def test12_motion_and_dt_arguments_and_capture_settings_match_numpy():
     c = sim.control(2)
     assert c.time == 0.25 and np.allclose(c.rotation_end, motion(0.375)[0]) and np.allclose(c.translation_end[1], 0.0375)
     out = {b: [d for d, _ in s.run(3)] for b, s in sims.items()}
-    rest = sim.model.rest @ motion(0.375)[0].T + motion(0.375)[1]  # rigidly carried rest pose
+    rest = sim.rest() @ motion(0.375)[0].T + motion(0.375)[1]  # rigidly carried rest pose
     assert np.abs(out["numpy"][-1] - rest).max() > 0.01  # the hair swung (relative to the head)
     diff = np.linalg.norm(out["drjit"][-1] - out["numpy"][-1], axis=2)
     assert np.median(diff) < 2e-6 and diff.max() < 1e-4  # float32 vs float64 (measured 1.8e-7, 6e-6)

@@ -1,0 +1,178 @@
+"""Contact work skipped where it cannot matter, and the strand order that makes skipping pay.
+
+The follow-the-leader pass runs each contact round in a conditional over the lanes that may
+touch a collider (``step._ftl_contacts``): the first round where the particle's SDF cell has a
+corner within the contact thickness (``step.grid_lower_bounds``), a later round where the round
+before found a contact, the body plane where the point lies below it. Skipping must not change
+the result: these tests hold the bound against the interpolant it bounds, and a run with the
+conditionals against one that resolves every round on every lane.
+"""
+
+import numpy as np
+import pytest
+
+from physhead_mi.sim import step as S
+from physhead_mi.sim.colliders import Colliders, bake_sdf, signed_distance
+from physhead_mi.sim.head import head_motion, sphere_head
+from physhead_mi.sim.model import Control, build_model, spatial_order
+from physhead_mi.sim.scene import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig, GravityConfig,
+                                   MotionConfig, SolverConfig, StretchConfig)
+from physhead_mi.sim.solver import SolverStrandXPBD
+
+
+@pytest.fixture(scope="module")
+def sphere_sdf():
+    head = sphere_head(radius=0.09, subdivisions=3)
+    return bake_sdf(head.v_template, head.f, resolution=40, margin=0.05)
+
+
+def test01_cell_lower_bound_bounds_the_trilinear_sdf(sphere_sdf):
+    """No point of a cell has a smaller interpolated distance than the cell's lower bound, and
+    the bound is attained (at a corner): it is the tightest bound of its kind."""
+    g = sphere_sdf
+    lower = S.grid_lower_bounds(g.values)
+    shape = np.array(g.values.shape)
+    rng = np.random.default_rng(0)
+    q = g.origin + rng.uniform(-0.02, 1.02, size=(20000, 3)) * (shape - 1) * g.spacing  # and outside
+    d, _ = g.sample(q)
+    u = np.clip((q - g.origin) / g.spacing, 0.0, shape - 1 - 1e-6)
+    i = np.floor(u).astype(int)
+    cell = (i[:, 0] * shape[1] + i[:, 1]) * shape[2] + i[:, 2]
+    assert (d >= lower[cell] - 1e-12).all()
+    corners = g.origin + i * g.spacing  # the cell's first corner: a node, where the interpolant is exact
+    gap = []
+    for a in (0, 1):
+        for b in (0, 1):
+            for e in (0, 1):
+                node = i + [a, b, e]
+                gap.append(g.values[node[:, 0], node[:, 1], node[:, 2]])
+    assert np.allclose(np.min(gap, axis=0), lower[cell])
+    assert corners.shape == q.shape
+    # the packed layout the step reads: corners first, bounds after them
+    flat = S.grid_array(g.values, packed=True)
+    assert flat.size == g.values.size * 9 and np.array_equal(flat[g.values.size * 8:], lower)
+
+
+def test02_contact_mask_is_conservative(sphere_sdf):
+    """Lanes the mask leaves out have no contact (SDF ≥ thickness), and it is not all-true."""
+    from physhead_mi.sim.solver import frame_config
+
+    col = Colliders(grid=sphere_sdf)
+    cfg = frame_config({"stretch": StretchConfig(), "collision": CollisionConfig(thickness=1e-3)},
+                       SolverConfig(), 8, col)
+    arr = S.Arrays(rest=[], seg=[], bend=[], arc=[], w=[], grid=S.grid_array(sphere_sdf.values, cfg.grid_packed))
+    rng = np.random.default_rng(1)
+    dirs = rng.normal(size=(30000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    q = dirs * rng.uniform(0.07, 0.13, size=(30000, 1))  # around the surface (radius 0.09)
+    mask, (base, _) = S._contact_mask(S.NumpyBackend, cfg, arr, q.T)
+    d, _ = sphere_sdf.sample(q)
+    assert (d[~mask] >= cfg.thickness).all()
+    assert mask[d < cfg.thickness].all()
+    assert 0.2 < (~mask).mean() < 0.9  # points far from the surface are left out
+
+
+def _scene_strands(m=64, n=10, seed=5):
+    """Half the strands lie on the sphere (contacts), half stand off it (none), in blocks of 16
+    (SIMD packets), and a few hang down to the body plane."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros((m, n, 3))
+    for i in range(m):
+        d = rng.normal(size=3)
+        d[1] = abs(d[1]) + 0.3
+        d /= np.linalg.norm(d)
+        standing = (i // 16) % 2 == 1
+        t = d if standing else np.cross(d, [0.0, 0.0, 1.0]) + [0.0, -0.6, 0.0]
+        t = t / np.linalg.norm(t)
+        p = d * 0.092
+        for j in range(n):
+            out[i, j] = p
+            p = p + t * (0.2 / (n - 1))
+    return out
+
+
+def _effects(skip: bool):
+    return {"gravity": GravityConfig(), "stretch": StretchConfig(), "bending": BendingConfig(),
+            "damping": DampingConfig(), "collision": CollisionConfig(friction=0.3, skip=skip),
+            "body": BodyConfig(point=(0.0, -0.1, 0.0), friction=0.4)}
+
+
+def _run(model, col, skip, backend, frames=6):
+    solver = SolverStrandXPBD(model, _effects(skip), SolverConfig(substeps=4, iterations=4), col, backend=backend)
+    motion = head_motion(MotionConfig(type="shake", amplitude=40, frequency=1.5))
+    st, spare = solver.state(), solver.state()
+    for f in range(frames):
+        (R0, t0), (R1, t1) = motion(f / 24), motion((f + 1) / 24)
+        st, spare = solver.step(st, spare, Control(R0, t0, R1, t1, time=f / 24), 1 / 24), st
+    return st.positions(), st.velocities()
+
+
+def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch):
+    """float64: the conditional rounds give what every round on every lane gives (to rounding);
+    the conditionals did leave lanes out, and the scene has head and body contacts."""
+    model = build_model(_scene_strands())
+    col = Colliders(grid=sphere_sdf)
+    seen = {"off": 0, "on": 0}
+    cond = S.NumpyBackend.cond
+
+    def counting(mask, state, body):
+        m = np.asarray(mask)
+        seen["off"] += int((~m).sum())
+        seen["on"] += int(m.sum())
+        return cond(mask, state, body)
+
+    monkeypatch.setattr(S.NumpyBackend, "cond", staticmethod(counting))
+    x1, v1 = _run(model, col, True, "numpy")
+    assert seen["off"] > seen["on"] > 0
+    x0, v0 = _run(model, col, False, "numpy")
+    assert np.abs(x1 - x0).max() < 1e-9 and np.abs(v1 - v0).max() < 1e-7
+    R, t = head_motion(MotionConfig(type="shake", amplitude=40, frequency=1.5))(6 / 24)
+    d = signed_distance(col, (x1[:, 1:].reshape(-1, 3) - t) @ R)  # in the head frame
+    assert (d < 2e-3).sum() > 50 and d.min() > -5e-4  # resting contacts, no penetration
+    assert (x1[:, :, 1] < -0.098).sum() > 0  # on the body plane (thickness 1 mm above y = -0.1)
+
+
+def test04_drjit_conditionals_match_numpy(sphere_sdf):
+    """Dr.Jit, where whole packets of 16 strands skip rounds, against NumPy float64."""
+    model = build_model(_scene_strands())
+    col = Colliders(grid=sphere_sdf)
+    xj, _ = _run(model, col, True, "drjit", frames=3)
+    xn, _ = _run(model, col, True, "numpy", frames=3)
+    diff = np.linalg.norm(xj - xn, axis=2)
+    assert np.median(diff) < 1e-6 and diff.max() < 1e-4
+
+
+def test05_spatial_order():
+    """A deterministic permutation whose consecutive roots are near neighbours."""
+    rng = np.random.default_rng(2)
+    roots = rng.normal(size=(4000, 3))
+    roots /= np.linalg.norm(roots, axis=1, keepdims=True)
+    order = spatial_order(roots)
+    assert np.array_equal(np.sort(order), np.arange(4000))
+    assert np.array_equal(order, spatial_order(roots.copy()))
+    step_sorted = np.linalg.norm(np.diff(roots[order], axis=0), axis=1).mean()
+    step_random = np.linalg.norm(np.diff(roots, axis=0), axis=1).mean()
+    assert step_sorted < 0.15 * step_random
+    assert spatial_order(np.zeros((0, 3))).size == 0
+    with pytest.raises(ValueError, match="points"):
+        spatial_order(np.full((3, 3), np.nan))
+
+
+def test06_simulation_returns_strands_in_the_groom_order():
+    """Every strand simulated (in Morton order inside): a still head and no forces leave each
+    strand where the groom put it, in the groom's order."""
+    from physhead_mi.sim.run import Simulation
+    from physhead_mi.sim.scene import parse_sim_string
+
+    sc = parse_sim_string("""<simulation type="xpbd">
+        <head type="sphere"><float name="radius" value="0.09"/></head>
+        <motion type="still"/>
+        <groom type="procedural"><integer name="count" value="50"/><integer name="points" value="8"/></groom>
+        <guides type="all"><integer name="points" value="8"/></guides>
+        <effect type="stretch"/>
+    </simulation>""", "order.xml")
+    sim = Simulation(sc, backend="numpy")
+    assert not np.array_equal(sim.guide_index, np.arange(50))  # the order did change inside
+    dense, _ = next(iter(sim.run(1)))
+    assert np.abs(dense - sim.dense_rest).max() < 1e-12
+    assert np.array_equal(sim.rest(), sim.dense_rest)
