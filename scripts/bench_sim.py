@@ -33,13 +33,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 FULL = ("gravity", "stretch", "bending", "shape", "damping", "drag", "wind", "collision", "body")
 
 
-def _effects(names):
+def _effects(names, skip=True):
     from physhead_mi.sim import scene as S
 
     cls = {"gravity": S.GravityConfig, "stretch": S.StretchConfig, "bending": S.BendingConfig,
            "shape": S.ShapeConfig, "damping": S.DampingConfig, "drag": S.DragConfig, "wind": S.WindConfig,
            "collision": S.CollisionConfig, "body": S.BodyConfig}
-    return {n: cls[n]() for n in names}
+    out = {n: cls[n]() for n in names}
+    if "collision" in out:
+        out["collision"].skip = skip
+    return out
+
+
+def _ordered(strands):
+    """Strands in Morton order of their roots, as ``Simulation`` simulates them (SIMD packets of
+    neighbours: the solver skips contact work per packet)."""
+    from physhead_mi.sim.model import spatial_order
+
+    return strands[spatial_order(strands[:, 0])]
 
 
 def _setup(count, quick):
@@ -71,13 +82,14 @@ def _motion():
     return control
 
 
-def time_solver(model, names, col, frames, backend="drjit", substeps=4, iterations=4, extra=None):
+def time_solver(model, names, col, frames, backend="drjit", substeps=4, iterations=4, extra=None, skip=True):
     """(first ms, warm median ms, final positions) of ``frames`` frames; ``extra["min"]``: the
-    fastest warm frame (a shared machine's load comes in bursts: the minimum is the steadier)."""
+    fastest warm frame (a shared machine's load comes in bursts: the minimum is the steadier);
+    ``skip``: the collision effect's conditional contact rounds."""
     from physhead_mi.sim.scene import SolverConfig
     from physhead_mi.sim.solver import SolverStrandXPBD
 
-    solver = SolverStrandXPBD(model, _effects(names), SolverConfig(substeps=substeps, iterations=iterations),
+    solver = SolverStrandXPBD(model, _effects(names, skip), SolverConfig(substeps=substeps, iterations=iterations),
                               col, backend=backend)
     control = _motion()
     st, spare = solver.state(), solver.state()
@@ -167,7 +179,7 @@ def section_sizes(args, out):
             kind = "guides"
         else:
             guides, kind = dense, "all"
-        model = build_model(guides)
+        model = build_model(_ordered(guides))
         extra = {}
         first, warm, _ = time_solver(model, FULL, col, 10 if m >= 10000 else 40, extra=extra)
         np_frames = 2 if m >= 10000 else 4
@@ -188,13 +200,20 @@ def section_sizes(args, out):
         print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms {extra['min']:>7.2f} | {np_ms:>7.1f}ms "
               f"{np_ms / warm:>6.1f}× | {nb_txt}")
     out["sizes"], out["numba"], out["warp"] = rows, numba_rows, warp_rows
-    if not args.quick:  # a cheaper setting; section 4 shows what it costs in accuracy
-        model = build_model(dense)
-        extra = {}
-        first, warm, _ = time_solver(model, FULL, col, 10, substeps=2, iterations=2, extra=extra)
-        out["all_2x2"] = warm
-        print(f"{len(dense):>8} {'all 2×2':>7} | {first:>10.0f}ms {warm:>9.2f}ms {extra['min']:>7.2f} | "
-              f"2 substeps × 2 iterations (its error against the 64 × 16 reference: section 4)")
+    if not args.quick:
+        print(f"\n   {len(dense)} strands (all), Dr.Jit only: what the strand order and the contact skipping "
+              f"buy, and cheaper settings (their error against the 64 × 16 reference: section 4)")
+        print(f"   {'order':>7} {'skip':>5} {'S × I':>6} | {'first':>8} {'warm':>9} {'(min)':>7} | {'fps':>5}")
+        variants = [("groom", True, 4, 4), ("Morton", False, 4, 4), ("Morton", True, 4, 4),
+                    ("Morton", True, 3, 4), ("Morton", True, 2, 4), ("Morton", True, 2, 2)]
+        out["all_variants"] = {}
+        for order, skip, S, it in variants:
+            model = build_model(_ordered(dense) if order == "Morton" else dense)
+            extra = {}
+            first, warm, _ = time_solver(model, FULL, col, 10, substeps=S, iterations=it, extra=extra, skip=skip)
+            out["all_variants"][(order, skip, S, it)] = warm
+            print(f"   {order:>7} {'on' if skip else 'off':>5} {f'{S}×{it}':>6} | {first:>6.0f}ms {warm:>7.2f}ms "
+                  f"{extra['min']:>7.2f} | {1e3 / warm:>5.1f}")
     return head, col, dense
 
 
@@ -203,10 +222,10 @@ def section_effects(args, col, dense, out):
     from physhead_mi.sim.model import build_model
 
     print("\n## 2. cost per effect (warm ms per frame; stretch alone, then + one effect; full set; full − one)")
-    counts = [300] if args.quick else [300, 10000]
+    counts = [300] if args.quick else [300, 10000, len(dense)]
     for m in counts:
-        _, guides = select_guides(dense, min(m, len(dense)))
-        model = build_model(guides)
+        guides = dense if m >= len(dense) else select_guides(dense, m)[1]
+        model = build_model(_ordered(guides))
         nf = 30 if m < 10000 else 8
         base = time_solver(model, ("stretch",), col, nf)[1]
         line = [f"stretch {base:.2f}"]
@@ -410,9 +429,10 @@ def report_targets(out):
         print(f"  (sum of the parts measured apart: {s[300] + prop + (rebuild or 0.0):.2f} ms)")
     if 60000 in s:
         line("all 60k strands, full effect set, frames/s", 1e3 / s[60000], 30.0, "≥")
-        if "all_2x2" in out:
-            line("all 60k strands, full effect set, 2 substeps × 2 iterations (error: section 4), frames/s",
-                 1e3 / out["all_2x2"], 30.0, "≥")
+        for (order, skip, S, it), ms in out.get("all_variants", {}).items():
+            if order == "Morton" and skip and (S, it) != (4, 4):
+                line(f"all 60k strands, full effect set, {S} substeps × {it} iterations (error: section 4), "
+                     f"frames/s", 1e3 / ms, 30.0, "≥")
     else:
         print("- all 60k strands: not run (--quick)")
     nb, wa = out.get("numba", {}), out.get("warp", {})
