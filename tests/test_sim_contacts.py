@@ -73,8 +73,8 @@ def test02_contact_mask_is_conservative(sphere_sdf):
 
 
 def _scene_strands(m=64, n=10, seed=5):
-    """Half the strands lie on the sphere (contacts), half stand off it (none), in blocks of 16
-    (SIMD packets), and a few hang down to the body plane."""
+    """Half the strands lie on the sphere (contacts) and hang down to the body plane, half stand
+    off it, too short to reach the plane (no contact at all), in blocks of 16 (SIMD packets)."""
     rng = np.random.default_rng(seed)
     out = np.zeros((m, n, 3))
     for i in range(m):
@@ -87,7 +87,7 @@ def _scene_strands(m=64, n=10, seed=5):
         p = d * 0.092
         for j in range(n):
             out[i, j] = p
-            p = p + t * (0.2 / (n - 1))
+            p = p + t * ((0.05 if standing else 0.2) / (n - 1))
     return out
 
 

@@ -29,13 +29,14 @@ def _numba_frame():
 # float64 against float64: the two differ in the order of a few roundings only (measured
 # 3e-15 m and 6e-13 m/s after 6 frames); bounds far below any physical effect, far above that
 POS_TOL, VEL_TOL = 1e-10, 1e-8
+BODY_Y = -0.1  # the body plane: the hanging strands reach it
 
 
 def _full_effects(stretch=None):
     return {"gravity": GravityConfig(), "stretch": stretch or StretchConfig(), "bending": BendingConfig(),
             "shape": ShapeConfig(), "damping": DampingConfig(), "drag": DragConfig(),
             "wind": WindConfig(speed=4.0), "collision": CollisionConfig(friction=0.3),
-            "body": BodyConfig(point=(0.0, -0.12, 0.0))}
+            "body": BodyConfig(point=(0.0, BODY_Y, 0.0))}
 
 
 def _draped_strands(m=48, n=12, radius=0.09, length=0.16, seed=3):
@@ -93,6 +94,7 @@ def test01_numba_full_frame_matches_numpy_float64(sphere_sdf):
     assert np.abs(x - model.rest).max() > 0.02
     d = signed_distance(col, x[:, 1:].reshape(-1, 3))
     assert (d < 2e-3).sum() > 20
+    assert (x[:, :, 1] < BODY_Y + 2e-3).sum() > 5  # and with the body plane (thickness 1 mm)
 
 
 def test02_numba_without_ftl_and_analytic_colliders_matches_numpy():

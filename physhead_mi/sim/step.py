@@ -631,7 +631,7 @@ def _contact_mask(B, cfg, arr, q):
     return lower < cfg.thickness + LOWER_BOUND_MARGIN, cell
 
 
-def _ftl_contacts(B, cfg, arr, q, parent, L, x_prev, Tp, Tc, body):
+def _ftl_contacts(B, cfg, arr, q, parent, L, x_prev, Tp, Tc, body, reach=None):
     """The contact rounds of one particle of the follow-the-leader pass (head frame of Tc).
 
     ``q`` (on the length sphere ``(parent, L)``) is pushed out of the head colliders — to the
@@ -641,7 +641,8 @@ def _ftl_contacts(B, cfg, arr, q, parent, L, x_prev, Tp, Tc, body):
     The head colliders and the body plane are each a conditional (``B.cond``) over the lanes that
     may have a contact: in the first round those whose SDF cell lies within the contact thickness
     (:func:`_contact_mask`), in a later one those that had a head contact in the round before (the
-    others have not moved); the body over the lanes below its plane. Dr.Jit skips a conditional
+    others have not moved); the body over the lanes below its plane, inside one over the strands
+    that can reach it at all (``reach``, :func:`_follow_the_leader`). Dr.Jit skips a conditional
     for a packet of 16 strands none of which needs it; the results are those of every round on
     every lane (to rounding).
     """
@@ -674,10 +675,18 @@ def _ftl_contacts(B, cfg, arr, q, parent, L, x_prev, Tp, Tc, body):
                 xp = to_head(B, Tc, x_prev) if r == 0 and mu > 0.0 else None
                 return (_rescale(B, parent, _collide_body(B, cfg, q_, xp, r == 0, body)[0], L),)
 
-            below = cfg.thickness + offset - B.dot(q, n) > 0.0
-            q, = body_round(q) if not cfg.contact_skip else B.cond(below, (q,), body_round)
+            if not cfg.contact_skip:
+                q, = body_round(q)
+                continue
+
+            def body_test(q_, moved_, body_round=body_round):
+                below = cfg.thickness + offset - B.dot(q_, n) > 0.0
+                q_, = B.cond(below, (q_,), body_round)
+                return q_, below
+
+            q, moved = B.cond(reach, (q, B.false_like(q[0])), body_test)
             if mask is not None:  # the next round also where the body moved the point
-                mask = mask | below
+                mask = mask | moved
     return q
 
 
@@ -708,13 +717,19 @@ def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
         return
     body = _body_plane(B, cfg, Tc) if "body" in cfg.terms else None
     parent = to_head(B, Tc, p[0])
+    reach = None
+    if body is not None and cfg.contact_skip:
+        # every candidate lies on its parent's length sphere, so within the rest arc length of the
+        # root: a strand whose root is farther from the body plane than that never touches it
+        n, offset, _ = body
+        reach = B.dot(parent, n) - offset - arr.arc[cfg.n - 1] < cfg.thickness + LOWER_BOUND_MARGIN
     for j in range(1, cfg.n):
         q = to_head(B, Tc, p[j])
         if _is_const(arr.w[j], 0.0):
             parent = q
             continue
         L = arr.seg[j - 1]
-        new = _ftl_contacts(B, cfg, arr, _rescale(B, parent, q, L), parent, L, xs[j], Tp, Tc, body)
+        new = _ftl_contacts(B, cfg, arr, _rescale(B, parent, q, L), parent, L, xs[j], Tp, Tc, body, reach)
         if _is_const(arr.w[j], 1.0):
             p[j], parent = to_world(B, Tc, new), new
         else:

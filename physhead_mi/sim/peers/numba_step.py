@@ -329,9 +329,16 @@ def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations
                     if sphere:
                         Ph[0], Ph[1], Ph[2] = _to_head(Tc, P[0], P[1], P[2])
                     for r in range(rounds if contacts else 0):
-                        _contacts(xnew, x[i, j], Tp, Tc, r == 0, flags, sc, spheres, capsules, grid, gi, gf,
-                                  body, sphere, Ph, L, q, nrm, state, tmp)
-                        _rescale(P, xnew, L)
+                        # as step._ftl_contacts: the head colliders, back onto the sphere, then the
+                        # body plane, back onto the sphere (a rescale of a point on it changes nothing)
+                        if flags & COLLISION:
+                            _contacts(xnew, x[i, j], Tp, Tc, r == 0, flags & ~BODY, sc, spheres, capsules, grid,
+                                      gi, gf, body, sphere, Ph, L, q, nrm, state, tmp)
+                            _rescale(P, xnew, L)
+                        if flags & BODY:
+                            _contacts(xnew, x[i, j], Tp, Tc, r == 0, flags & ~COLLISION, sc, spheres, capsules,
+                                      grid, gi, gf, body, sphere, Ph, L, q, nrm, state, tmp)
+                            _rescale(P, xnew, L)
                     p[j, 0], p[j, 1], p[j, 2] = xnew[0], xnew[1], xnew[2]
             # ---- velocities (DFTL correction), speed clamp, x = p
             for j in range(n):

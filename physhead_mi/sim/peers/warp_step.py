@@ -332,8 +332,13 @@ def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.
                     fp = int(0)
                     if r == 0:
                         fp = 1
-                    y = _rescale(P, _contacts(y, x[i, j], rows, s, fp, flags, sc, spheres, capsules, grid, gi, gf,
-                                              body, sph, Ph, L), L)
+                    # as step._ftl_contacts: the head colliders, then the body plane, each back onto the sphere
+                    if (flags & _COLLISION) != 0:
+                        y = _rescale(P, _contacts(y, x[i, j], rows, s, fp, flags & ~_BODY, sc, spheres, capsules,
+                                                  grid, gi, gf, body, sph, Ph, L), L)
+                    if (flags & _BODY) != 0:
+                        y = _rescale(P, _contacts(y, x[i, j], rows, s, fp, flags & ~_COLLISION, sc, spheres,
+                                                  capsules, grid, gi, gf, body, sph, Ph, L), L)
                 p[i, j] = y
         # ---- velocities, x = p
         for j in range(n):
