@@ -328,7 +328,7 @@ def section_accuracy(args, col, dense, out):
     frames = 12 if args.quick else 24
     _, _, ref = time_solver(model, FULL, col, frames, backend="numpy", substeps=64, iterations=16)
     grid = [(1, 4), (4, 4), (8, 8), (16, 8)] if args.quick else \
-        [(1, 1), (1, 4), (2, 2), (2, 4), (4, 2), (4, 4), (8, 4), (8, 8), (16, 8), (32, 16)]
+        [(1, 1), (1, 4), (2, 2), (2, 4), (3, 4), (4, 2), (4, 4), (8, 4), (8, 8), (16, 8), (32, 16)]
     print(f"{'substeps':>8} {'iters':>5} | {'ms/frame':>8} | {'RMS err (m)':>11} {'max err (m)':>11}")
     pts = []
     for S, it in grid:

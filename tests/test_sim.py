@@ -506,8 +506,9 @@ def test25_axis_angle_closed_form_matches_scipy(rng):
 
 
 def test26_packed_state_unpacks_to_its_columns(rng):
-    """A Dr.Jit state is one packed array [2, n, 3, m]; its columns, positions and velocities
-    are the values it was built from, and a state given by columns steps like the packed one."""
+    """A Dr.Jit state is one strand-major packed array [m, 2, n, 3]; its columns, positions and
+    velocities are the values it was built from, and a state given by columns steps like the
+    packed one (n = 6: 36 values per strand, loaded in packets of 4)."""
     from physhead_mi.sim.model import State
 
     model = build_model(_radial_strands(m=8, n=6))
@@ -516,6 +517,8 @@ def test26_packed_state_unpacks_to_its_columns(rng):
     v = rng.normal(size=model.rest.shape)
     st = solver.state(x, v)
     assert np.abs(st.positions() - x).max() < 1e-6 and np.abs(st.velocities() - v).max() < 1e-6
+    raw = np.asarray(st.packed).reshape(8, 2, 6, 3)
+    assert np.abs(raw[:, 0] - x).max() < 1e-6 and np.abs(raw[:, 1] - v).max() < 1e-6
     cols = np.stack([np.asarray(c).T for c in st.x], axis=1)  # [m, n, 3] from the columns
     assert np.abs(cols - x).max() < 1e-6 and np.abs(np.asarray(st.v[3]).T - v[:, 3]).max() < 1e-6
     by_cols = State(x=st.x, v=st.v)

@@ -171,8 +171,8 @@ def _propagation_kernel(k: int, G: int, shape):
         # 1. E[j·G + g] = x_gj − R·rest_gj (width n·G: small); column j read by masked gathers
         q = dr.arange(mi.UInt32, n * G)
         col, g = q // G, q % G
-        if isinstance(guide_x, mi.Float):  # a packed state [2, n, 3, G]: x of column j at (3j + c)·G
-            x = mi.Vector3f(*(dr.gather(mi.Float, guide_x, (col * 3 + c) * G + g) for c in range(3)))
+        if isinstance(guide_x, mi.Float):  # a packed state [G, 2, n, 3]: x of column j at g·6n + 3j + c
+            x = mi.Vector3f(*(dr.gather(mi.Float, guide_x, g * (6 * n) + col * 3 + c) for c in range(3)))
         else:
             x = mi.Vector3f(0.0)
             for j in range(n):

@@ -145,10 +145,11 @@ class State:
     """Positions ``x[j]`` and velocities ``v[j]`` by particle column (world frame, m and m/s).
 
     Each column is a vector over the m strands: ``mi.Vector3f`` (Dr.Jit) or ``[3, m]`` (NumPy).
-    A Dr.Jit state is held *packed*: one flat ``mi.Float`` ``[2, n, 3, m]`` (x then v, by
-    particle, component, strand), the frozen frame's single input and output — a frozen call
-    costs ≈1 µs per input/output variable, and 2·3·n columns of 300 strands cost more than the
-    kernel itself. ``x`` / ``v`` unpack it on demand (for NumPy states they are plain lists).
+    A Dr.Jit state is held *packed*: one flat ``mi.Float`` ``[m, 2, n, 3]`` (strand-major: per
+    strand x then v, by particle and component), the frozen frame's single input and output — a
+    frozen call costs ≈1 µs per input/output variable, and 2·3·n columns of 300 strands cost more
+    than the kernel itself; strand-major, the frame loads a strand's 6n values in packets of 16
+    contiguous floats. ``x`` / ``v`` unpack it on demand (for NumPy states they are plain lists).
     """
 
     def __init__(self, x: list | None = None, v: list | None = None, packed=None, n: int | None = None):
@@ -157,7 +158,7 @@ class State:
         self._x, self._v, self.packed, self.n = x, v, packed, n if n is not None else len(x)
 
     def set_packed(self, packed) -> None:
-        """Replace the contents by a packed Dr.Jit array ``[2, n, 3, m]``."""
+        """Replace the contents by a packed Dr.Jit array ``[m, 2, n, 3]``."""
         self.packed, self._x, self._v = packed, None, None
 
     def set_columns(self, x: list, v: list) -> None:
@@ -170,7 +171,7 @@ class State:
         m = dr.width(self.packed) // (6 * self.n)
         i = dr.arange(mi.UInt32, m)
         off = which * 3 * self.n
-        return [mi.Vector3f(*(dr.gather(mi.Float, self.packed, (off + 3 * j + c) * m + i) for c in range(3)))
+        return [mi.Vector3f(*(dr.gather(mi.Float, self.packed, i * (6 * self.n) + off + 3 * j + c) for c in range(3)))
                 for j in range(self.n)]
 
     @property
@@ -187,8 +188,7 @@ class State:
 
     def _array(self, which: int) -> np.ndarray:
         if self.packed is not None:
-            a = np.asarray(self.packed, dtype=np.float64).reshape(2, self.n, 3, -1)[which]
-            return a.transpose(2, 0, 1).copy()
+            return np.asarray(self.packed, dtype=np.float64).reshape(-1, 2, self.n, 3)[:, which].copy()
         return _stack(self.x if which == 0 else self.v)
 
     def positions(self) -> np.ndarray:

@@ -136,16 +136,53 @@ UNROLL_SUBSTEPS = 1
 
 
 def _static_rows(n: int) -> int:
-    """Rows of the packed static array: rest (3n), seg (n-1), bend (n-2), arc (n)."""
-    return 3 * n + (n - 1) + max(n - 2, 0) + n
+    """Values per strand of the packed static array: rest (3n), seg (n-1), bend (n-2), arc (n),
+    then zeros up to 6n (the state's count, so that both load in the same packets)."""
+    return 6 * n
+
+
+def packet_size(count: int) -> int:
+    """Floats per packet load of a strand's ``count`` contiguous values: the largest power of two
+    up to 16 that divides ``count`` (16 for 16 points: the state's 96 values in 6 loads)."""
+    p = 16
+    while count % p:
+        p //= 2
+    return p
+
+
+def load_strands(B, flat, count: int, m: int) -> list:
+    """``count`` Floats per lane i from a strand-major array ``[m, count]`` (value k of strand i at
+    ``i·count + k``): packet loads of :func:`packet_size` contiguous floats, where a gather per
+    column (a ``[count, m]`` layout) loads every value separately — measured at 60k strands × 96
+    values: 0.5–0.9 ms instead of 2.1 ms (and the stores 0.9 instead of 1.6–2.2 ms)."""
+    dr, mi = B.dr, B.mi
+    P = packet_size(count)
+    i = dr.arange(mi.UInt32, m)
+    out = []
+    for b in range(count // P):
+        vals = dr.gather(mi.ArrayXf, flat, i * (count // P) + b, shape=(P, m))
+        out += [vals[a] for a in range(P)]
+    return out
+
+
+def store_strands(B, values: list, m: int):
+    """The inverse of :func:`load_strands`: a strand-major ``[m, len(values)]`` array written by
+    packet stores (``Permute``: they do not overlap, so they fuse into the frame's kernel)."""
+    dr, mi = B.dr, B.mi
+    count = len(values)
+    P = packet_size(count)
+    i = dr.arange(mi.UInt32, m)
+    out = dr.empty(mi.Float, count * m)
+    for b in range(count // P):
+        dr.scatter(out, mi.ArrayXf(values[b * P:(b + 1) * P]), i * (count // P) + b, mode=dr.ReduceMode.Permute)
+    return out
 
 
 def _unpack_arrays(B, n: int, static, w_pattern: list, w_arrays: list, grid) -> _step.Arrays:
-    """``Arrays`` (columns) from the packed static array ``[rows, m]`` (inside the frozen frame)."""
+    """``Arrays`` (columns) from the packed static array ``[m, 6n]`` (inside the frozen frame)."""
     dr, mi = B.dr, B.mi
     m = dr.width(static) // _static_rows(n)
-    i = dr.arange(mi.UInt32, m)
-    col = [dr.gather(mi.Float, static, k * m + i) for k in range(_static_rows(n))]
+    col = load_strands(B, static, _static_rows(n), m)
     rest = [mi.Vector3f(col[3 * j], col[3 * j + 1], col[3 * j + 2]) for j in range(n)]
     o = 3 * n
     seg, o = col[o:o + n - 1], o + n - 1
@@ -157,9 +194,10 @@ def _unpack_arrays(B, n: int, static, w_pattern: list, w_arrays: list, grid) -> 
 
 
 def _row(B, rows, s):
-    """Substep boundary ``s`` of the control rows: ((R, t), wind, time)."""
+    """Substep boundary ``s`` of the control rows: ((R, t), wind, time) — one packet load."""
     dr, mi = B.dr, B.mi
-    val = [dr.gather(mi.Float, rows, s * 16 + k) for k in range(16)]
+    row = dr.gather(mi.ArrayXf, rows, s, shape=(16, dr.width(s)))
+    val = [row[k] for k in range(16)]
     R = [[val[3 * i + k] for k in range(3)] for i in range(3)]
     return (R, mi.Vector3f(val[9], val[10], val[11])), mi.Vector3f(val[12], val[13], val[14]), val[15]
 
@@ -171,9 +209,8 @@ def _frame_body(ctx, static, w_arrays, grid, packed, rows, dt):
     S, n = cfg.substeps, cfg.n
     arrays = _unpack_arrays(B, n, static, ctx.w_pattern, w_arrays, grid)
     m = dr.width(packed) // (6 * n)
-    i = dr.arange(mi.UInt32, m)
-    cols = [mi.Vector3f(*(dr.gather(mi.Float, packed, (3 * k + c) * m + i) for c in range(3)))
-            for k in range(2 * n)]
+    flat = load_strands(B, packed, 6 * n, m)  # [m, 2, n, 3]
+    cols = [mi.Vector3f(flat[3 * k], flat[3 * k + 1], flat[3 * k + 2]) for k in range(2 * n)]
     x, v = cols[:n], cols[n:]
     if S <= UNROLL_SUBSTEPS:
         parsed = [_row(B, rows, mi.UInt32(s)) for s in range(S + 1)]
@@ -189,13 +226,7 @@ def _frame_body(ctx, static, w_arrays, grid, packed, rows, dt):
 
         _, xs, vs = dr.while_loop(state=(mi.UInt32(0), list(x), list(v)),
                                   cond=lambda k, xs, vs: k < S, body=body)
-    # Permute: the scatters do not overlap, so they fuse into the frame's kernel (a plain
-    # scatter launched one kernel per column: 96 a frame)
-    out = dr.empty(mi.Float, 6 * n * m)
-    for k, vec in enumerate(list(xs) + list(vs)):
-        for c in range(3):
-            dr.scatter(out, vec[c], (3 * k + c) * m + i, mode=dr.ReduceMode.Permute)
-    return out
+    return store_strands(B, [vec[c] for vec in list(xs) + list(vs) for c in range(3)], m)
 
 
 def _frozen_frame(B, cfg: _step.FrameConfig, w_pattern: list):
@@ -301,9 +332,11 @@ class SolverStrandXPBD:
                 seg=[self._column(m.seg_length[:, j]) for j in range(m.point_count - 1)],
                 bend=[self._column(m.bend_length[:, j]) for j in range(max(m.point_count - 2, 0))],
                 arc=[self._column(arc[:, j]) for j in range(m.point_count)], w=w, grid=grid)
-        rows = np.concatenate([m.rest.transpose(1, 2, 0).reshape(-1, m.strand_count), m.seg_length.T,
-                               m.bend_length.T, arc.T])
-        assert len(rows) == _static_rows(m.point_count)
+        n = m.point_count
+        rows = np.concatenate([m.rest.reshape(m.strand_count, -1), m.seg_length, m.bend_length, arc,
+                               np.zeros((m.strand_count, _static_rows(n) - (3 * n + (n - 1) + max(n - 2, 0) + n)))],
+                              axis=1)  # strand-major [m, 6n]
+        assert rows.shape[1] == _static_rows(n)
         static = self._column(rows.reshape(-1))
         self.B.dr.make_opaque(static, grid, [x for x in w if not isinstance(x, float)])
         return _step.Arrays(rest=static, seg=[], bend=[], arc=[], w=w, grid=grid)
@@ -319,7 +352,7 @@ class SolverStrandXPBD:
         if self.backend == "numpy":
             return State(x=[self._column(x[:, j]) for j in range(m.point_count)],
                          v=[self._column(v[:, j]) for j in range(m.point_count)])
-        packed = self._column(np.stack([x, v]).transpose(0, 2, 3, 1).reshape(-1))  # [2, n, 3, m]
+        packed = self._column(np.stack([x, v], axis=1).reshape(-1))  # strand-major [m, 2, n, 3]
         self.B.dr.make_opaque(packed)  # opaque: a literal zero would make the frozen frame recompile
         return State(packed=packed, n=m.point_count)
 
