@@ -322,22 +322,43 @@ def section_accuracy(args, col, dense, out):
     from physhead_mi.sim.guides import select_guides
     from physhead_mi.sim.model import build_model
 
-    print("\n## 4. error against cost (100 guides, 24 frames shake + wind; reference NumPy float64 64 × 16)")
+    frames = 12 if args.quick else 24
+    print(f"\n## 4. error against cost (100 guides, {frames} frames shake + wind; reference NumPy float64 64 × 16)")
     _, guides = select_guides(dense, 100)
     model = build_model(guides)
-    frames = 12 if args.quick else 24
     _, _, ref = time_solver(model, FULL, col, frames, backend="numpy", substeps=64, iterations=16)
+    ke_ref = kinetic_energy(model, col, frames, "numpy", 64, 16)
     grid = [(1, 4), (4, 4), (8, 8), (16, 8)] if args.quick else \
         [(1, 1), (1, 4), (2, 2), (2, 4), (3, 4), (4, 2), (4, 4), (8, 4), (8, 8), (16, 8), (32, 16)]
-    print(f"{'substeps':>8} {'iters':>5} | {'ms/frame':>8} | {'RMS err (m)':>11} {'max err (m)':>11}")
+    print("(KE ratio: mean kinetic energy over the frames against the reference's; less numerical damping "
+          "per frame with fewer substeps)")
+    print(f"{'substeps':>8} {'iters':>5} | {'ms/frame':>8} | {'RMS err (m)':>11} {'max err (m)':>11} | {'KE ratio':>8}")
     pts = []
     for S, it in grid:
         _, ms, x = time_solver(model, FULL, col, frames, substeps=S, iterations=it)
         err = np.linalg.norm(x - ref, axis=2)
         rms = float(np.sqrt(np.mean(err ** 2)))
+        ke = kinetic_energy(model, col, frames, "drjit", S, it) / ke_ref
         pts.append((S, it, ms, rms))
-        print(f"{S:>8} {it:>5} | {ms:>8.2f} | {rms:>11.2e} {err.max():>11.2e}")
+        print(f"{S:>8} {it:>5} | {ms:>8.2f} | {rms:>11.2e} {err.max():>11.2e} | {ke:>8.2f}")
     out["accuracy"] = pts
+
+
+def kinetic_energy(model, col, frames, backend, substeps, iterations):
+    """Mean kinetic energy (J) over ``frames`` frames of the full effect set (untimed)."""
+    from physhead_mi.sim.scene import SolverConfig
+    from physhead_mi.sim.solver import SolverStrandXPBD
+
+    solver = SolverStrandXPBD(model, _effects(FULL), SolverConfig(substeps=substeps, iterations=iterations),
+                              col, backend=backend)
+    control = _motion()
+    st, spare = solver.state(), solver.state()
+    ke = []
+    for f in range(frames):
+        st, spare = solver.step(st, spare, control(f), 1 / 24), st
+        v = st.velocities()
+        ke.append(0.5 * np.sum(model.particle_mass * np.sum(v * v, axis=2)))
+    return float(np.mean(ke))
 
 
 def section_guides_vs_all(args, col, dense, out):
