@@ -164,6 +164,21 @@ def section_sizes(args, out):
             warp_step.wp.init()
         except ImportError:
             pass
+    if not args.quick:
+        print(f"\n## 1a. {len(dense)} strands (all), Dr.Jit only, measured before any peer runs: what the strand order and the contact skipping "
+              f"buy, and cheaper settings (their error against the 64 × 16 reference: section 4)")
+        print(f"   {'order':>7} {'skip':>5} {'S × I':>6} | {'first':>8} {'warm':>9} {'(min)':>7} | {'fps':>5}")
+        variants = [("groom", True, 4, 4), ("Morton", False, 4, 4), ("Morton", True, 4, 4),
+                    ("Morton", True, 3, 4), ("Morton", True, 2, 4), ("Morton", True, 2, 2)]
+        out["all_variants"] = {}
+        for order, skip, S, it in variants:
+            model = build_model(_ordered(dense) if order == "Morton" else dense)
+            extra = {}
+            first, warm, _ = time_solver(model, FULL, col, 14, substeps=S, iterations=it, extra=extra, skip=skip)
+            out["all_variants"][(order, skip, S, it)] = warm
+            print(f"   {order:>7} {'on' if skip else 'off':>5} {f'{S}×{it}':>6} | {first:>6.0f}ms {warm:>7.2f}ms "
+                  f"{extra['min']:>7.2f} | {1e3 / warm:>5.1f}")
+
     print("\n## 1. ms per frame, full effect set (4 substeps × 4 iterations, SDF head, shake + wind)")
     print("(first = trace + compile; Dr.Jit's kernel cache can make later sizes' first calls cheap)")
     print("(peers: NumPy float64 = the same step.py code; Numba float64 port, prange over strands; "
@@ -200,20 +215,6 @@ def section_sizes(args, out):
         print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms {extra['min']:>7.2f} | {np_ms:>7.1f}ms "
               f"{np_ms / warm:>6.1f}× | {nb_txt}")
     out["sizes"], out["numba"], out["warp"] = rows, numba_rows, warp_rows
-    if not args.quick:
-        print(f"\n   {len(dense)} strands (all), Dr.Jit only: what the strand order and the contact skipping "
-              f"buy, and cheaper settings (their error against the 64 × 16 reference: section 4)")
-        print(f"   {'order':>7} {'skip':>5} {'S × I':>6} | {'first':>8} {'warm':>9} {'(min)':>7} | {'fps':>5}")
-        variants = [("groom", True, 4, 4), ("Morton", False, 4, 4), ("Morton", True, 4, 4),
-                    ("Morton", True, 3, 4), ("Morton", True, 2, 4), ("Morton", True, 2, 2)]
-        out["all_variants"] = {}
-        for order, skip, S, it in variants:
-            model = build_model(_ordered(dense) if order == "Morton" else dense)
-            extra = {}
-            first, warm, _ = time_solver(model, FULL, col, 10, substeps=S, iterations=it, extra=extra, skip=skip)
-            out["all_variants"][(order, skip, S, it)] = warm
-            print(f"   {order:>7} {'on' if skip else 'off':>5} {f'{S}×{it}':>6} | {first:>6.0f}ms {warm:>7.2f}ms "
-                  f"{extra['min']:>7.2f} | {1e3 / warm:>5.1f}")
     return head, col, dense
 
 
