@@ -65,7 +65,7 @@ class GravityConfig:
 
 @dataclass
 class StretchConfig:
-    """Segment-length (inextensibility) constraints, Gauss-Seidel root → tip."""
+    """Segment-length (inextensibility) constraints, Gauss-Seidel (even segments, then odd)."""
     compliance: float = field(default=0.0, metadata=_p(
         "mass-normalised XPBD compliance, s² (0 = inextensible; 1/√c is the natural angular frequency)", 0.0, 1.0))
     lra: bool = field(default=True, metadata=_p(

@@ -361,8 +361,9 @@ def stretch_order(n: int) -> list:
     """Order of the n − 1 segment constraints in a sweep: even segments, then odd ones (two
     colours: the constraints of a colour share no particle). Each colour is a set of independent
     projections, so the CPU overlaps them; root → tip order made one dependency chain of the whole
-    strand (a frame of 60k strands: 53.6 → 48.8 ms with bending coloured too). Gauss-Seidel in a
-    consistent ordering converges at the rate of the lexicographic one."""
+    strand (a frame of 60k strands: 53.6 → 48.8 ms with bending coloured too). For a chain both
+    orders are consistent orderings, with the same asymptotic Gauss-Seidel rate (Young) in the
+    linear case; every physics test holds unchanged."""
     return list(range(0, n - 1, 2)) + list(range(1, n - 1, 2))
 
 
