@@ -107,10 +107,18 @@ def _run(model, col, skip, backend, frames=6):
     return st.positions(), st.velocities()
 
 
-def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch):
+@pytest.mark.parametrize("mixed", [False, True])
+def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch, mixed):
     """float64: the conditional rounds give what every round on every lane gives (to rounding);
-    the conditionals did leave lanes out, and the scene has head and body contacts."""
-    model = build_model(_scene_strands())
+    the conditionals did leave lanes out, and the scene has head and body contacts. ``mixed``:
+    every third strand pinned at its middle particle too (a column neither all free nor all
+    pinned inside the follow-the-leader pass)."""
+    strands = _scene_strands()
+    pinned = np.zeros(strands.shape[:2], bool)
+    pinned[:, 0] = True
+    if mixed:
+        pinned[::3, 5] = True
+    model = build_model(strands, pinned=pinned)
     col = Colliders(grid=sphere_sdf)
     seen = {"off": 0, "on": 0}
     cond = S.NumpyBackend.cond
@@ -132,9 +140,16 @@ def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch):
     assert (x1[:, :, 1] < -0.098).sum() > 0  # on the body plane (thickness 1 mm above y = -0.1)
 
 
-def test04_drjit_conditionals_match_numpy(sphere_sdf):
-    """Dr.Jit, where whole packets of 16 strands skip rounds, against NumPy float64."""
-    model = build_model(_scene_strands())
+@pytest.mark.parametrize("mixed", [False, True])
+def test04_drjit_conditionals_match_numpy(sphere_sdf, mixed):
+    """Dr.Jit, where whole packets of 16 strands skip rounds, against NumPy float64 (``mixed``:
+    a partly pinned column, as in test03)."""
+    strands = _scene_strands()
+    pinned = np.zeros(strands.shape[:2], bool)
+    pinned[:, 0] = True
+    if mixed:
+        pinned[::3, 5] = True
+    model = build_model(strands, pinned=pinned)
     col = Colliders(grid=sphere_sdf)
     xj, _ = _run(model, col, True, "drjit", frames=3)
     xn, _ = _run(model, col, True, "numpy", frames=3)
