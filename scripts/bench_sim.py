@@ -84,7 +84,9 @@ def _motion():
 
 def time_solver(model, names, col, frames, backend="drjit", substeps=4, iterations=4, extra=None, skip=True):
     """(first ms, warm median ms, final positions) of ``frames`` frames; ``extra["min"]``: the
-    fastest warm frame (a shared machine's load comes in bursts: the minimum is the steadier);
+    fastest warm frame (a shared machine's load comes in bursts: the minimum is the steadier),
+    and, when ``extra`` holds the key ``"ke"``, the mean kinetic energy over the frames there (J;
+    read after each frame's timer);
     ``skip``: the collision effect's conditional contact rounds."""
     from physhead_mi.sim.scene import SolverConfig
     from physhead_mi.sim.solver import SolverStrandXPBD
@@ -93,16 +95,21 @@ def time_solver(model, names, col, frames, backend="drjit", substeps=4, iteratio
                               col, backend=backend)
     control = _motion()
     st, spare = solver.state(), solver.state()
-    ts = []
+    ts, ke = [], []
     for f in range(frames):
         c = control(f)
         t = time.perf_counter()
         st, spare = solver.step(st, spare, c, 1 / 24), st
         solver.sync(st)
         ts.append((time.perf_counter() - t) * 1e3)
+        if extra is not None and "ke" in extra:
+            v = st.velocities()
+            ke.append(0.5 * np.sum(model.particle_mass * np.sum(v * v, axis=2)))
     warm = ts[2:] if len(ts) > 3 else ts[1:]
     if extra is not None:
         extra["min"] = float(np.min(warm))
+        if ke:
+            extra["ke"] = float(np.mean(ke))
     return ts[0], float(np.median(warm)), st.positions()
 
 
@@ -327,8 +334,8 @@ def section_accuracy(args, col, dense, out):
     print(f"\n## 4. error against cost (100 guides, {frames} frames shake + wind; reference NumPy float64 64 × 16)")
     _, guides = select_guides(dense, 100)
     model = build_model(guides)
-    _, _, ref = time_solver(model, FULL, col, frames, backend="numpy", substeps=64, iterations=16)
-    ke_ref = kinetic_energy(model, col, frames, "numpy", 64, 16)
+    ref_extra = {"ke": None}
+    _, _, ref = time_solver(model, FULL, col, frames, backend="numpy", substeps=64, iterations=16, extra=ref_extra)
     grid = [(1, 4), (4, 4), (8, 8), (16, 8)] if args.quick else \
         [(1, 1), (1, 4), (2, 2), (2, 4), (3, 4), (4, 2), (4, 4), (8, 4), (8, 8), (16, 8), (32, 16)]
     print("(KE ratio: mean kinetic energy over the frames against the reference's; less numerical damping "
@@ -336,30 +343,14 @@ def section_accuracy(args, col, dense, out):
     print(f"{'substeps':>8} {'iters':>5} | {'ms/frame':>8} | {'RMS err (m)':>11} {'max err (m)':>11} | {'KE ratio':>8}")
     pts = []
     for S, it in grid:
-        _, ms, x = time_solver(model, FULL, col, frames, substeps=S, iterations=it)
+        extra = {"ke": None}
+        _, ms, x = time_solver(model, FULL, col, frames, substeps=S, iterations=it, extra=extra)
         err = np.linalg.norm(x - ref, axis=2)
         rms = float(np.sqrt(np.mean(err ** 2)))
-        ke = kinetic_energy(model, col, frames, "drjit", S, it) / ke_ref
+        ke = extra["ke"] / ref_extra["ke"]
         pts.append((S, it, ms, rms))
         print(f"{S:>8} {it:>5} | {ms:>8.2f} | {rms:>11.2e} {err.max():>11.2e} | {ke:>8.2f}")
     out["accuracy"] = pts
-
-
-def kinetic_energy(model, col, frames, backend, substeps, iterations):
-    """Mean kinetic energy (J) over ``frames`` frames of the full effect set (untimed)."""
-    from physhead_mi.sim.scene import SolverConfig
-    from physhead_mi.sim.solver import SolverStrandXPBD
-
-    solver = SolverStrandXPBD(model, _effects(FULL), SolverConfig(substeps=substeps, iterations=iterations),
-                              col, backend=backend)
-    control = _motion()
-    st, spare = solver.state(), solver.state()
-    ke = []
-    for f in range(frames):
-        st, spare = solver.step(st, spare, control(f), 1 / 24), st
-        v = st.velocities()
-        ke.append(0.5 * np.sum(model.particle_mass * np.sum(v * v, axis=2)))
-    return float(np.mean(ke))
 
 
 def section_guides_vs_all(args, col, dense, out):

@@ -91,6 +91,21 @@ def _scene_strands(m=64, n=10, seed=5):
     return out
 
 
+def _scene_model(mixed: bool):
+    """:func:`_scene_strands` with pinned roots; ``mixed``: every third strand pinned at its
+    middle particle too (a column neither all free nor all pinned)."""
+    strands = _scene_strands()
+    pinned = np.zeros(strands.shape[:2], bool)
+    pinned[:, 0] = True
+    if mixed:
+        pinned[::3, 5] = True
+    return build_model(strands, pinned=pinned)
+
+
+#: the head's motion in these runs: a shake, 40° at 1.5 Hz
+SHAKE = MotionConfig(type="shake", amplitude=40, frequency=1.5)
+
+
 def _effects(skip: bool):
     return {"gravity": GravityConfig(), "stretch": StretchConfig(), "bending": BendingConfig(),
             "damping": DampingConfig(), "collision": CollisionConfig(friction=0.3, skip=skip),
@@ -99,7 +114,7 @@ def _effects(skip: bool):
 
 def _run(model, col, skip, backend, frames=6):
     solver = SolverStrandXPBD(model, _effects(skip), SolverConfig(substeps=4, iterations=4), col, backend=backend)
-    motion = head_motion(MotionConfig(type="shake", amplitude=40, frequency=1.5))
+    motion = head_motion(SHAKE)
     st, spare = solver.state(), solver.state()
     for f in range(frames):
         (R0, t0), (R1, t1) = motion(f / 24), motion((f + 1) / 24)
@@ -113,12 +128,7 @@ def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch, mixe
     the conditionals did leave lanes out, and the scene has head and body contacts. ``mixed``:
     every third strand pinned at its middle particle too (a column neither all free nor all
     pinned inside the follow-the-leader pass)."""
-    strands = _scene_strands()
-    pinned = np.zeros(strands.shape[:2], bool)
-    pinned[:, 0] = True
-    if mixed:
-        pinned[::3, 5] = True
-    model = build_model(strands, pinned=pinned)
+    model = _scene_model(mixed)
     col = Colliders(grid=sphere_sdf)
     seen = {"off": 0, "on": 0}
     cond = S.NumpyBackend.cond
@@ -134,7 +144,7 @@ def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch, mixe
     assert seen["off"] > seen["on"] > 0
     x0, v0 = _run(model, col, False, "numpy")
     assert np.abs(x1 - x0).max() < 1e-9 and np.abs(v1 - v0).max() < 1e-7
-    R, t = head_motion(MotionConfig(type="shake", amplitude=40, frequency=1.5))(6 / 24)
+    R, t = head_motion(SHAKE)(6 / 24)
     d = signed_distance(col, (x1[:, 1:].reshape(-1, 3) - t) @ R)  # in the head frame
     assert (d < 2e-3).sum() > 50 and d.min() > -5e-4  # resting contacts, no penetration
     assert (x1[:, :, 1] < -0.098).sum() > 0  # on the body plane (thickness 1 mm above y = -0.1)
@@ -144,12 +154,7 @@ def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch, mixe
 def test04_drjit_conditionals_match_numpy(sphere_sdf, mixed):
     """Dr.Jit, where whole packets of 16 strands skip rounds, against NumPy float64 (``mixed``:
     a partly pinned column, as in test03)."""
-    strands = _scene_strands()
-    pinned = np.zeros(strands.shape[:2], bool)
-    pinned[:, 0] = True
-    if mixed:
-        pinned[::3, 5] = True
-    model = build_model(strands, pinned=pinned)
+    model = _scene_model(mixed)
     col = Colliders(grid=sphere_sdf)
     xj, _ = _run(model, col, True, "drjit", frames=3)
     xn, _ = _run(model, col, True, "numpy", frames=3)

@@ -125,8 +125,8 @@ def spatial_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
 
     The Dr.Jit step runs one strand per SIMD lane, 16 lanes a packet, and skips contact work for a
     packet none of whose strands needs it; strands that are neighbours on the head move alike, so
-    simulating them in this order keeps packets coherent (60k strands: 63 % of packets had a
-    contact candidate in this order, 98 % in the groom's random order). Deterministic.
+    simulating them in this order keeps packets coherent (60k strands: 73 % of packets ran the
+    first contact round in this order, 98 % in the groom's random order). Deterministic.
     """
     p = check_finite("points", points).reshape(-1, 3)
     if len(p) == 0:

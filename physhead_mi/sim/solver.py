@@ -332,11 +332,8 @@ class SolverStrandXPBD:
                 seg=[self._column(m.seg_length[:, j]) for j in range(m.point_count - 1)],
                 bend=[self._column(m.bend_length[:, j]) for j in range(max(m.point_count - 2, 0))],
                 arc=[self._column(arc[:, j]) for j in range(m.point_count)], w=w, grid=grid)
-        n = m.point_count
-        rows = np.concatenate([m.rest.reshape(m.strand_count, -1), m.seg_length, m.bend_length, arc,
-                               np.zeros((m.strand_count, _static_rows(n) - (3 * n + (n - 1) + max(n - 2, 0) + n)))],
-                              axis=1)  # strand-major [m, 6n]
-        assert rows.shape[1] == _static_rows(n)
+        rows = np.concatenate([m.rest.reshape(m.strand_count, -1), m.seg_length, m.bend_length, arc], axis=1)
+        rows = np.pad(rows, ((0, 0), (0, _static_rows(m.point_count) - rows.shape[1])))  # strand-major [m, 6n]
         static = self._column(rows.reshape(-1))
         self.B.dr.make_opaque(static, grid, [x for x in w if not isinstance(x, float)])
         return _step.Arrays(rest=static, seg=[], bend=[], arc=[], w=w, grid=grid)

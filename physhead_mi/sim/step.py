@@ -308,16 +308,16 @@ def _head_velocity_map(B, Tp, Tc, h):
     return A, (tc - Mt) * inv_h
 
 
-def _predict_velocity(B, cfg, arr, j, x, v, Tp, Tc, wind, time, h, head_motion=None):
+def _predict_velocity(B, cfg, arr, j, x, v, wind, time, h, head_motion):
     """Velocity of free particle ``j`` after the explicit forces and the implicit drag
-    (``head_motion``: :func:`_head_velocity_map`, when already computed)."""
+    (``head_motion``: :func:`_head_velocity_map` of the substep, with damping)."""
     t = cfg.terms
     if "gravity" in t:
         cfg.trace_log.append("gravity")
         v = v + B.vec(*[h * g for g in cfg.gravity])
     if "damping" in t:  # relative to the head's own velocity at x: rigid motion is not damped
         cfg.trace_log.append("damping")
-        A, c = head_motion if head_motion is not None else _head_velocity_map(B, Tp, Tc, h)
+        A, c = head_motion
         v_head = _rot(B, A, x) + c
         v = v_head + (v - v_head) * math.exp(-cfg.damping_rate * h)
     k_air = (cfg.drag if "drag" in t else 0.0) + (cfg.wind_coupling if "wind" in t else 0.0)
@@ -676,18 +676,17 @@ def _ftl_contacts(B, cfg, arr, q, parent, L, x_prev, Tp, Tc, body, reach=None):
                 xp = to_head(B, Tc, x_prev) if r == 0 and mu > 0.0 else None
                 return (_rescale(B, parent, _collide_body(B, cfg, q_, xp, r == 0, body)[0], L),)
 
-            if not cfg.contact_skip:
-                q, = body_round(q)
-                continue
-
             def body_test(q_, moved_, body_round=body_round):
                 below = cfg.thickness + offset - B.dot(q_, n) > 0.0
                 q_, = B.cond(below, (q_,), body_round)
                 return q_, below
 
-            q, moved = B.cond(reach, (q, B.false_like(q[0])), body_test)
-            if mask is not None:  # the next round also where the body moved the point
-                mask = mask | moved
+            if reach is None:  # contact_skip off: every lane, every round
+                q, = body_round(q)
+            else:
+                q, moved = B.cond(reach, (q, B.false_like(q[0])), body_test)
+                if mask is not None:  # the next round also where the body moved the point
+                    mask = mask | moved
     return q
 
 
@@ -755,7 +754,7 @@ def _predict(B, cfg, arr, xs, vs, Tp, Tc, wind, time, h):
         if _is_const(arr.w[j], 0.0):
             p[j] = target
             continue
-        new_v[j] = _predict_velocity(B, cfg, arr, j, xs[j], vs[j], Tp, Tc, wind, time, h, head_motion)
+        new_v[j] = _predict_velocity(B, cfg, arr, j, xs[j], vs[j], wind, time, h, head_motion)
         p[j] = xs[j] + new_v[j] * h
         if target is not None:
             p[j] = B.select(arr.w[j] == 0, target, p[j])
