@@ -178,6 +178,90 @@ def configure_libllvm() -> LLVMChoice:
     return _choice
 
 
+# ---------------------------------------------------------------- the LLVM backend's packet width
+
+#: drjit-core 1.5 entry points (C++ linkage: no Python binding sets the width)
+_WIDTH_SYMBOLS = {"set": "_Z19jit_llvm_set_targetPKcS0_j", "cpu": "_Z19jit_llvm_target_cpuv",
+                  "features": "_Z24jit_llvm_target_featuresv", "width": "_Z21jit_llvm_vector_widthv"}
+_width_api = None
+
+
+def _width_functions():
+    """ctypes handles on drjit-core's target getters and setter, or None where missing."""
+    global _width_api
+    if _width_api is None:
+        import ctypes
+
+        import drjit
+
+        try:
+            lib = ctypes.CDLL(os.path.join(os.path.dirname(drjit.__file__), "libdrjit-core.so"))
+            f = {k: getattr(lib, name) for k, name in _WIDTH_SYMBOLS.items()}
+        except (OSError, AttributeError):
+            _width_api = False
+            return None
+        f["cpu"].restype = f["features"].restype = ctypes.c_char_p
+        f["width"].restype = ctypes.c_uint32
+        f["set"].argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32]
+        f["set"].restype = None
+        _width_api = f
+    return _width_api or None
+
+
+_native_width = None
+
+
+def packet_width() -> int | None:
+    """The LLVM backend's current packet width (floats per kernel lane group), None if unknown."""
+    f = _width_functions()
+    return int(f["width"]()) if f else None
+
+
+def native_packet_width() -> int | None:
+    """The packet width Dr.Jit chose for this CPU (the width outside any :class:`packet_width_set`)."""
+    global _native_width
+    if _native_width is None:
+        _native_width = packet_width()
+    return _native_width
+
+
+class packet_width_set:
+    """Context: Dr.Jit's LLVM kernels traced and compiled inside it work on packets of ``width``
+    floats (a power of two, a multiple of the native width: 16 with AVX-512), then the previous
+    width is restored.
+
+    A packet of 4 × 16 lanes runs every instruction on 4 registers: 4 independent dependency
+    chains, which the CPU overlaps where one chain alone leaves it waiting on latencies (the strand
+    simulator's follow-the-leader pass). Register pressure grows with the width. The setting is
+    Dr.Jit's process-wide target (``jit_llvm_set_target``, through ``ctypes``): hold the context
+    only around a call, from one thread. ``width`` None or where the entry points are missing
+    (``supported`` False): nothing changes.
+    """
+
+    def __init__(self, width: int | None):
+        if width is not None and (width < 1 or width & (width - 1)):
+            raise ValueError(f"packet width must be a power of two, got {width}")
+        self.width = width
+        self.supported = _width_functions() is not None
+        self._saved = None
+
+    def __enter__(self):
+        native_packet_width()  # noted before the first change
+        f = _width_functions()
+        if self.width is not None and f is not None:
+            old = (f["cpu"](), f["features"](), int(f["width"]()))
+            if old[2] != self.width:
+                self._saved = old
+                f["set"](old[0], old[1], self.width)
+        return self
+
+    def __exit__(self, *exc):
+        if self._saved is not None:
+            _width_functions()["set"](*self._saved)
+            self._saved = None
+        return False
+
+
 def main() -> int:
     """``python -m physhead_mi.llvm [--install]``: report the choice; install libllvm19 if asked."""
     install = "--install" in sys.argv[1:]

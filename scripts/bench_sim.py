@@ -82,17 +82,21 @@ def _motion():
     return control
 
 
-def time_solver(model, names, col, frames, backend="drjit", substeps=4, iterations=4, extra=None, skip=True):
+def time_solver(model, names, col, frames, backend="drjit", substeps=4, iterations=3, extra=None, skip=True,
+                relaxation=None, width=0):
     """(first ms, warm median ms, final positions) of ``frames`` frames; ``extra["min"]``: the
     fastest warm frame (a shared machine's load comes in bursts: the minimum is the steadier),
     and, when ``extra`` holds the key ``"ke"``, the mean kinetic energy over the frames there (J;
     read after each frame's timer);
-    ``skip``: the collision effect's conditional contact rounds."""
+    ``skip``: the collision effect's conditional contact rounds; ``relaxation``: the sweeps'
+    over-relaxation (None: the default); ``width``: the packet width (0: automatic)."""
     from physhead_mi.sim.scene import SolverConfig
     from physhead_mi.sim.solver import SolverStrandXPBD
 
-    solver = SolverStrandXPBD(model, _effects(names, skip), SolverConfig(substeps=substeps, iterations=iterations),
-                              col, backend=backend)
+    cfg = SolverConfig(substeps=substeps, iterations=iterations, packet_width=width)
+    if relaxation is not None:
+        cfg.relaxation = relaxation
+    solver = SolverStrandXPBD(model, _effects(names, skip), cfg, col, backend=backend)
     control = _motion()
     st, spare = solver.state(), solver.state()
     ts, ke = [], []
@@ -108,12 +112,13 @@ def time_solver(model, names, col, frames, backend="drjit", substeps=4, iteratio
     warm = ts[2:] if len(ts) > 3 else ts[1:]
     if extra is not None:
         extra["min"] = float(np.min(warm))
+        extra["width"] = solver.packet_width
         if ke:
             extra["ke"] = float(np.mean(ke))
     return ts[0], float(np.median(warm)), st.positions()
 
 
-def time_numba(model, names, col, frames, substeps=4, iterations=4):
+def time_numba(model, names, col, frames, substeps=4, iterations=3):
     """(first ms = JIT compile or cache load + frame, warm median ms, positions) of the Numba
     float64 port (``physhead_mi.sim.peers.numba_step``), or None without numba."""
     try:
@@ -142,7 +147,7 @@ def _run_peer(peer, frames):
     return ts, x
 
 
-def time_warp(model, names, col, frames, substeps=4, iterations=4):
+def time_warp(model, names, col, frames, substeps=4, iterations=3):
     """(first ms = kernel compile or cache load + frame, warm median ms) of the Warp float32
     port on Warp's CPU device, or None without warp (or numba, whose config reader it uses)."""
     try:
@@ -172,21 +177,31 @@ def section_sizes(args, out):
         except ImportError:
             pass
     if not args.quick:
-        print(f"\n## 1a. {len(dense)} strands (all), Dr.Jit only, measured before any peer runs: what the strand order and the contact skipping "
-              f"buy, and cheaper settings (their error against the 64 × 16 reference: section 4)")
-        print(f"   {'order':>7} {'skip':>5} {'S × I':>6} | {'first':>8} {'warm':>9} {'(min)':>7} | {'fps':>5}")
-        variants = [("groom", True, 4, 4), ("Morton", False, 4, 4), ("Morton", True, 4, 4),
-                    ("Morton", True, 3, 4), ("Morton", True, 2, 4), ("Morton", True, 2, 2)]
+        print(f"\n## 1a. {len(dense)} strands (all), Dr.Jit only, measured before any peer runs: what the strand order, "
+              f"the contact skipping, the packet width and the settings buy (their error against the 64 × 16 "
+              f"reference: section 4; the default: 4 × 3, ω 1.4, width auto)")
+        print(f"   {'order':>7} {'skip':>5} {'S × I':>6} {'ω':>4} {'width':>6} | {'first':>8} {'warm':>9} {'(min)':>7} | "
+              f"{'fps':>5}")
+        from physhead_mi.llvm import native_packet_width
+
+        native = native_packet_width() or 0
+        variants = [("groom", True, 4, 3, 1.4, 0), ("Morton", False, 4, 3, 1.4, 0),
+                    ("Morton", True, 4, 4, 1.0, native), ("Morton", True, 4, 4, 1.0, 0),
+                    ("Morton", True, 4, 3, 1.4, native), ("Morton", True, 4, 3, 1.4, 0),
+                    ("Morton", True, 2, 4, 1.4, 0), ("Morton", True, 2, 2, 1.4, 0)]
         out["all_variants"] = {}
-        for order, skip, S, it in variants:
+        for order, skip, S, it, om, width in variants:
             model = build_model(_ordered(dense) if order == "Morton" else dense)
             extra = {}
-            first, warm, _ = time_solver(model, FULL, col, 14, substeps=S, iterations=it, extra=extra, skip=skip)
-            out["all_variants"][(order, skip, S, it)] = warm
-            print(f"   {order:>7} {'on' if skip else 'off':>5} {f'{S}×{it}':>6} | {first:>6.0f}ms {warm:>7.2f}ms "
-                  f"{extra['min']:>7.2f} | {1e3 / warm:>5.1f}")
+            first, warm, _ = time_solver(model, FULL, col, 14, substeps=S, iterations=it, extra=extra, skip=skip,
+                                         relaxation=om, width=width)
+            out["all_variants"][(order, skip, S, it, om, width)] = warm
+            shown = extra.get("width") or "auto"
+            print(f"   {order:>7} {'on' if skip else 'off':>5} {f'{S}×{it}':>6} {om:>4.1f} {shown:>6} | {first:>6.0f}ms "
+                  f"{warm:>7.2f}ms {extra['min']:>7.2f} | {1e3 / warm:>5.1f}")
 
-    print("\n## 1. ms per frame, full effect set (4 substeps × 4 iterations, SDF head, shake + wind)")
+    print("\n## 1. ms per frame, full effect set (the defaults: 4 substeps × 3 iterations, over-relaxation 1.4, packet "
+          "width automatic; SDF head, shake + wind)")
     print("(first = trace + compile; Dr.Jit's kernel cache can make later sizes' first calls cheap)")
     print("(peers: NumPy float64 = the same step.py code; Numba float64 port, prange over strands; "
           "Warp float32 port, CPU device, one thread per strand (not with --quick); "
@@ -335,21 +350,26 @@ def section_accuracy(args, col, dense, out):
     _, guides = select_guides(dense, 100)
     model = build_model(guides)
     ref_extra = {"ke": None}
-    _, _, ref = time_solver(model, FULL, col, frames, backend="numpy", substeps=64, iterations=16, extra=ref_extra)
-    grid = [(1, 4), (4, 4), (8, 8), (16, 8)] if args.quick else \
-        [(1, 1), (1, 4), (2, 2), (2, 4), (3, 4), (4, 2), (4, 4), (8, 4), (8, 8), (16, 8), (32, 16)]
+    _, _, ref = time_solver(model, FULL, col, frames, backend="numpy", substeps=64, iterations=16, extra=ref_extra,
+                            relaxation=1.0)
+    grid = [(1, 4, 1.4), (4, 3, 1.4), (4, 4, 1.0), (8, 8, 1.4), (16, 8, 1.4)] if args.quick else \
+        [(1, 1, 1.4), (1, 4, 1.4), (2, 2, 1.4), (2, 4, 1.4), (3, 4, 1.4), (4, 2, 1.4), (4, 3, 1.0), (4, 3, 1.4),
+         (4, 4, 1.0), (4, 4, 1.4), (8, 4, 1.4), (8, 8, 1.4), (16, 8, 1.4), (32, 16, 1.0)]
+    print("(ω: the sweeps' over-relaxation, 1 = plain Gauss-Seidel; the reference runs ω 1; the default is 4 × 3, "
+          "ω 1.4)")
     print("(KE ratio: mean kinetic energy over the frames against the reference's; less numerical damping "
           "per frame with fewer substeps)")
-    print(f"{'substeps':>8} {'iters':>5} | {'ms/frame':>8} | {'RMS err (m)':>11} {'max err (m)':>11} | {'KE ratio':>8}")
+    print(f"{'substeps':>8} {'iters':>5} {'ω':>4} | {'ms/frame':>8} | {'RMS err (m)':>11} {'max err (m)':>11} | "
+          f"{'KE ratio':>8}")
     pts = []
-    for S, it in grid:
+    for S, it, om in grid:
         extra = {"ke": None}
-        _, ms, x = time_solver(model, FULL, col, frames, substeps=S, iterations=it, extra=extra)
+        _, ms, x = time_solver(model, FULL, col, frames, substeps=S, iterations=it, extra=extra, relaxation=om)
         err = np.linalg.norm(x - ref, axis=2)
         rms = float(np.sqrt(np.mean(err ** 2)))
         ke = extra["ke"] / ref_extra["ke"]
         pts.append((S, it, ms, rms))
-        print(f"{S:>8} {it:>5} | {ms:>8.2f} | {rms:>11.2e} {err.max():>11.2e} | {ke:>8.2f}")
+        print(f"{S:>8} {it:>5} {om:>4.1f} | {ms:>8.2f} | {rms:>11.2e} {err.max():>11.2e} | {ke:>8.2f}")
     out["accuracy"] = pts
 
 
@@ -442,10 +462,10 @@ def report_targets(out):
         print(f"  (sum of the parts measured apart: {s[300] + prop + (rebuild or 0.0):.2f} ms)")
     if 60000 in s:
         line("all 60k strands, full effect set, frames/s", 1e3 / s[60000], 30.0, "≥")
-        for (order, skip, S, it), ms in out.get("all_variants", {}).items():
-            if order == "Morton" and skip and (S, it) != (4, 4):
-                line(f"all 60k strands, full effect set, {S} substeps × {it} iterations (error: section 4), "
-                     f"frames/s", 1e3 / ms, 30.0, "≥")
+        for (order, skip, S, it, om, width), ms in out.get("all_variants", {}).items():
+            if order == "Morton" and skip and (S, it, om, width) != (4, 3, 1.4, 0):
+                line(f"all 60k strands, full effect set, {S} substeps × {it} iterations, ω {om}, width "
+                     f"{width or 'auto'} (error: section 4), frames/s", 1e3 / ms, 30.0, "≥")
     else:
         print("- all 60k strands: not run (--quick)")
     nb, wa = out.get("numba", {}), out.get("warp", {})

@@ -91,10 +91,10 @@ def _scene_strands(m=64, n=10, seed=5):
     return out
 
 
-def _scene_model(mixed: bool):
+def _scene_model(mixed: bool, m=64):
     """:func:`_scene_strands` with pinned roots; ``mixed``: every third strand pinned at its
     middle particle too (a column neither all free nor all pinned)."""
-    strands = _scene_strands()
+    strands = _scene_strands(m)
     pinned = np.zeros(strands.shape[:2], bool)
     pinned[:, 0] = True
     if mixed:
@@ -112,8 +112,11 @@ def _effects(skip: bool):
             "body": BodyConfig(point=(0.0, -0.1, 0.0), friction=0.4)}
 
 
-def _run(model, col, skip, backend, frames=6):
-    solver = SolverStrandXPBD(model, _effects(skip), SolverConfig(substeps=4, iterations=4), col, backend=backend)
+def _run(model, col, skip, backend, frames=6, width=0):
+    solver = SolverStrandXPBD(model, _effects(skip), SolverConfig(substeps=4, iterations=4, packet_width=width), col,
+                              backend=backend)
+    if width:
+        assert solver.packet_width == width
     motion = head_motion(SHAKE)
     st, spare = solver.state(), solver.state()
     for f in range(frames):
@@ -150,13 +153,14 @@ def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch, mixe
     assert (x1[:, :, 1] < -0.098).sum() > 0  # on the body plane (thickness 1 mm above y = -0.1)
 
 
-@pytest.mark.parametrize("mixed", [False, True])
-def test04_drjit_conditionals_match_numpy(sphere_sdf, mixed):
+@pytest.mark.parametrize("mixed,width", [(False, 0), (True, 0), (True, 32), (False, 64)])
+def test04_drjit_conditionals_match_numpy(sphere_sdf, mixed, width):
     """Dr.Jit, where whole packets of 16 strands skip rounds, against NumPy float64 (``mixed``:
-    a partly pinned column, as in test03)."""
-    model = _scene_model(mixed)
+    a partly pinned column, as in test03). ``width``: packets of 32 and of 64 strands (80 strands:
+    a last packet part empty), where 0 is Dr.Jit's native width."""
+    model = _scene_model(mixed, 80 if width else 64)
     col = Colliders(grid=sphere_sdf)
-    xj, _ = _run(model, col, True, "drjit", frames=3)
+    xj, _ = _run(model, col, True, "drjit", frames=3, width=width)
     xn, _ = _run(model, col, True, "numpy", frames=3)
     diff = np.linalg.norm(xj - xn, axis=2)
     assert np.median(diff) < 1e-6 and diff.max() < 1e-4
@@ -196,3 +200,26 @@ def test06_simulation_returns_strands_in_the_groom_order():
     dense, _ = next(iter(sim.run(1)))
     assert np.abs(dense - sim.dense_rest).max() < 1e-12
     assert np.array_equal(sim.rest(), sim.dense_rest)
+
+
+def test07_packet_width_is_set_around_the_call_and_restored():
+    import drjit as dr
+    import mitsuba as mi
+
+    from physhead_mi.llvm import packet_width, packet_width_set
+
+    if not mi.variant().startswith("llvm"):
+        pytest.skip("the packet width is an LLVM-backend setting")
+    native = packet_width()
+    assert native in (4, 8, 16)
+    with packet_width_set(4 * native) as ctx:
+        assert ctx.supported and packet_width() == 4 * native
+        x = dr.arange(mi.Float, 1000)
+        total = dr.sum(x * x)  # a kernel compiled for wide packets, 1000 lanes: a last one part empty
+        dr.eval(total)
+    assert packet_width() == native
+    assert float(total[0]) == pytest.approx(sum(float(i * i) for i in range(1000)), rel=1e-6)
+    with packet_width_set(None):
+        assert packet_width() == native
+    with pytest.raises(ValueError, match="power of two"):
+        packet_width_set(48)

@@ -210,7 +210,8 @@ def settle(model: Model, scene: SimScene, colliders, seconds: float) -> Model:
 
     keep["damping"] = DampingConfig(rate=10.0)
     solver = SolverStrandXPBD(model, keep, SolverConfig(substeps=scene.solver.substeps,
-                                                        iterations=scene.solver.iterations), colliders,
+                                                        iterations=scene.solver.iterations,
+                                                        relaxation=scene.solver.relaxation), colliders,
                               backend="numpy")
     state, spare = solver.state(), solver.state()
     dt = 1.0 / scene.solver.fps

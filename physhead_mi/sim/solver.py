@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..llvm import native_packet_width, packet_width_set
 from . import step as _step
 from .model import Control, Model, State, check_finite
 from .scene import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig, DragConfig,
@@ -122,7 +123,7 @@ def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) ->
         nrm = tuple(map(float, _unit(bd.normal)))
         kw["body"] = (nrm, float(np.dot(nrm, bd.point)), float(bd.friction))
     return _step.FrameConfig(n=n, substeps=solver.substeps, iterations=solver.iterations, terms=terms,
-                             max_speed=float(solver.max_speed), **kw)
+                             relaxation=float(solver.relaxation), max_speed=float(solver.max_speed), **kw)
 
 
 #: largest SDF stored as 8 corners per cell (float32 bytes): one packet load per sample instead of
@@ -136,7 +137,7 @@ UNROLL_SUBSTEPS = 1
 
 
 def _static_rows(n: int) -> int:
-    """Values per strand of the packed static array: rest (3n), seg (n-1), bend (n-2), arc (n),
+    """Values per strand of the packed static array: seg (n-1), bend (n-2), rest (3n), arc (n),
     then zeros up to 6n (the state's count, so that both load in the same packets)."""
     return 6 * n
 
@@ -183,10 +184,9 @@ def _unpack_arrays(B, n: int, static, w_pattern: list, w_arrays: list, grid) -> 
     dr, mi = B.dr, B.mi
     m = dr.width(static) // _static_rows(n)
     col = load_strands(B, static, _static_rows(n), m)
-    rest = [mi.Vector3f(col[3 * j], col[3 * j + 1], col[3 * j + 2]) for j in range(n)]
-    o = 3 * n
-    seg, o = col[o:o + n - 1], o + n - 1
+    seg, o = col[:n - 1], n - 1
     bend, o = col[o:o + max(n - 2, 0)], o + max(n - 2, 0)
+    rest, o = [mi.Vector3f(col[o + 3 * j], col[o + 3 * j + 1], col[o + 3 * j + 2]) for j in range(n)], o + 3 * n
     arc = col[o:o + n]
     it = iter(w_arrays)
     w = [next(it) if c is None else c for c in w_pattern]
@@ -227,6 +227,30 @@ def _frame_body(ctx, static, w_arrays, grid, packed, rows, dt):
         _, xs, vs = dr.while_loop(state=(mi.UInt32(0), list(x), list(v)),
                                   cond=lambda k, xs, vs: k < S, body=body)
     return store_strands(B, [vec[c] for vec in list(xs) + list(vs) for c in range(3)], m)
+
+
+#: automatic packet width: this many native packets per kernel packet, from WIDE_STRANDS strands
+WIDE_PACKETS, WIDE_STRANDS = 4, 4096
+
+
+def frame_packet_width(requested: int, strands: int) -> int | None:
+    """The LLVM packet width of the frame kernel (``SolverConfig.packet_width``; None: Dr.Jit's own).
+
+    The follow-the-leader pass is one chain of dependent work per strand (latency bound), so
+    packets of 4 native widths (64 strands with AVX-512), whose 4 chains the CPU overlaps, run a
+    60k-strand frame ≈10 % faster; below ``WIDE_STRANDS`` strands the longer compile (≈2.5×) is
+    not worth it. Outside an LLVM variant, or without drjit-core's width entry points: None.
+    """
+    import mitsuba as mi
+
+    if not mi.variant().startswith("llvm"):
+        return None
+    native = native_packet_width()
+    if native is None:
+        return None
+    if requested:
+        return int(requested)
+    return native * WIDE_PACKETS if strands >= WIDE_STRANDS else native
 
 
 def _frozen_frame(B, cfg: _step.FrameConfig, w_pattern: list):
@@ -283,9 +307,11 @@ class SolverStrandXPBD:
         # solver to the cyclic GC, which may free its arrays while another frozen function is
         # being recorded (Dr.Jit aborts: "enqueue_host_func(): this function cannot be recorded")
         self._frozen = None
+        self.packet_width = None  # the LLVM packet width the frame is compiled for (None: Dr.Jit's)
         if backend == "drjit":
             pattern = [None if not isinstance(w, float) else w for w in self.arrays.w]
             self._frozen = _frozen_frame(self.B, self.config, pattern)
+            self.packet_width = frame_packet_width(self.solver.packet_width, model.strand_count)
 
     # -- what the step contains
     @property
@@ -332,7 +358,9 @@ class SolverStrandXPBD:
                 seg=[self._column(m.seg_length[:, j]) for j in range(m.point_count - 1)],
                 bend=[self._column(m.bend_length[:, j]) for j in range(max(m.point_count - 2, 0))],
                 arc=[self._column(arc[:, j]) for j in range(m.point_count)], w=w, grid=grid)
-        rows = np.concatenate([m.rest.reshape(m.strand_count, -1), m.seg_length, m.bend_length, arc], axis=1)
+        # the values every frame reads first (a packet none of whose values the frame uses is never
+        # loaded: the rest pose beyond the shape term's columns, the arc lengths without LRA)
+        rows = np.concatenate([m.seg_length, m.bend_length, m.rest.reshape(m.strand_count, -1), arc], axis=1)
         rows = np.pad(rows, ((0, 0), (0, _static_rows(m.point_count) - rows.shape[1])))  # strand-major [m, 6n]
         static = self._column(rows.reshape(-1))
         self.B.dr.make_opaque(static, grid, [x for x in w if not isinstance(x, float)])
@@ -378,8 +406,9 @@ class SolverStrandXPBD:
                 packed = self.state(state_in.positions(), state_in.velocities()).packed
             buf = owned(rows.reshape(-1).astype(np.float32), self.B.mi.Float)
             a = self.arrays
-            state_out.set_packed(self._frozen(a.rest, [w for w in a.w if not isinstance(w, float)], a.grid,
-                                              packed, buf, float(dt)))
+            with packet_width_set(self.packet_width):  # the frozen call traces (once) and runs the kernel
+                state_out.set_packed(self._frozen(a.rest, [w for w in a.w if not isinstance(w, float)], a.grid,
+                                                  packed, buf, float(dt)))
         return state_out
 
     def sync(self, state: State) -> None:

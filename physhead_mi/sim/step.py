@@ -128,9 +128,13 @@ class DrJitBackend:
         return x
 
     def loop(self, count: int, state: tuple, body) -> tuple:
-        """``state = body(*state)`` ``count`` times: unrolled up to ``UNROLL_LOOPS`` passes, else
-        a symbolic ``dr.while_loop`` (the body traced once: the kernel does not grow with count)."""
-        if count <= UNROLL_LOOPS:
+        """``state = body(*state)`` ``count`` times: unrolled up to ``UNROLL_LOOPS`` passes
+        (``UNROLL_LOOPS_WIDE`` in a kernel traced for wide packets), else a symbolic
+        ``dr.while_loop`` (the body traced once: the kernel does not grow with count)."""
+        from ..llvm import native_packet_width, packet_width
+
+        wide = (packet_width() or 0) > (native_packet_width() or 0)
+        if count <= (UNROLL_LOOPS_WIDE if wide else UNROLL_LOOPS):
             for _ in range(count):
                 state = body(*state)
             return state
@@ -152,8 +156,13 @@ class DrJitBackend:
                                      false_fn=lambda *a: tuple(a)))
 
 
-#: Dr.Jit: loops of at most this many passes (constraint sweeps) are unrolled, longer ones symbolic
+#: Dr.Jit: loops of at most this many passes (constraint sweeps) are unrolled, longer ones
+#: symbolic. In a kernel for wide packets (``SolverConfig.packet_width``, the 60k-strand frame)
+#: up to ``UNROLL_LOOPS_WIDE``: the loop's state (positions and multipliers, several registers
+#: each) no longer passes through memory at every sweep — 60k strands, 4 × 4: ≈36 → 34 ms a
+#: frame, the first call ≈2 → 3 s.
 UNROLL_LOOPS = 1
+UNROLL_LOOPS_WIDE = 4
 
 
 def _norm(B, v):
@@ -221,6 +230,7 @@ class FrameConfig:
     substeps: int
     iterations: int
     terms: tuple                 # declared terms, in execution order
+    relaxation: float = 1.0      # over-relaxation ω of the distance constraints in the sweeps
     gravity: tuple = (0.0, -9.81, 0.0)
     stretch_compliance: float = 0.0
     lra: bool = True
@@ -334,8 +344,11 @@ def _predict_velocity(B, cfg, arr, j, x, v, wind, time, h, head_motion):
 # ---------------------------------------------------------------- constraints
 
 
-def _distance(B, p, i, j, rest, wi, wj, alpha, lam):
-    """XPBD distance constraint |p_j − p_i| = rest; returns the updated multiplier."""
+def _distance(B, p, i, j, rest, wi, wj, alpha, lam, omega=1.0):
+    """XPBD distance constraint |p_j − p_i| = rest; returns the updated multiplier.
+
+    ``omega``: successive over-relaxation — the multiplier's step (and the positions') times ω,
+    so that the fixed point (C + α̃λ = 0) is unchanged and a sweep moves further towards it."""
     if _is_const(wi, 0.0) and _is_const(wj, 0.0):
         return lam
     d = p[j] - p[i]
@@ -344,10 +357,11 @@ def _distance(B, p, i, j, rest, wi, wj, alpha, lam):
     wsum = wi + wj
     # divisions by Python constants become multiplications (a vector division is unpipelined)
     if lam is None:  # compliance 0: plain PBD projection, no multiplier needed
-        dl = c * (-1.0 / wsum) if isinstance(wsum, float) else B.select(wsum > 0, -c / B.maximum(wsum, 1e-30), 0.0)
+        dl = c * (-omega / wsum) if isinstance(wsum, float) else \
+            B.select(wsum > 0, c * -omega / B.maximum(wsum, 1e-30), 0.0)
     else:
         denom = wsum + alpha
-        dl = (-c - alpha * lam) * (1.0 / denom) if isinstance(denom, float) else (-c - alpha * lam) / denom
+        dl = (-c - alpha * lam) * (omega / denom) if isinstance(denom, float) else (-c - alpha * lam) * omega / denom
         lam = lam + dl
     n = d * inv
     if not _is_const(wi, 0.0):
@@ -377,7 +391,7 @@ def _project_stretch(B, cfg, arr, p, lam, h):
     cfg.trace_log.append("stretch")
     alpha = cfg.stretch_compliance / (h * h)
     for j in stretch_order(cfg.n):
-        lam[j] = _distance(B, p, j, j + 1, arr.seg[j], arr.w[j], arr.w[j + 1], alpha, lam[j])
+        lam[j] = _distance(B, p, j, j + 1, arr.seg[j], arr.w[j], arr.w[j + 1], alpha, lam[j], cfg.relaxation)
 
 
 def _project_lra(B, cfg, arr, p):
@@ -399,7 +413,7 @@ def _project_bending(B, cfg, arr, p, lam, h):
     cfg.trace_log.append("bending")
     alpha = cfg.bend_compliance / (h * h)
     for j in bend_order(cfg.n):
-        lam[j] = _distance(B, p, j, j + 2, arr.bend[j], arr.w[j], arr.w[j + 2], alpha, lam[j])
+        lam[j] = _distance(B, p, j, j + 2, arr.bend[j], arr.w[j], arr.w[j + 2], alpha, lam[j], cfg.relaxation)
 
 
 def _shape_targets(B, cfg, arr, Tc) -> list:
@@ -722,7 +736,10 @@ def _follow_the_leader(B, cfg, arr, p, xs, Tp, Tc):
         # every candidate lies on its parent's length sphere, so within the rest arc length of the
         # root: a strand whose root is farther from the body plane than that never touches it
         n, offset, _ = body
-        reach = B.dot(parent, n) - offset - arr.arc[cfg.n - 1] < cfg.thickness + LOWER_BOUND_MARGIN
+        # (the rest length as the sum of the segments': the arc lengths stay unloaded, and float32
+        # rounding of the sum, ≈1e-8 m, is far inside the margin)
+        length = sum(arr.seg[1:], arr.seg[0]) if cfg.n > 1 else 0.0
+        reach = B.dot(parent, n) - offset - length < cfg.thickness + LOWER_BOUND_MARGIN
     for j in range(1, cfg.n):
         q = to_head(B, Tc, p[j])
         if _is_const(arr.w[j], 0.0):

@@ -8,7 +8,8 @@
     <simulation type="xpbd">
         <float name="fps" value="24"/>
         <integer name="substeps" value="4"/>
-        <integer name="iterations" value="4"/>
+        <integer name="iterations" value="3"/>
+        <float name="relaxation" value="1.4"/>
         <integer name="frames" value="$frames"/>
 
         <head type="flame"/>

@@ -192,8 +192,8 @@ def _contacts(x, xp, Tp, Tc, friction_pass, flags, sc, spheres, capsules, grid, 
 
 
 @njit(inline="always")
-def _distance(p, i, j, rest, wi, wj, alpha, lam, k, xpbd):
-    """XPBD distance constraint (step._distance); lam[k] the multiplier when ``xpbd``."""
+def _distance(p, i, j, rest, wi, wj, alpha, lam, k, xpbd, omega):
+    """XPBD distance constraint (step._distance, over-relaxed by omega); lam[k] the multiplier when ``xpbd``."""
     if wi == 0.0 and wj == 0.0:  # both pinned: nothing moves
         return
     d0, d1, d2 = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1], p[j, 2] - p[i, 2]
@@ -202,9 +202,9 @@ def _distance(p, i, j, rest, wi, wj, alpha, lam, k, xpbd):
     c = l2 * inv - rest
     wsum = wi + wj
     if not xpbd:
-        dl = c * (-1.0 / wsum) if wsum > 0 else 0.0
+        dl = c * (-omega / wsum) if wsum > 0 else 0.0
     else:
-        dl = (-c - alpha * lam[k]) * (1.0 / (wsum + alpha))
+        dl = (-c - alpha * lam[k]) * (omega / (wsum + alpha))
         lam[k] += dl
     s_i, s_j = wi * dl * inv, wj * dl * inv
     p[i, 0] -= d0 * s_i
@@ -223,9 +223,9 @@ def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations
     h = dt / substeps
     inv_h = 1.0 / h
     # sc: thickness, friction, stretch compliance, bend compliance, damping rate, drag, wind coupling,
-    #     turbulence, max speed, ftl damping, rounds
+    #     turbulence, max speed, ftl damping, rounds, relaxation
     s_comp, b_comp, rate, drag, kw, turb, vmax, ftl_d = sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8], sc[9]
-    rounds = int(sc[10])
+    rounds, omega = int(sc[10]), sc[11]
     contacts = (flags & (COLLISION | BODY)) != 0
     ftl = (flags & FTL) != 0
     xpbd_s = s_comp != 0.0
@@ -274,13 +274,13 @@ def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations
                     alpha = s_comp / (h * h)
                     for k in range(n - 1):  # step.stretch_order: even segments, then odd
                         j = 2 * k if 2 * k < n - 1 else 2 * (k - n // 2) + 1
-                        _distance(p, j, j + 1, seg[i, j], w[i, j], w[i, j + 1], alpha, lam[0], j, xpbd_s)
+                        _distance(p, j, j + 1, seg[i, j], w[i, j], w[i, j + 1], alpha, lam[0], j, xpbd_s, omega)
                 if flags & BENDING:
                     alpha = b_comp / (h * h)
                     for colour in range(2):  # step.bend_order
                         for j in range(n - 2):
                             if (j // 2) % 2 == colour:
-                                _distance(p, j, j + 2, bend[i, j], w[i, j], w[i, j + 2], alpha, lam[1], j, True)
+                                _distance(p, j, j + 2, bend[i, j], w[i, j], w[i, j + 2], alpha, lam[1], j, True, omega)
                 if flags & SHAPE:
                     for j in range(n):
                         comp = shape_comp[j]
@@ -397,7 +397,7 @@ class NumbaFrame:
         self.colpin = np.ascontiguousarray(model.pinned.all(axis=0))   # whole column pinned
         self.sc = np.array([cfg.thickness, cfg.friction, cfg.stretch_compliance, cfg.bend_compliance,
                             cfg.damping_rate, cfg.drag, cfg.wind_coupling, cfg.turbulence, cfg.max_speed,
-                            cfg.ftl_damping, cfg.ftl_contact_rounds], np.float64)
+                            cfg.ftl_damping, cfg.ftl_contact_rounds, cfg.relaxation], np.float64)
         self.gravity = np.array(cfg.gravity, np.float64)
         shape = list(cfg.shape_compliance) + [math.inf] * (n - len(cfg.shape_compliance))
         self.shape_comp = np.array(shape, np.float64)

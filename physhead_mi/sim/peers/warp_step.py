@@ -180,7 +180,7 @@ def _contacts(x: wp.vec3, xp: wp.vec3, rows: wp.array2d(dtype=float), s: int, fr
 
 @wp.func
 def _distance(p: wp.array2d(dtype=wp.vec3), i: int, a: int, b: int, rest: float, wa: float, wb: float,
-              alpha: float, lam: wp.array3d(dtype=float), row: int, k: int, xpbd: int):
+              alpha: float, lam: wp.array3d(dtype=float), row: int, k: int, xpbd: int, omega: float):
     if wa == 0.0 and wb == 0.0:
         return
     d = p[i, b] - p[i, a]
@@ -191,9 +191,9 @@ def _distance(p: wp.array2d(dtype=wp.vec3), i: int, a: int, b: int, rest: float,
     dl = float(0.0)
     if xpbd == 0:
         if wsum > 0.0:
-            dl = c * (-1.0 / wsum)
+            dl = c * (-omega / wsum)
     else:
-        dl = (-c - alpha * lam[i, row, k]) * (1.0 / (wsum + alpha))
+        dl = (-c - alpha * lam[i, row, k]) * (omega / (wsum + alpha))
         lam[i, row, k] = lam[i, row, k] + dl
     p[i, a] = p[i, a] - d * (wa * dl * inv)
     p[i, b] = p[i, b] + d * (wb * dl * inv)
@@ -214,6 +214,7 @@ def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.
     inv_h = 1.0 / h
     s_comp, b_comp, rate, drag, kw, turb, vmax, ftl_d = sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8], sc[9]
     rounds = int(sc[10])
+    omega = sc[11]
     contacts = int(0)
     if (flags & (_COLLISION | _BODY)) != 0:
         contacts = 1
@@ -265,13 +266,13 @@ def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.
                 for parity in range(2):  # step.stretch_order: even segments, then odd
                     for j in range(n - 1):
                         if j % 2 == parity:
-                            _distance(p, i, j, j + 1, seg[i, j], w[i, j], w[i, j + 1], alpha, lam, 0, j, xpbd_s)
+                            _distance(p, i, j, j + 1, seg[i, j], w[i, j], w[i, j + 1], alpha, lam, 0, j, xpbd_s, omega)
             if (flags & _BENDING) != 0:
                 alpha = b_comp / (h * h)
                 for colour in range(2):  # step.bend_order
                     for j in range(n - 2):
                         if (j // 2) % 2 == colour:
-                            _distance(p, i, j, j + 2, bend[i, j], w[i, j], w[i, j + 2], alpha, lam, 1, j, 1)
+                            _distance(p, i, j, j + 2, bend[i, j], w[i, j], w[i, j + 2], alpha, lam, 1, j, 1, omega)
             if (flags & _SHAPE) != 0:
                 for j in range(n):
                     comp = shape_comp[j]
