@@ -613,3 +613,46 @@ def test29_strand_thrown_at_the_flame_face_does_not_penetrate():
         closest, worst = min(closest, d.min()), max(worst, -d.min())
     assert closest < 2e-3  # it reached the face
     assert worst <= 5e-4   # measured 0 (3 push-out rounds, the previous scheme: 0.58 mm)
+
+
+def test30_over_relaxation_keeps_the_fixed_point():
+    """Successive over-relaxation scales the multiplier's step and the positions' together, so
+    the sweeps' fixed point (C + α̃λ = 0 for every constraint) is unchanged: a small step (nearly
+    linear constraints), swept to convergence with ω = 1, 1.4 and 1.9, ends at the same positions
+    (relative to the motion: measured 3e-10 and 2e-8). Scaling only the positions, or only the
+    multipliers, moves the fixed point."""
+    model = build_model(_radial_strands(m=16))
+    effects = {"gravity": GravityConfig(), "stretch": StretchConfig(compliance=1e-3, ftl=False, lra=False),
+               "bending": BendingConfig(compliance=1e-1)}
+
+    def solve(omega, iterations=3000):
+        cfg = SolverConfig(substeps=1, iterations=iterations, relaxation=omega)
+        return _run(SolverStrandXPBD(model, effects, cfg, backend="numpy"), 1, 1 / 240).positions()
+
+    ref = solve(1.0)
+    motion = np.abs(ref - model.rest).max()
+    assert motion > 1e-4
+    for omega in (1.4, 1.9):
+        assert np.abs(solve(omega) - ref).max() < 1e-6 * motion
+    assert np.abs(solve(1.4, iterations=2) - ref).max() > 1e-4 * motion  # not converged after 2 sweeps
+
+
+@pytest.mark.parametrize("case", ["single_iteration", "stiff_bending", "wind_50"])
+def test31_hard_cases_at_the_largest_relaxation(case):
+    """The hard cases stay finite and bounded with ω at its upper bound (1.9)."""
+    from physhead_mi.sim.run import wind_velocity
+
+    effects, control = dict(BASE), None
+    cfg = SolverConfig(substeps=1, iterations=1, relaxation=1.9) if case == "single_iteration" else \
+        SolverConfig(relaxation=1.9)
+    if case == "stiff_bending":
+        effects["bending"] = BendingConfig(compliance=1e-9)
+    if case == "wind_50":
+        wind = WindConfig(speed=50.0, direction=(1, 0, 0), turbulence=0.5)
+        effects["wind"] = wind
+
+        def control(f):
+            return Control(wind_start=wind_velocity(wind, f / 24), wind_end=wind_velocity(wind, (f + 1) / 24),
+                           time=f / 24)
+
+    _hard(effects, cfg, control=control)
