@@ -163,6 +163,17 @@ def time_warp(model, names, col, frames, substeps=4, iterations=3):
     return ts[0], float(np.median(ts[1:]))
 
 
+def _release():
+    """Free what the sections before left: Python garbage, then Dr.Jit's cached allocations."""
+    import gc
+
+    import drjit as dr
+
+    gc.collect()
+    dr.sync_thread()
+    dr.flush_malloc_cache()
+
+
 def section_sizes(args, out):
     from physhead_mi.sim.guides import select_guides
     from physhead_mi.sim.model import build_model
@@ -494,7 +505,9 @@ def main(argv=None):
         return
     section_first_call(args, out)
     head, col, dense = section_sizes(args, out)
+    _release()
     section_effects(args, col, dense, out)
+    _release()  # section 2's many 60k solvers: their memory in Dr.Jit's cache slowed section 3 (even NumPy) 1.5–4×
     section_propagation(args, dense, out, col)
     section_accuracy(args, col, dense, out)
     section_guides_vs_all(args, col, dense, out)

@@ -223,3 +223,18 @@ def test07_packet_width_is_set_around_the_call_and_restored():
         assert packet_width() == native
     with pytest.raises(ValueError, match="power of two"):
         packet_width_set(48)
+
+
+def test08_automatic_packet_width():
+    import mitsuba as mi
+
+    from physhead_mi.llvm import native_packet_width
+    from physhead_mi.sim.solver import WIDE_PACKETS, WIDE_STRANDS, frame_packet_width
+
+    if not mi.variant().startswith("llvm"):
+        assert frame_packet_width(0, 10 ** 6) is None
+        return
+    native = native_packet_width()
+    assert frame_packet_width(0, WIDE_STRANDS - 1) == native
+    assert frame_packet_width(0, WIDE_STRANDS) == WIDE_PACKETS * native
+    assert frame_packet_width(32, 10) == 32
