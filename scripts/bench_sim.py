@@ -217,22 +217,30 @@ def section_sizes(args, out):
     print("(peers: NumPy float64 = the same step.py code; Numba float64 port, prange over strands; "
           "Warp float32 port, CPU device, one thread per strand (not with --quick); "
           "first = compile or cache load)")
-    print("(Dr.Jit warm = median of the warm frames, min = the fastest; ratios against the median)")
+    print("(Dr.Jit warm = median of the warm frames, min = the fastest; ratios against the median; Dr.Jit at every "
+          "size before any peer)")
     print(f"{'strands':>8} {'kind':>7} | {'Dr.Jit first':>12} {'Dr.Jit warm':>11} {'(min)':>7} | {'NumPy':>9} {'ratio':>7} | "
           f"{'Numba first':>11} {'Numba warm':>10} {'ratio':>7} | {'Warp first':>10} {'Warp warm':>9} {'ratio':>7}")
     rows, numba_rows, warp_rows = {}, {}, {}
+    models, dj, npy = {}, {}, {}
+    # Dr.Jit (and NumPy) at every size first: a Dr.Jit frame measured after the Numba or Warp
+    # peers ran measured up to 20 % slower (their worker threads)
     for m in sizes:
         if m < len(dense):
             _, guides = select_guides(dense, m)
             kind = "guides"
         else:
             guides, kind = dense, "all"
-        model = build_model(_ordered(guides))
+        models[m] = (build_model(_ordered(guides)), kind)
         extra = {}
-        first, warm, _ = time_solver(model, FULL, col, 10 if m >= 10000 else 40, extra=extra)
-        np_frames = 2 if m >= 10000 else 4
-        _, np_ms, _ = time_solver(model, FULL, col, np_frames, backend="numpy")
+        first, warm, _ = time_solver(models[m][0], FULL, col, 10 if m >= 10000 else 40, extra=extra)
+        dj[m] = (first, warm, extra["min"])
         rows[m] = warm
+        npy[m] = time_solver(models[m][0], FULL, col, 2 if m >= 10000 else 4, backend="numpy")[1]
+    for m in sizes:
+        model, kind = models[m]
+        first, warm, low = dj[m]
+        np_ms = npy[m]
         nb = time_numba(model, FULL, col, 4 if m >= 10000 else 12)
         if nb is None:
             nb_txt = f"{'numba not installed':>31}"
@@ -245,7 +253,7 @@ def section_sizes(args, out):
         else:
             warp_rows[m] = wp_[1]
             nb_txt += f" | {wp_[0]:>8.0f}ms {wp_[1]:>7.2f}ms {wp_[1] / warm:>6.1f}×"
-        print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms {extra['min']:>7.2f} | {np_ms:>7.1f}ms "
+        print(f"{m:>8} {kind:>7} | {first:>10.0f}ms {warm:>9.2f}ms {low:>7.2f} | {np_ms:>7.1f}ms "
               f"{np_ms / warm:>6.1f}× | {nb_txt}")
     out["sizes"], out["numba"], out["warp"] = rows, numba_rows, warp_rows
     return head, col, dense
