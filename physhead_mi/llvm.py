@@ -226,9 +226,9 @@ def native_packet_width() -> int | None:
 
 
 class packet_width_set:
-    """Context: Dr.Jit's LLVM kernels traced and compiled inside it work on packets of ``width``
-    floats (a power of two, a multiple of the native width: 16 with AVX-512), then the previous
-    width is restored.
+    """Context: Dr.Jit's LLVM kernels traced, compiled and launched inside it work on packets of
+    ``width`` lanes (a power of two; the native width is 16 with AVX-512, a multiple of it unrolls
+    each operation over several registers), then the previous width is restored.
 
     A packet of 4 × 16 lanes runs every instruction on 4 registers: 4 independent dependency
     chains, which the CPU overlaps where one chain alone leaves it waiting on latencies (the strand

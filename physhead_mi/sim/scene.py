@@ -179,12 +179,13 @@ class SolverConfig:
     iterations: int = field(default=3, metadata=_p("constraint iterations per substep", 1, 256))
     relaxation: float = field(default=1.4, metadata=_p(
         "over-relaxation ω of the stretch and bending constraints in each sweep (1: plain Gauss-Seidel; "
-        "the same solution, approached faster above 1)", 1.0, 1.9))
+        "above 1 the same fixed point, approached in fewer sweeps on long stiff strands)", 1.0, 1.9))
     max_speed: float = field(default=50.0, metadata=_p("m/s velocity clamp (0 = none)", 0.0, 1e5))
     frames: int = field(default=48, metadata=_p("default number of frames for `simulate`", 1, 10**7))
     packet_width: int = field(default=0, metadata=_p(
-        "Dr.Jit LLVM: strands per kernel packet (0: automatic — 64 from 4096 strands, else the "
-        "native SIMD width; wider overlaps more strands' dependency chains, compiles longer)",
+        "Dr.Jit LLVM: strands per kernel packet (0: automatic — 4 × the native SIMD width, 64 with "
+        "AVX-512, from 4096 strands, else the native width; wider overlaps more strands' dependency "
+        "chains and compiles longer)",
         choices=(0, 8, 16, 32, 64)))
 
 
