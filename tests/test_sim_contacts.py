@@ -238,3 +238,51 @@ def test08_automatic_packet_width():
     assert frame_packet_width(0, WIDE_STRANDS - 1) == native
     assert frame_packet_width(0, WIDE_STRANDS) == WIDE_PACKETS * native
     assert frame_packet_width(32, 10) == 32
+
+
+def cavity_case():
+    """Strands rooted inside a spherical cavity (radius 2 cm, a concave wall: a plane tangent to
+    it lies in the wall away from its point), each pointing 5–25° off the radius into the wall;
+    one contact round, one substep: the projections onto sphere ∩ contact plane land in the wall
+    (the case ``step.STEEP_MOVE`` checks). Returns (model, colliders, effects, solver config)."""
+    from physhead_mi.sim.colliders import SDFGrid
+
+    R, L, m, n = 0.02, 0.01, 32, 4
+    ax = np.arange(-0.03, 0.0301, 0.004)
+    X, Y, Z = np.meshgrid(ax, ax, ax, indexing="ij")
+    grid = SDFGrid(origin=np.full(3, ax[0]), spacing=0.004, values=R - np.sqrt(X ** 2 + Y ** 2 + Z ** 2))
+    rng = np.random.default_rng(3)
+    e = rng.normal(size=(m, 3))
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    t = rng.normal(size=(m, 3))
+    t -= (t * e).sum(1, keepdims=True) * e
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    tilt = np.radians(rng.uniform(5, 25, size=(m, 1)))
+    d = np.cos(tilt) * e + np.sin(tilt) * t
+    model = build_model(np.stack([0.6 * R * e + k * L * d for k in range(n)], axis=1))
+    effects = {"gravity": GravityConfig(), "stretch": StretchConfig(), "collision": CollisionConfig(rounds=1)}
+    return model, Colliders(grid=grid), effects, SolverConfig(substeps=1)
+
+
+def _one_frame(case, backend):
+    model, col, effects, cfg = case
+    solver = SolverStrandXPBD(model, effects, cfg, col, backend=backend)
+    st, spare = solver.state(), solver.state()
+    x = solver.step(st, spare, Control(), 1 / 24).positions()
+    return x, signed_distance(col, x[:, 1:].reshape(-1, 3))
+
+
+def test09_a_long_last_contact_move_is_checked_once_more(monkeypatch):
+    """Without the check (STEEP_MOVE 0) 44 particles end in the concave wall (measured down to
+    −1.8 mm); with it none (measured +0.005 mm at the least), lengths exact; Dr.Jit agrees."""
+    case = cavity_case()
+    monkeypatch.setattr(S, "STEEP_MOVE", 0.0)
+    _, d_off = _one_frame(case, "numpy")
+    assert (d_off < 0).sum() > 20 and d_off.min() < -1e-3
+    monkeypatch.undo()
+    x, d_on = _one_frame(case, "numpy")
+    assert d_on.min() > -1e-6
+    seg = np.linalg.norm(np.diff(x, axis=1), axis=2)
+    assert np.abs(seg / case[0].seg_length - 1).max() < 1e-9
+    xj, _ = _one_frame(case, "drjit")
+    assert np.abs(xj - x).max() < 1e-5

@@ -133,3 +133,30 @@ def test03_warp_full_frame_matches_numpy_within_float32_round_off(sphere_sdf):
     # the port with a 10 % lower friction coefficient: q99 1.4e-2 m
     assert np.quantile(diff, 0.99) < 1e-5 and diff.max() < 2e-4
     assert np.abs(xn - model.rest).max() > 0.02
+
+
+def test04_ports_check_a_long_last_contact_move_as_numpy():
+    """The cavity case of test_sim_contacts (the check of step.STEEP_MOVE changes 44 particles):
+    the Numba port to float64 rounding, the Warp port to float32 round-off."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_sim_contacts import cavity_case
+
+    model, col, effects, cfg = cavity_case()
+    ref = SolverStrandXPBD(model, effects, cfg, col, backend="numpy")
+    st, spare = ref.state(), ref.state()
+    xn = ref.step(st, spare, Control(), 1 / 24).positions()
+    nb = _numba_frame()(ref, col)
+    x, v = nb.state()
+    x, v = nb.step(x, v, Control(), 1 / 24)
+    assert np.abs(x - xn).max() < POS_TOL
+    try:
+        from physhead_mi.sim.peers.warp_step import WarpFrame
+    except ImportError:
+        return
+    wf = WarpFrame(ref, col, device="cpu")
+    x, v = wf.state()
+    x, v = wf.step(x, v, Control(), 1 / 24)
+    assert np.abs(wf.positions(x) - xn).max() < 1e-5

@@ -628,6 +628,10 @@ def _has_head_colliders(cfg) -> bool:
     return "collision" in cfg.terms and bool(cfg.spheres or cfg.capsules or cfg.grid is not None)
 
 
+#: follow-the-leader contacts: a contact round's move longer than this many SDF cells is checked
+#: once more after the rounds (:func:`_ftl_contacts`); 0 turns the check off
+STEEP_MOVE = 0.5
+
 #: margin (m) on the cells' lower bounds in :func:`_contact_mask`: the float32 rounding of a
 #: trilinear interpolation of values below 1 m stays orders of magnitude below it
 LOWER_BOUND_MARGIN = 1e-6
@@ -665,16 +669,33 @@ def _ftl_contacts(B, cfg, arr, q, parent, L, x_prev, Tp, Tc, body, reach=None):
     sphere = (parent, L) if cfg.contact_on_sphere and heads else None
     lin = {} if cfg.sdf_linear_rounds else None  # later rounds reuse the first SDF sample
     mask, cell = _contact_mask(B, cfg, arr, q) if heads else (None, None)
+    # the last round's move longer than STEEP_MOVE SDF cells: its contact plane was used far from
+    # its sample (a segment pointing into the surface), so the point is checked once more
+    steep = sphere is not None and cfg.grid is not None and STEEP_MOVE > 0.0
+    last = cfg.ftl_contact_rounds - 1
+
+    def recheck(q_):
+        # still inside the surface: the point straight out from the parent along the SDF normal
+        # there (outside wherever the parent is and the surface is flat over the segment)
+        cfg.trace_log.append("collision")
+        dist, g = _grid_sample(B, cfg, arr.grid, q_)
+        return (B.select(dist < 0.0, parent + g * (L * _norm_inv(B, g)[1]), q_),)
+
     hit = None
     for r in range(cfg.ftl_contact_rounds):
         if heads:
             def head_round(q_, hit_, r=r):
                 cfg.trace_log.append("collision")
+                q0 = q_
                 q_, h = _head_contacts(B, cfg, arr, q_, x_prev, Tp, r == 0, lin, sphere,
                                        cell if r == 0 else None)
                 # on the length sphere already, unless friction moved it (or push-out was asked)
                 if sphere is None or (r == 0 and cfg.friction > 0.0):
                     q_ = _rescale(B, parent, q_, L)
+                if steep and r == last:
+                    dq = q_ - q0
+                    far = B.dot(dq, dq) > (STEEP_MOVE * cfg.grid[1]) ** 2  # (no contact: no move)
+                    q_, = B.cond(far, (q_,), recheck)
                 return q_, h
 
             if mask is None:  # every lane, every round

@@ -223,9 +223,9 @@ def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations
     h = dt / substeps
     inv_h = 1.0 / h
     # sc: thickness, friction, stretch compliance, bend compliance, damping rate, drag, wind coupling,
-    #     turbulence, max speed, ftl damping, rounds, relaxation
+    #     turbulence, max speed, ftl damping, rounds, relaxation, squared steep move (m², 0: no check)
     s_comp, b_comp, rate, drag, kw, turb, vmax, ftl_d = sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8], sc[9]
-    rounds, omega = int(sc[10]), sc[11]
+    rounds, omega, steep2 = int(sc[10]), sc[11], sc[12]
     contacts = (flags & (COLLISION | BODY)) != 0
     ftl = (flags & FTL) != 0
     xpbd_s = s_comp != 0.0
@@ -332,9 +332,19 @@ def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations
                         # as step._ftl_contacts: the head colliders, back onto the sphere, then the
                         # body plane, back onto the sphere (a rescale of a point on it changes nothing)
                         if flags & COLLISION:
+                            b0, b1, b2 = xnew[0], xnew[1], xnew[2]
                             _contacts(xnew, x[i, j], Tp, Tc, r == 0, flags & ~BODY, sc, spheres, capsules, grid,
                                       gi, gf, body, sphere, Ph, L, q, nrm, state, tmp)
                             _rescale(P, xnew, L)
+                            m0, m1, m2 = xnew[0] - b0, xnew[1] - b1, xnew[2] - b2
+                            if r == rounds - 1 and steep2 > 0.0 and m0 * m0 + m1 * m1 + m2 * m2 > steep2:
+                                # step.STEEP_MOVE: a long last move checked once more
+                                h0, h1, h2 = _to_head(Tc, xnew[0], xnew[1], xnew[2])
+                                dist, gx, gy, gz = _grid_sample(grid, gi, gf, h0, h1, h2)
+                                if dist < 0.0:
+                                    f = L * _rsqrt(max(gx * gx + gy * gy + gz * gz, 1e-24))
+                                    xnew[0], xnew[1], xnew[2] = _to_world(Tc, Ph[0] + gx * f, Ph[1] + gy * f,
+                                                                          Ph[2] + gz * f)
                         if flags & BODY:
                             _contacts(xnew, x[i, j], Tp, Tc, r == 0, flags & ~COLLISION, sc, spheres, capsules,
                                       grid, gi, gf, body, sphere, Ph, L, q, nrm, state, tmp)
@@ -359,6 +369,15 @@ def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations
                 v[i, j, 0], v[i, j, 1], v[i, j, 2] = v0, v1, v2
             for j in range(n):
                 x[i, j, 0], x[i, j, 1], x[i, j, 2] = p[j, 0], p[j, 1], p[j, 2]
+
+
+def _steep2(cfg) -> float:
+    """Squared length (m²) of a last contact round's move that is checked once more
+    (``step.STEEP_MOVE`` SDF cells; 0: no check) — as ``step._ftl_contacts``."""
+    from .. import step
+
+    on = cfg.grid is not None and cfg.contact_on_sphere and step.STEEP_MOVE > 0.0 and "collision" in cfg.terms
+    return float((step.STEEP_MOVE * cfg.grid[1]) ** 2) if on else 0.0
 
 
 class NumbaFrame:
@@ -397,7 +416,7 @@ class NumbaFrame:
         self.colpin = np.ascontiguousarray(model.pinned.all(axis=0))   # whole column pinned
         self.sc = np.array([cfg.thickness, cfg.friction, cfg.stretch_compliance, cfg.bend_compliance,
                             cfg.damping_rate, cfg.drag, cfg.wind_coupling, cfg.turbulence, cfg.max_speed,
-                            cfg.ftl_damping, cfg.ftl_contact_rounds, cfg.relaxation], np.float64)
+                            cfg.ftl_damping, cfg.ftl_contact_rounds, cfg.relaxation, _steep2(cfg)], np.float64)
         self.gravity = np.array(cfg.gravity, np.float64)
         shape = list(cfg.shape_compliance) + [math.inf] * (n - len(cfg.shape_compliance))
         self.shape_comp = np.array(shape, np.float64)

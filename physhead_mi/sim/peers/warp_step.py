@@ -215,6 +215,7 @@ def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.
     s_comp, b_comp, rate, drag, kw, turb, vmax, ftl_d = sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8], sc[9]
     rounds = int(sc[10])
     omega = sc[11]
+    steep2 = sc[12]
     contacts = int(0)
     if (flags & (_COLLISION | _BODY)) != 0:
         contacts = 1
@@ -335,8 +336,15 @@ def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.
                         fp = 1
                     # as step._ftl_contacts: the head colliders, then the body plane, each back onto the sphere
                     if (flags & _COLLISION) != 0:
+                        y0 = y
                         y = _rescale(P, _contacts(y, x[i, j], rows, s, fp, flags & ~_BODY, sc, spheres, capsules,
                                                   grid, gi, gf, body, sph, Ph, L), L)
+                        mv = y - y0
+                        if r == nr - 1 and steep2 > 0.0 and wp.dot(mv, mv) > steep2:  # step.STEEP_MOVE
+                            g = _grid_sample(grid, gi, gf, _to_head(rows, s, y))
+                            if g[0] < 0.0:
+                                gv = wp.vec3(g[1], g[2], g[3])
+                                y = _to_world(rows, s, Ph + gv * (L * _rsqrt(wp.max(wp.dot(gv, gv), 1e-24))))
                     if (flags & _BODY) != 0:
                         y = _rescale(P, _contacts(y, x[i, j], rows, s, fp, flags & ~_COLLISION, sc, spheres,
                                                   capsules, grid, gi, gf, body, sph, Ph, L), L)
