@@ -662,8 +662,11 @@ def _ftl_contacts(B, cfg, arr, q, parent, L, x_prev, Tp, Tc, body, reach=None):
     (:func:`_contact_mask`), in a later one those that had a head contact in the round before (the
     others have not moved); the body over the lanes below its plane, inside one over the strands
     that can reach it at all (``reach``, :func:`_follow_the_leader`). Dr.Jit skips a conditional
-    for a packet of 16 strands none of which needs it; the results are those of every round on
-    every lane (to rounding).
+    for a packet of strands (16 at the native width) none of which needs it; the results are those
+    of every round on every lane (to rounding). A last round that moved the particle more than
+    ``STEEP_MOVE`` SDF cells — a plane used far from its sample, as when a segment points into the
+    surface — samples the SDF once more (a conditional too), and a particle still inside the
+    surface goes straight out from its parent along the SDF normal there.
     """
     heads = _has_head_colliders(cfg)
     sphere = (parent, L) if cfg.contact_on_sphere and heads else None
