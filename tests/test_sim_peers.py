@@ -138,10 +138,6 @@ def test03_warp_full_frame_matches_numpy_within_float32_round_off(sphere_sdf):
 def test04_ports_check_a_long_last_contact_move_as_numpy():
     """The cavity case of test_sim_contacts (the check of step.STEEP_MOVE changes 44 particles):
     the Numba port to float64 rounding, the Warp port to float32 round-off."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
     from test_sim_contacts import cavity_case
 
     model, col, effects, cfg = cavity_case()

@@ -150,8 +150,8 @@ class CollisionConfig:
     linear_rounds: bool = field(default=False, metadata=_p(
         "rounds after the first reuse its SDF sample, linearised (≈20 % faster frame, more penetration in concave spots)"))
     skip: bool = field(default=True, metadata=_p(
-        "skip the contact rounds of the follow-the-leader pass for packets of 16 strands none of which can touch "
-        "(SDF cell lower bounds; exact: the results do not change)"))
+        "skip the contact rounds of the follow-the-leader pass for packets of strands (16 at the native width) "
+        "none of which can touch (SDF cell lower bounds; exact: the results do not change)"))
     colliders: list = field(default_factory=list)
 
 

@@ -238,8 +238,9 @@ def frame_packet_width(requested: int, strands: int) -> int | None:
 
     The follow-the-leader pass is one chain of dependent work per strand (latency bound), so
     packets of 4 native widths (64 strands with AVX-512), whose 4 chains the CPU overlaps, run a
-    60k-strand frame ≈20 % faster (4 × 4: 39.8 → 32.4 ms); below ``WIDE_STRANDS`` strands the longer compile (≈2.5×) is
-    not worth it. Outside an LLVM variant, or without drjit-core's width entry points: None.
+    60k-strand frame ≈20 % faster (4 × 4: 39.8 → 32.4 ms); below ``WIDE_STRANDS`` strands the
+    longer compile (≈2.5×) is not worth it. Outside an LLVM variant, or without drjit-core's
+    width entry points: None.
     """
     import mitsuba as mi
 

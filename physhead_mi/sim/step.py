@@ -628,9 +628,17 @@ def _has_head_colliders(cfg) -> bool:
     return "collision" in cfg.terms and bool(cfg.spheres or cfg.capsules or cfg.grid is not None)
 
 
-#: follow-the-leader contacts: a contact round's move longer than this many SDF cells is checked
-#: once more after the rounds (:func:`_ftl_contacts`); 0 turns the check off
+#: follow-the-leader contacts: a last contact round's move longer than this many SDF cells is
+#: checked once more (:func:`_ftl_contacts`); 0 turns the check off
 STEEP_MOVE = 0.5
+
+
+def steep_move2(cfg) -> float:
+    """The squared move (m²) beyond which a last contact round is checked once more
+    (:data:`STEEP_MOVE` SDF cells), or 0.0 where there is no such check: it needs the SDF grid
+    and contacts projected onto the length sphere. Read at trace time (the ports read it too)."""
+    on = cfg.grid is not None and cfg.contact_on_sphere and _has_head_colliders(cfg) and STEEP_MOVE > 0.0
+    return float((STEEP_MOVE * cfg.grid[1]) ** 2) if on else 0.0
 
 #: margin (m) on the cells' lower bounds in :func:`_contact_mask`: the float32 rounding of a
 #: trilinear interpolation of values below 1 m stays orders of magnitude below it
@@ -674,7 +682,7 @@ def _ftl_contacts(B, cfg, arr, q, parent, L, x_prev, Tp, Tc, body, reach=None):
     mask, cell = _contact_mask(B, cfg, arr, q) if heads else (None, None)
     # the last round's move longer than STEEP_MOVE SDF cells: its contact plane was used far from
     # its sample (a segment pointing into the surface), so the point is checked once more
-    steep = sphere is not None and cfg.grid is not None and STEEP_MOVE > 0.0
+    steep2 = steep_move2(cfg)
     last = cfg.ftl_contact_rounds - 1
 
     def recheck(q_):
@@ -695,9 +703,9 @@ def _ftl_contacts(B, cfg, arr, q, parent, L, x_prev, Tp, Tc, body, reach=None):
                 # on the length sphere already, unless friction moved it (or push-out was asked)
                 if sphere is None or (r == 0 and cfg.friction > 0.0):
                     q_ = _rescale(B, parent, q_, L)
-                if steep and r == last:
+                if steep2 > 0.0 and r == last:
                     dq = q_ - q0
-                    far = B.dot(dq, dq) > (STEEP_MOVE * cfg.grid[1]) ** 2  # (no contact: no move)
+                    far = B.dot(dq, dq) > steep2  # (no contact: no move)
                     q_, = B.cond(far, (q_,), recheck)
                 return q_, h
 

@@ -37,7 +37,7 @@ try:
 except ImportError as e:  # pragma: no cover - the peer is optional
     raise ImportError("physhead_mi.sim.peers.numba_step needs numba (pip install 'physhead-mi[bench]')") from e
 
-from ..step import _SIN_POLY
+from ..step import _SIN_POLY, steep_move2
 
 __all__ = ["NumbaFrame"]
 
@@ -371,15 +371,6 @@ def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations
                 x[i, j, 0], x[i, j, 1], x[i, j, 2] = p[j, 0], p[j, 1], p[j, 2]
 
 
-def _steep2(cfg) -> float:
-    """Squared length (m²) of a last contact round's move that is checked once more
-    (``step.STEEP_MOVE`` SDF cells; 0: no check) — as ``step._ftl_contacts``."""
-    from .. import step
-
-    on = cfg.grid is not None and cfg.contact_on_sphere and step.STEEP_MOVE > 0.0 and "collision" in cfg.terms
-    return float((step.STEEP_MOVE * cfg.grid[1]) ** 2) if on else 0.0
-
-
 class NumbaFrame:
     """The frame of a :class:`~physhead_mi.sim.solver.SolverStrandXPBD` in Numba (float64).
 
@@ -416,7 +407,7 @@ class NumbaFrame:
         self.colpin = np.ascontiguousarray(model.pinned.all(axis=0))   # whole column pinned
         self.sc = np.array([cfg.thickness, cfg.friction, cfg.stretch_compliance, cfg.bend_compliance,
                             cfg.damping_rate, cfg.drag, cfg.wind_coupling, cfg.turbulence, cfg.max_speed,
-                            cfg.ftl_damping, cfg.ftl_contact_rounds, cfg.relaxation, _steep2(cfg)], np.float64)
+                            cfg.ftl_damping, cfg.ftl_contact_rounds, cfg.relaxation, steep_move2(cfg)], np.float64)
         self.gravity = np.array(cfg.gravity, np.float64)
         shape = list(cfg.shape_compliance) + [math.inf] * (n - len(cfg.shape_compliance))
         self.shape_comp = np.array(shape, np.float64)
