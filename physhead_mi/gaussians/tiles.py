@@ -283,16 +283,21 @@ def _bin(cam, sil, key, tw, th, max_pairs):
                      key[gl].astype(np.float32))
 
 
+def _expand(counts, dtype=np.int64):
+    """``(owner, rank)`` of the ``counts.sum()`` entries of runs of ``counts[i]`` entries each:
+    the run of every entry (as ``dtype``) and its index within the run."""
+    owner = np.repeat(np.arange(counts.size, dtype=dtype), counts)
+    rank = np.arange(owner.size, dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
+    return owner, rank
+
+
 def _bin_chunk(g, box, state, m_e, S_e, m, tw, th, nx, ny, max_pairs):
     """(start [nx·ny+1], Gaussians) of one key-sorted chunk ``g`` of Gaussians, or None."""
     tx0, tx1, ty0, ty1 = box
     # one entry per (Gaussian, tile row) of its box, then the row's tiles that the silhouette
     # ellipse reaches (exact per row: thin needles seen diagonally fill little of their box)
-    wy = ty1[g] - ty0[g] + 1
-    rows = int(wy.sum())
-    row_g = np.repeat(np.arange(g.size, dtype=np.int32), wy)
-    ty = ty0[g][row_g] + (np.arange(rows, dtype=np.int64) -
-                          np.repeat(np.cumsum(wy) - wy, wy))
+    row_g, row_rank = _expand(ty1[g] - ty0[g] + 1, np.int32)
+    ty = ty0[g][row_g] + row_rank
     gg = g[row_g]
     lo, hi = tx0[gg], tx1[gg]
     front = np.nonzero(state[gg] == 1)[0]
@@ -309,8 +314,8 @@ def _bin_chunk(g, box, state, m_e, S_e, m, tw, th, nx, ny, max_pairs):
     total = int(wx.sum())
     if total > max_pairs and nx * ny > 1:
         return None
-    rep_row = np.repeat(np.arange(rows, dtype=np.int64), wx)
-    tx = lo[rep_row] + (np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(wx) - wx, wx))
+    rep_row, col_rank = _expand(wx)
+    tx = lo[rep_row] + col_rank
     tile = ty[rep_row] * nx + tx
     order = _stable_order(tile)                            # ... so each tile stays in key order
     start = np.searchsorted(tile[order], np.arange(nx * ny + 1))
