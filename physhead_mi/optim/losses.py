@@ -47,7 +47,7 @@ SSIM_RADIUS = 5        # int(3.5 · σ + 0.5): 11 taps, as scipy/skimage truncat
 SSIM_C1 = 0.01 ** 2    # (K1 · data_range)², data_range 1
 SSIM_C2 = 0.03 ** 2    # (K2 · data_range)²
 
-__all__ = ["LossInputError", "l1", "l2", "ssim", "dssim", "ssim_map", "masked_mean",
+__all__ = ["LossInputError", "l1", "l2", "ssim", "dssim", "ssim_map", "masked_mean", "linear_to_srgb",
            "gaussian_window", "SSIM_SIGMA", "SSIM_RADIUS", "SSIM_C1", "SSIM_C2"]
 
 
@@ -191,3 +191,12 @@ def dssim(x, y, w=None):
     _, _, c, wp = _inputs(x, y, w)
     m = ssim_map(x, y)
     return _result(x, masked_mean(1 - m, wp, c))
+
+
+def linear_to_srgb(x):
+    """The sRGB transfer function (IEC 61966-2-1) of a tensor, differentiable; values below 0
+    are clamped to 0 first (renders may undershoot)."""
+    a = dr.maximum(x.array, 0)
+    lo = a * 12.92
+    hi = 1.055 * dr.power(dr.maximum(a, 0.0031308), 1 / 2.4) - 0.055
+    return type(x)(dr.select(a <= 0.0031308, lo, hi), x.shape)

@@ -1,0 +1,89 @@
+"""The views a fit compares against: capture frames at the fitting resolution, as Dr.Jit tensors.
+
+:func:`load_views` reads the frames of a split (optionally only some cameras / timesteps), scales
+each camera to ``res`` pixels wide (height in proportion, rounded; the intrinsics scaled with
+:meth:`~physhead_mi.data.cameras.Camera.scaled`) and area-averages the image and the mask to that
+size (``cv2.INTER_AREA``: each fitting pixel is the mean of the capture pixels it covers, the
+same footprint as the renderer's box filter). Images are linear RGB, masks coverage in [0, 1].
+All views are held in memory: fine at fitting resolutions (256² × 3 × 4 B = 0.8 MB a view).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import PhysheadError
+from ..data.cameras import Camera
+from ..data.dataset import Capture, FrameRecord
+
+
+class FitDataError(PhysheadError, ValueError):
+    """A capture that cannot give the views a fit asks for."""
+
+
+@dataclass
+class View:
+    """One capture frame at the fitting resolution."""
+    frame: FrameRecord       # the capture record (paths, indices)
+    camera: Camera           # scaled to the fitting resolution
+    image: object            # mi.TensorXf [H, W, 3], linear RGB
+    mask: object | None      # mi.TensorXf [H, W] in [0, 1], or None (every pixel weighs 1)
+    image_np: np.ndarray     # the same, NumPy (metrics)
+    mask_np: np.ndarray | None
+
+    @property
+    def name(self) -> str:
+        return f"{self.frame.split}/{self.frame.timestep_index:05d}_{self.frame.camera_index:02d}"
+
+
+def fit_size(cam: Camera, res: int) -> tuple[int, int]:
+    """``(width, height)`` of ``cam`` fitted at ``res`` px wide (0: unchanged)."""
+    if res <= 0 or res == cam.width:
+        return cam.width, cam.height
+    if res > cam.width:
+        raise FitDataError(f"res={res} is larger than the capture's {cam.width} px: fitting "
+                           f"upsampled images adds nothing; use res <= {cam.width} (0: native)")
+    return res, max(1, int(round(cam.height * res / cam.width)))
+
+
+def _resize(a: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    if (a.shape[1], a.shape[0]) == size:
+        return a
+    import cv2
+
+    return cv2.resize(a, size, interpolation=cv2.INTER_AREA)
+
+
+def load_view(frame: FrameRecord, res: int, mask_key: str) -> View:
+    """The :class:`View` of ``frame`` at ``res`` px wide with mask ``mask_key`` (or ``"none"``)."""
+    import mitsuba as mi
+
+    size = fit_size(frame.camera, res)
+    image = _resize(frame.load_image(linear=True), size).astype(np.float32)
+    mask = None
+    if mask_key != "none":
+        if getattr(frame, mask_key) is None:
+            raise FitDataError(f"{frame.split} frame {frame.index} (timestep "
+                               f"{frame.timestep_index}, camera {frame.camera_index}) has no "
+                               f"{mask_key!r}; the loss needs it (<loss> mask='none' fits every pixel)")
+        mask = np.clip(_resize(frame.load_mask(mask_key), size), 0, 1).astype(np.float32)
+    return View(frame=frame, camera=frame.camera.scaled(*size), image=mi.TensorXf(image),
+                mask=None if mask is None else mi.TensorXf(mask), image_np=image, mask_np=mask)
+
+
+def select_frames(capture: Capture, split: str, cameras: list[int], timesteps: list[int]) -> list[FrameRecord]:
+    """Frames of ``split`` whose camera / timestep is listed (empty list: all)."""
+    if split not in capture.splits:
+        return []
+    out = [f for f in capture.frames(split)
+           if (not cameras or f.camera_index in cameras)
+           and (not timesteps or f.timestep_index in timesteps)]
+    return out
+
+
+def load_views(capture: Capture, split: str, res: int, mask_key: str,
+               cameras: list[int] = (), timesteps: list[int] = ()) -> list[View]:
+    return [load_view(f, res, mask_key) for f in select_frames(capture, split, list(cameras),
+                                                               list(timesteps))]
