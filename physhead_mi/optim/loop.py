@@ -290,6 +290,10 @@ def fit(cfg: FitConfig, out_dir, *, resume: bool = False, progress: bool = True,
     ck = checkpoint.latest(out_dir) if resume else None
     if ck is not None:
         start = restore_checkpoint(stage, opt, cfg, ck)
+        if start > cfg.iterations:
+            raise checkpoint.CheckpointError(
+                f"{ck}: the fit is at step {start}, past iterations={cfg.iterations}; resume "
+                f"with -D iterations={start} or more")
     log = MetricsLog(out_dir / "metrics.jsonl", keep_until=start)
     write_json_atomic(out_dir / "config.json", cfg.to_json())
     losses_run: list[float] = []
