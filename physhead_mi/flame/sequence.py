@@ -32,7 +32,7 @@ MOTIONS = ("still", "shake", "nod", "turn")
 EXPRESSIONS = ("none", "talk", "smile")
 
 
-class FlameSequenceError(PhysheadError):
+class FlameSequenceError(PhysheadError, ValueError):
     """A FLAME sequence that cannot drive the model: bad file, key, shape or value."""
 
 
@@ -196,3 +196,28 @@ def procedural_sequence(cfg: ProceduralMotion, frames: int, fps: float, n_expr: 
     per_frame = {"rotation": rot, "neck_pose": neck, "jaw_pose": jaw, "eyes_pose": np.zeros((frames, 6)),
                  "translation": np.zeros((frames, 3)), "expr": expr}
     return FlameSequence(per_frame, np.zeros(n_shape), fps, f"procedural {cfg.motion}/{cfg.expression}")
+
+
+def interpolated_motion(transforms: list, dt: float):
+    """``time (s) -> (R [3, 3], t [3])`` through per-frame rigid transforms ``k·dt`` apart
+    (slerp of the rotations, linear translations; held constant outside the frames)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    if len(transforms) == 1:
+        return lambda time: transforms[0]
+    times = np.arange(len(transforms)) * dt
+    slerp = Slerp(times, Rotation.from_matrix(np.stack([R for R, _ in transforms])))
+    ts = np.stack([t for _, t in transforms])
+
+    def motion(time: float):
+        u = float(np.clip(time, times[0], times[-1]))
+        t = np.array([np.interp(u, times, ts[:, k]) for k in range(3)])
+        return slerp([u]).as_matrix()[0], t
+    return motion
+
+
+def skull_transforms(sequence: FlameSequence, model) -> list:
+    """The skull's rigid transform ``(R, t)`` of every frame (what the hair roots follow)."""
+    from .lbs_reference import head_transform
+
+    return [head_transform(model, sequence.params(k)) for k in range(sequence.frames)]

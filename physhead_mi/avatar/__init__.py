@@ -1,0 +1,1 @@
+"""The avatar: its folder (the contract between fitting and animation) and its animation."""

@@ -1,0 +1,156 @@
+"""Animation: an avatar driven by a FLAME sequence and scene-declared physics (physhead_mi.avatar)."""
+
+import numpy as np
+import pytest
+
+from physhead_mi.avatar.folder import AvatarError, HairLayer, load_avatar, update_avatar_json, write_hair_layer
+from physhead_mi.flame.sequence import ProceduralMotion, procedural_sequence
+from physhead_mi.io.output import OutputDir
+
+N_SHAPE, N_EXPR = 10, 10
+
+
+def make_avatar(folder, strands=24, points=6, seed=0):
+    """A tiny avatar folder: one Gaussian per triangle, a procedural groom with random colours."""
+    from physhead_mi.flame.model import load_flame
+    from physhead_mi.hair.groom import GroomConfig, generate_groom
+    from physhead_mi.optim.head import HeadLayer
+
+    model = load_flame(None, n_shape=N_SHAPE, n_expr=N_EXPR)
+    head = HeadLayer(model, sh_degree=0, opacity=0.6, color=(0.6, 0.4, 0.3))
+    with OutputDir(folder / "head") as o:
+        head.save(o.dir / "binding.npz")
+    rest = generate_groom(model, GroomConfig(count=strands, points=points, length=0.12), seed)
+    rng = np.random.default_rng(seed)
+    sh = rng.normal(scale=0.5, size=(strands * (points - 1), 1, 3))
+    with OutputDir(folder / "hair") as o:
+        write_hair_layer(o.dir, HairLayer(np.asarray(rest, np.float64), sh))
+    for layer in ("head", "hair"):
+        update_avatar_json(folder, flame_model="bundled", n_shape=N_SHAPE, n_expr=N_EXPR, layer=layer, entry={})
+    return folder
+
+
+@pytest.fixture(scope="module")
+def avatar_dir(tmp_path_factory):
+    return make_avatar(tmp_path_factory.mktemp("avatar"))
+
+
+def test01_avatar_folder_round_trip_and_missing_layer(tmp_path, avatar_dir):
+    av = load_avatar(avatar_dir).require("head", "hair")
+    assert av.hair.strands.shape == (24, 6, 3) and av.hair.sh.shape == (120, 1, 3)
+    assert av.head.count == len(av.model.f)
+    partial = tmp_path / "partial"
+    with OutputDir(partial / "head") as o:
+        av.head.save(o.dir / "binding.npz")
+    update_avatar_json(partial, flame_model="bundled", n_shape=N_SHAPE, n_expr=N_EXPR, layer="head", entry={})
+    with pytest.raises(AvatarError, match=r"no hair layer .*fit scenes/fit/hair.xml"):
+        load_avatar(partial).require("head", "hair")
+    with pytest.raises(AvatarError, match="not an avatar folder"):
+        load_avatar(tmp_path / "nothing")
+    with pytest.raises(AvatarError, match="fitted with FLAME"):
+        update_avatar_json(partial, flame_model="bundled", n_shape=300, n_expr=N_EXPR, layer="hair", entry={})
+
+
+def _sequence(motion="shake", frames=3, fps=12.0, **kw):
+    return procedural_sequence(ProceduralMotion(motion, **kw), frames, fps, n_expr=N_EXPR, n_shape=N_SHAPE)
+
+
+def _camera(res=32):
+    from physhead_mi.avatar.animate import animation_cameras
+    from physhead_mi.avatar.scene_file import CameraSpec
+
+    return animation_cameras(CameraSpec(type="orbit", radius=0.9), 1, res)[0]
+
+
+def test02_rigid_frame_equals_numpy_references(variant_llvm_ad_rgb, avatar_dir):
+    """Head Gaussians = bound_gaussians_numpy on the NumPy LBS; hair Gaussians = the NumPy strand
+    Gaussians of the strands moved by the skull transform (float32 tolerance)."""
+    import drjit as dr
+
+    from physhead_mi.avatar.animate import AvatarAnimator
+    from physhead_mi.flame.lbs_reference import flame_vertices_numpy, head_transform
+    from physhead_mi.gaussians.core import to_ellipsoid_data
+    from physhead_mi.gaussians.strands import strand_geometry_numpy
+
+    av = load_avatar(avatar_dir)
+    seq = _sequence("turn", frames=4, amplitude_deg=30, period=0.5, expression="talk", jaw=0.2)
+    anim = AvatarAnimator(av, seq, None)
+    res = anim.frame(2, _camera())
+    p = seq.params(2)
+    head_ref = to_ellipsoid_data(av.head.gaussians_numpy(flame_vertices_numpy(av.model, p)))
+    got = np.array(dr.detach(anim.params["head.data"]).numpy()).reshape(-1, 10)
+    ref = np.asarray(head_ref).reshape(-1, 10)
+    np.testing.assert_allclose(got[:, :6], ref[:, :6], atol=2e-6)
+    np.testing.assert_allclose(np.abs(np.sum(got[:, 6:] * ref[:, 6:], axis=1)), 1.0, atol=1e-5)
+    R, t = head_transform(av.model, p)
+    assert np.degrees(np.arccos((np.trace(R) - 1) / 2)) > 10  # the frame is really turned
+    means, scales, quats = strand_geometry_numpy(av.hair.strands @ R.T + t, frame=av.hair.frame,
+                                                 long_axis_factor=av.hair.long_axis_factor,
+                                                 thickness=av.hair.thickness)
+    hair = np.array(dr.detach(anim.params["hair.data"]).numpy()).reshape(-1, 10)
+    np.testing.assert_allclose(hair[:, :3], means, atol=2e-6)
+    np.testing.assert_allclose(hair[:, 3:6], scales, rtol=1e-4, atol=1e-9)
+    assert res.image.shape == (32, 32, 3) and np.isfinite(res.image).all() and res.image.max() > 0.05
+    assert set(res.ms) >= {"lbs", "bind", "propagate", "rebuild", "render"}
+
+
+def test03_head_gaussians_follow_jaw_opening(variant_llvm_ad_rgb, avatar_dir):
+    import drjit as dr
+
+    from physhead_mi.avatar.animate import AvatarAnimator
+
+    av = load_avatar(avatar_dir)
+    seq = _sequence("still", frames=4, fps=16.0, expression="talk", jaw=0.3)   # jaw open at t = 1/8 s
+    anim = AvatarAnimator(av, seq, None)
+    means = []
+    for k in (0, 2):
+        anim.frame(k, _camera(16))
+        means.append(np.array(dr.detach(anim.params["head.data"]).numpy()).reshape(-1, 10)[:, :3])
+    moved = np.linalg.norm(means[1] - means[0], axis=1)
+    jaw_faces = av.model.weights[av.model.f].mean(axis=1)[:, 2] > 0.5
+    assert jaw_faces.sum() > 50
+    assert np.median(moved[jaw_faces]) > 5e-3          # the jaw region opens by millimetres
+    assert np.median(moved[~jaw_faces]) < 0.2 * np.median(moved[jaw_faces])
+
+
+SIM_XML = """<scene version="3.0.0">
+  <default name="avatar" value="{avatar}"/>
+  <animation>
+    <string name="avatar" value="$avatar"/>
+    <integer name="frames" value="4"/>
+    <motion type="procedural"><string name="motion" value="still"/></motion>
+  </animation>
+  <simulation type="xpbd">
+    <float name="fps" value="24"/>
+    <guides type="fps"><integer name="count" value="8"/><integer name="k" value="4"/></guides>
+    {effects}
+  </simulation>
+</scene>"""
+
+
+def test04_still_head_without_forces_stays_at_rest(variant_llvm_ad_rgb, avatar_dir):
+    """No gravity, no wind, still head: 100 frames later every strand point is within 0.1 mm (the
+    hair's thickness) of where it started. (float32 round-off moves the particles: measured 37 µm
+    after 100 frames with damping, bounded at ≈ 90 µm by 400; without damping it grows, 0.8 mm at
+    400 frames — a simulator finding, not this test's.)"""
+    from physhead_mi.avatar.animate import AvatarAnimator
+    from physhead_mi.avatar.scene_file import parse_animation_string
+
+    scene = parse_animation_string(SIM_XML.format(avatar=avatar_dir, effects=
+                                   '<effect type="stretch"/><effect type="bending"/><effect type="damping"/>'))
+    assert scene.simulation is not None and "wind" not in scene.simulation.effects
+    av = load_avatar(avatar_dir)
+    anim = AvatarAnimator(av, _sequence("still", frames=101, fps=24.0), scene.simulation)
+    rest = av.hair.strands @ anim.transforms[0][0].T + anim.transforms[0][1]
+    for k in range(1, 101):
+        anim.state, anim.spare = anim.sim.solver.step(anim.state, anim.spare, anim.sim.control(k - 1), anim.dt), anim.state
+    dense = anim.strands_numpy(anim._dense(*anim.transforms[100]))
+    drift = np.abs(dense - rest).max()
+    assert drift < 1e-4
+    # with gravity the same strands sag: the test above has a signal to miss
+    grav = parse_animation_string(SIM_XML.format(avatar=avatar_dir, effects=
+                                  '<effect type="gravity"/><effect type="stretch"/><effect type="damping"/>'))
+    anim2 = AvatarAnimator(av, _sequence("still", frames=10, fps=24.0), grav.simulation)
+    for k in range(1, 10):
+        anim2.state, anim2.spare = anim2.sim.solver.step(anim2.state, anim2.spare, anim2.sim.control(k - 1), anim2.dt), anim2.state
+    assert np.abs(anim2.strands_numpy(anim2._dense(*anim2.transforms[9])) - rest).max() > 1e-3
