@@ -16,6 +16,7 @@ SUBCOMMANDS = {
     "render": "physhead_mi.commands.render",
     "simulate": "physhead_mi.sim.command",
     "capture": "physhead_mi.data.command",
+    "animate": "physhead_mi.commands.animate",
 }
 
 
@@ -64,8 +65,10 @@ def main(argv: list[str] | None = None) -> int:
         from .scene import SceneError
         from .variant import VariantError
         from .props import PluginParameterError
+        from .errors import PhysheadError
 
-        if isinstance(e, (SceneError, VariantError, PluginParameterError, FileNotFoundError)):
+        if isinstance(e, (SceneError, VariantError, PluginParameterError, FileNotFoundError,
+                          PhysheadError)):
             print(f"physhead-mi {args.command}: {e}", file=sys.stderr)
             return 2
         raise

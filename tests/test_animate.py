@@ -154,3 +154,79 @@ def test04_still_head_without_forces_stays_at_rest(variant_llvm_ad_rgb, avatar_d
     for k in range(1, 10):
         anim2.state, anim2.spare = anim2.sim.solver.step(anim2.state, anim2.spare, anim2.sim.control(k - 1), anim2.dt), anim2.state
     assert np.abs(anim2.strands_numpy(anim2._dense(*anim2.transforms[9])) - rest).max() > 1e-3
+
+
+CLI_XML = """<scene version="3.0.0">
+  <default name="avatar" value="none"/>
+  <default name="index" value="0"/>
+  <animation>
+    <string name="avatar" value="$avatar"/>
+    <integer name="frames" value="3"/>
+    <float name="fps" value="12"/>
+    <integer name="res" value="24"/>
+    <boolean name="usd" value="{usd}"/>
+    <boolean name="rigid_baseline" value="true"/>
+    <motion type="procedural"><string name="motion" value="shake"/></motion>
+    {camera}
+  </animation>
+  <simulation type="xpbd">
+    <guides type="fps"><integer name="count" value="8"/><integer name="k" value="4"/></guides>
+    <effect type="gravity"/><effect type="stretch"/><effect type="damping"/>
+  </simulation>
+</scene>"""
+
+
+def test05_command_writes_video_timing_and_usd(variant_llvm_ad_rgb, tmp_path, avatar_dir):
+    from physhead_mi.cli import main
+    from physhead_mi.io.output import read_manifest
+    from physhead_mi.io.video import read_video_frames
+    import json
+
+    pytest.importorskip("imageio_ffmpeg")
+    pytest.importorskip("pxr")
+    scene = tmp_path / "anim.xml"
+    scene.write_text(CLI_XML.format(usd="true", camera='<camera type="orbit"/>'))
+    out = tmp_path / "anim"
+    assert main(["animate", str(scene), "-D", f"avatar={avatar_dir}", "--out", str(out), "--quiet"]) == 0
+    files = read_manifest(out)["files"]
+    assert {"frames/0000.png", "frames/0002.png", "video.mp4", "timing.json", "stats.json"} <= set(files)
+    frames, (w, h) = read_video_frames(out / "video.mp4")
+    assert len(frames) == 3 and (w, h) == (48, 24)          # physics | rigid baseline side by side
+    timing = json.loads((out / "timing.json").read_text())
+    assert len(timing["frames"]) == 3 and {"lbs", "simulate", "render", "write"} <= set(timing["median_ms"])
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["effects"] == ["gravity", "stretch", "damping"] and len(stats["frames"]) == 3
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(out / "hair.usda"))  # keep the stage alive while its prims are read
+    curves = UsdGeom.BasisCurves(stage.GetPrimAtPath("/Hair/strands"))
+    assert curves.GetPointsAttr().GetTimeSamples() == [0.0, 1.0, 2.0]
+    assert len(curves.GetCurveVertexCountsAttr().Get()) == 24
+    # a second run into the same folder is refused, not mixed
+    assert main(["animate", str(scene), "-D", f"avatar={avatar_dir}", "--out", str(out), "--quiet"]) == 2
+
+
+def test06_bad_inputs_give_clear_errors(variant_llvm_ad_rgb, tmp_path, avatar_dir, capsys):
+    from physhead_mi.cli import main
+
+    scene = tmp_path / "anim.xml"
+    scene.write_text(CLI_XML.format(usd="false", camera='<camera type="orbit"/>'))
+    hairless = tmp_path / "hairless"
+    (hairless / "head").mkdir(parents=True)
+    import shutil
+
+    shutil.copytree(avatar_dir / "head", hairless / "head", dirs_exist_ok=True)
+    shutil.copy(avatar_dir / "avatar.json", hairless / "avatar.json")
+    assert main(["animate", str(scene), "-D", f"avatar={hairless}", "--out", str(tmp_path / "a")]) == 2
+    assert "no hair layer" in capsys.readouterr().err
+    seq = tmp_path / "seq.npz"
+    np.savez(seq, rotation=np.zeros((3, 3)), expr=np.zeros((3, 50)))
+    scene.write_text(CLI_XML.format(usd="false", camera='<camera type="orbit"/>').replace(
+        '<motion type="procedural"><string name="motion" value="shake"/></motion>',
+        f'<motion type="sequence"><string name="filename" value="{seq}"/></motion>'))
+    assert main(["animate", str(scene), "-D", f"avatar={avatar_dir}", "--out", str(tmp_path / "b")]) == 2
+    assert "key 'expr' has 50 components but the FLAME model has 10" in capsys.readouterr().err
+    scene.write_text(CLI_XML.format(usd="false", camera='<camera type="spin"/>'))
+    assert main(["animate", str(scene), "-D", f"avatar={avatar_dir}", "--out", str(tmp_path / "c")]) == 2
+    assert "'orbit', 'lookat', 'capture'" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
