@@ -230,3 +230,16 @@ def test06_bad_inputs_give_clear_errors(variant_llvm_ad_rgb, tmp_path, avatar_di
     assert main(["animate", str(scene), "-D", f"avatar={avatar_dir}", "--out", str(tmp_path / "c")]) == 2
     assert "'orbit', 'lookat', 'capture'" in capsys.readouterr().err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("name", ["shake", "nod", "wind", "talk"])
+def test07_shipped_scenes_parse(name, avatar_dir):
+    from pathlib import Path
+
+    from physhead_mi.avatar.scene_file import load_animation_scene
+
+    path = Path(__file__).resolve().parents[1] / "scenes" / "animate" / f"{name}.xml"
+    scene = load_animation_scene(path, avatar=str(avatar_dir), frames=5)
+    assert scene.frames == 5 and scene.simulation is not None
+    assert ("wind" in scene.simulation.effects) == (name == "wind")  # only the wind scene has wind
+    assert scene.motion.motion == {"shake": "shake", "nod": "nod", "wind": "still", "talk": "turn"}[name]

@@ -1,5 +1,5 @@
 <!-- A nod (±15°, 0.8 s).
-     Run: physhead-mi animate scenes/animate/nod.xml -D avatar=AVATAR --out OUT  (add --preview for a quick look) -->
+     Run: physhead-mi animate scenes/animate/nod.xml -D avatar=AVATAR (options: out folder, preview for a quick look) -->
 <scene version="3.0.0">
     <default name="avatar" value="out/avatar"/>
     <default name="frames" value="48"/>

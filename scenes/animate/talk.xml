@@ -1,5 +1,5 @@
 <!-- Talking (the jaw and an expression) during a head turn to 40° and back.
-     Run: physhead-mi animate scenes/animate/talk.xml -D avatar=AVATAR --out OUT  (add --preview for a quick look) -->
+     Run: physhead-mi animate scenes/animate/talk.xml -D avatar=AVATAR (options: out folder, preview for a quick look) -->
 <scene version="3.0.0">
     <default name="avatar" value="out/avatar"/>
     <default name="frames" value="48"/>
