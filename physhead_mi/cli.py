@@ -14,7 +14,7 @@ import sys
 SUBCOMMANDS = {
     "doctor": "physhead_mi.commands.doctor",
     "render": "physhead_mi.commands.render",
-    "simulate": "physhead_mi.sim.command",
+    "simulate": "physhead_mi.commands.simulate",
     "capture": "physhead_mi.data.command",
 }
 

@@ -36,6 +36,7 @@ def _setup(strands: int, res: int, tmp: Path):
     from physhead_mi.data.cameras import RigConfig, sphere_cap_rig
     from physhead_mi.data.scene_file import load_capture_scene
     from physhead_mi.hair.groom import GroomConfig, generate_groom
+    from physhead_mi.sim.colliders import groom_sdf
 
     repo = Path(__file__).resolve().parents[1]
     cfg = load_capture_scene(repo / "scenes" / "synthetic" / "default.xml")
@@ -43,7 +44,7 @@ def _setup(strands: int, res: int, tmp: Path):
     skin = dataclasses.replace(cfg.skin, resolution=cfg.head.texture_resolution)
     tex = S.paint_skin_albedo(head.tex_uv, head.f_uv, head.faces, head.texture_regions(), skin)
     env = S.sky_envmap(cfg.envmap)
-    rest = generate_groom(head.model, GroomConfig(count=strands, length=0.14, backwards=1.2), 0)
+    rest = generate_groom(head.model, GroomConfig(count=strands, length=0.14, backwards=1.2), 0, sdf=groom_sdf(head.model))
     scenes, _ = S.build_scenes(cfg, head, head.v_rest, rest, tex, env, tmp)
     rig = dataclasses.replace(cfg.rig, n_views=1, width=res, height=res)
     cam = sphere_cap_rig(rig)[0]

@@ -29,12 +29,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # sim_peers (the Numba and Warp ports)
 
 FULL = ("gravity", "stretch", "bending", "shape", "damping", "drag", "wind", "collision", "body")
 
 
 def _effects(names, skip=True):
-    from physhead_mi.sim import scene as S
+    from physhead_mi.sim import effects as S
 
     cls = {"gravity": S.GravityConfig, "stretch": S.StretchConfig, "bending": S.BendingConfig,
            "shape": S.ShapeConfig, "damping": S.DampingConfig, "drag": S.DragConfig, "wind": S.WindConfig,
@@ -56,28 +57,30 @@ def _ordered(strands):
 def _setup(count, quick):
     """Bundled head, its SDF collider and a procedural groom of ``count`` strands × 16."""
     from physhead_mi.hair.groom import GroomConfig, generate_groom
-    from physhead_mi.sim.colliders import build_colliders
+    from physhead_mi.sim.colliders import build_colliders, groom_sdf
     from physhead_mi.sim.head import load_head
-    from physhead_mi.sim.scene import ColliderSpec, HeadConfig
+    from physhead_mi.sim.effects import ColliderSpec
+    from physhead_mi.sim.scene_file import HeadConfig
 
     head = load_head(HeadConfig())
     col = build_colliders([ColliderSpec(type="sdf", resolution=64)], head)
-    dense = generate_groom(head, GroomConfig(count=count, points=16, length=0.15), seed=0)
+    dense = generate_groom(head, GroomConfig(count=count, points=16, length=0.15), seed=0, sdf=groom_sdf(head))
     return head, col, dense
 
 
 def _motion():
     from physhead_mi.sim.head import head_motion
     from physhead_mi.sim.model import Control
-    from physhead_mi.sim.run import wind_velocity
-    from physhead_mi.sim.scene import MotionConfig, WindConfig
+
+    from physhead_mi.sim.effects import WindConfig
+    from physhead_mi.sim.scene_file import MotionConfig
 
     motion = head_motion(MotionConfig(type="shake", amplitude=30, frequency=1.0))
     wind = WindConfig()
 
     def control(f, dt=1 / 24):
         (R0, t0), (R1, t1) = motion(f * dt), motion((f + 1) * dt)
-        return Control(R0, t0, R1, t1, wind_velocity(wind, f * dt), wind_velocity(wind, (f + 1) * dt), f * dt)
+        return Control(R0, t0, R1, t1, wind.mean_velocity(f * dt), wind.mean_velocity((f + 1) * dt), f * dt)
 
     return control
 
@@ -90,7 +93,7 @@ def time_solver(model, names, col, frames, backend="drjit", substeps=4, iteratio
     read after each frame's timer);
     ``skip``: the collision effect's conditional contact rounds; ``relaxation``: the sweeps'
     over-relaxation (None: the default); ``width``: the packet width (0: automatic)."""
-    from physhead_mi.sim.scene import SolverConfig
+    from physhead_mi.sim.solver import SolverConfig
     from physhead_mi.sim.solver import SolverStrandXPBD
 
     cfg = SolverConfig(substeps=substeps, iterations=iterations, packet_width=width)
@@ -120,12 +123,12 @@ def time_solver(model, names, col, frames, backend="drjit", substeps=4, iteratio
 
 def time_numba(model, names, col, frames, substeps=4, iterations=3):
     """(first ms = JIT compile or cache load + frame, warm median ms, positions) of the Numba
-    float64 port (``physhead_mi.sim.peers.numba_step``), or None without numba."""
+    float64 port (``scripts/sim_peers/numba_step.py``), or None without numba."""
     try:
-        from physhead_mi.sim.peers.numba_step import NumbaFrame
+        from sim_peers.numba_step import NumbaFrame
     except ImportError:
         return None
-    from physhead_mi.sim.scene import SolverConfig
+    from physhead_mi.sim.solver import SolverConfig
     from physhead_mi.sim.solver import SolverStrandXPBD
 
     ref = SolverStrandXPBD(model, _effects(names), SolverConfig(substeps=substeps, iterations=iterations),
@@ -151,10 +154,10 @@ def time_warp(model, names, col, frames, substeps=4, iterations=3):
     """(first ms = kernel compile or cache load + frame, warm median ms) of the Warp float32
     port on Warp's CPU device, or None without warp (or numba, whose config reader it uses)."""
     try:
-        from physhead_mi.sim.peers.warp_step import WarpFrame
+        from sim_peers.warp_step import WarpFrame
     except ImportError:
         return None
-    from physhead_mi.sim.scene import SolverConfig
+    from physhead_mi.sim.solver import SolverConfig
     from physhead_mi.sim.solver import SolverStrandXPBD
 
     ref = SolverStrandXPBD(model, _effects(names), SolverConfig(substeps=substeps, iterations=iterations),
@@ -175,14 +178,14 @@ def _release():
 
 
 def section_sizes(args, out):
-    from physhead_mi.sim.guides import select_guides
+    from physhead_mi.hair.guides import select_guides
     from physhead_mi.sim.model import build_model
 
     sizes = [100, 300, 1000] if args.quick else [100, 300, 1000, 10000, 60000]
     head, col, dense = _setup(3000 if args.quick else 60000, args.quick)
     if not args.quick:  # start Warp before the table: its start-up prints (no CUDA driver) stay out of it
         try:
-            from physhead_mi.sim.peers import warp_step
+            from sim_peers import warp_step
 
             warp_step.wp.init()
         except ImportError:
@@ -260,7 +263,7 @@ def section_sizes(args, out):
 
 
 def section_effects(args, col, dense, out):
-    from physhead_mi.sim.guides import select_guides
+    from physhead_mi.hair.guides import select_guides
     from physhead_mi.sim.model import build_model
 
     print("\n## 2. cost per effect (warm ms per frame; stretch alone, then + one effect; full set; full − one)")
@@ -338,7 +341,7 @@ def time_pipeline(col, dense, idx, guides, prop, frames=24):
 
     from physhead_mi.gaussians.strands import strand_ellipsoid_data
     from physhead_mi.sim.model import build_model
-    from physhead_mi.sim.scene import SolverConfig
+    from physhead_mi.sim.solver import SolverConfig
     from physhead_mi.sim.solver import SolverStrandXPBD
 
     solver = SolverStrandXPBD(build_model(guides), _effects(FULL), SolverConfig(), col,
@@ -361,7 +364,7 @@ def time_pipeline(col, dense, idx, guides, prop, frames=24):
 
 
 def section_accuracy(args, col, dense, out):
-    from physhead_mi.sim.guides import select_guides
+    from physhead_mi.hair.guides import select_guides
     from physhead_mi.sim.model import build_model
 
     frames = 12 if args.quick else 24
@@ -419,7 +422,7 @@ import numpy as np
 sys.path.insert(0, {root!r})
 import physhead_mi; physhead_mi.set_variant({variant!r})
 from physhead_mi.sim.run import Simulation
-from physhead_mi.sim.scene import load_sim_scene
+from physhead_mi.sim.scene_file import load_sim_scene
 sim = Simulation(load_sim_scene({scene!r}, strands={strands}), backend="drjit")
 st, spare = sim.solver.state(sim._posed_rest(0)), sim.solver.state(sim._posed_rest(0))
 ts = []
@@ -495,6 +498,29 @@ def report_targets(out):
         print(f"- fastest of the peers at every size (vs {', '.join(peers)}): {'met' if fastest else 'NOT met'}")
 
 
+def cpu_header() -> str:
+    """The CPU model and its widest SIMD (``lscpu``: "Model name", the avx512f / avx2 flags) and
+    Dr.Jit's native LLVM packet width: every number below depends on them."""
+    import subprocess
+
+    model, flags = "unknown CPU", set()
+    try:
+        text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in text.splitlines():
+            key, _, val = line.partition(":")
+            if key.strip() == "Model name":
+                model = val.strip()
+            elif key.strip() == "Flags":
+                flags = set(val.split())
+    except (OSError, subprocess.SubprocessError):
+        pass
+    simd = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "SSE/other"
+    from physhead_mi.llvm import native_packet_width
+
+    return f"CPU {model}, widest SIMD {simd} (avx512f {'yes' if 'avx512f' in flags else 'no'}), " \
+           f"Dr.Jit native packet width {native_packet_width()} floats"
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="small sizes (well under a minute of simulation)")
@@ -506,6 +532,7 @@ def main(argv=None):
 
     variant = physhead_mi.set_variant(args.variant)
     print(f"# bench_sim — variant {variant}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    print(f"# {cpu_header()}")
     out = {}
     if args.only == "sizes":
         section_sizes(args, out)

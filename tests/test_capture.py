@@ -263,7 +263,9 @@ def test08_hair_from_a_strand_file_moves_rigidly_without_a_simulation(tmp_path):
     from physhead_mi.hair.strands import Strands
 
     head = load_head()
-    strands = generate_groom(head.model, GroomConfig(count=80, points=6, length=0.1), 3)
+    from physhead_mi.sim.colliders import groom_sdf
+
+    strands = generate_groom(head.model, GroomConfig(count=80, points=6, length=0.1), 3, sdf=groom_sdf(head.model))
     write_strands(tmp_path / "groom.npz", Strands.from_dense(strands))
     text = TINY.split("<simulation")[0] + "</scene>\n"
     text = text.replace('<hair><float name="radius" value="6e-4"/></hair>',

@@ -58,13 +58,26 @@ def test05_bad_config_is_rejected(head):
 
 def test06_on_the_bundled_head():
     from physhead_mi.sim.head import load_head
-    from physhead_mi.sim.scene import HeadConfig
+    from physhead_mi.sim.colliders import groom_sdf
+    from physhead_mi.sim.scene_file import HeadConfig
 
     h = load_head(HeadConfig())
-    s = generate_groom(h, GroomConfig(count=100, points=8), seed=0)
+    s = generate_groom(h, GroomConfig(count=100, points=8), seed=0, sdf=groom_sdf(h))
     assert s.shape == (100, 8, 3) and np.isfinite(s).all()
     assert h.scalp_mask.any()
     # roots lie on scalp vertices' triangles: near the scalp vertices, above the eyes
     scalp = h.v_template[h.scalp_mask]
     d = np.min(np.linalg.norm(s[:, 0, None] - scalp[None], axis=2), axis=1)
     assert d.max() < 0.02
+
+
+def test_groom_without_a_signed_distance_is_refused_on_a_mesh_head():
+    """The groom knows no colliders: a mesh head needs ``sdf=``; only a sphere head has its own."""
+    from physhead_mi.sim.colliders import groom_sdf
+    from physhead_mi.sim.head import load_head
+    from physhead_mi.sim.scene_file import HeadConfig
+
+    h = load_head(HeadConfig())
+    with pytest.raises(TypeError, match="sdf="):
+        generate_groom(h, GroomConfig(count=10, points=4), seed=0)
+    assert groom_sdf(sphere_head(radius=0.09)) is None

@@ -12,13 +12,15 @@ import pytest
 from scipy.optimize import brentq
 
 from physhead_mi.sim.colliders import Colliders, bake_sdf, signed_distance
-from physhead_mi.sim.guides import Propagator, farthest_point_sampling, knn_weights, propagate_numpy
+from physhead_mi.hair.guides import farthest_point_sampling
+from physhead_mi.sim.guides import Propagator, knn_weights, propagate_numpy
 from physhead_mi.sim.head import head_motion, sphere_head
 from physhead_mi.sim.model import Control, build_model
 from physhead_mi.sim.run import strand_stats
-from physhead_mi.sim.scene import (BendingConfig, CollisionConfig, DampingConfig, DragConfig, GravityConfig,
-                                   MotionConfig, ShapeConfig, SolverConfig, StretchConfig, WindConfig)
-from physhead_mi.sim.solver import SolverStrandXPBD
+from physhead_mi.sim.effects import (BendingConfig, CollisionConfig, DampingConfig, DragConfig, GravityConfig,
+                                     ShapeConfig, StretchConfig, WindConfig)
+from physhead_mi.sim.scene_file import MotionConfig
+from physhead_mi.sim.solver import SolverConfig, SolverStrandXPBD
 
 G = 9.81
 
@@ -248,12 +250,11 @@ def test11_hard_zero_length_segments():
 
 
 def test12_hard_wind_of_50_metres_per_second():
-    from physhead_mi.sim.run import wind_velocity
 
     wind = WindConfig(speed=50.0, direction=(1, 0, 0), turbulence=0.5)
 
     def control(f):  # the mean wind (with gusts) reaches the solver through the control
-        return Control(wind_start=wind_velocity(wind, f / 24), wind_end=wind_velocity(wind, (f + 1) / 24), time=f / 24)
+        return Control(wind_start=wind.mean_velocity(f / 24), wind_end=wind.mean_velocity((f + 1) / 24), time=f / 24)
 
     model, x = _hard({**BASE, "wind": wind}, control=control)
     assert (x[:, -1, 0] - x[:, 0, 0]).mean() > 0.1  # blown downwind
@@ -381,7 +382,7 @@ def test18b_symbolic_sweeps_match_numpy_without_ftl(every):
 
     cfg = SolverConfig(substeps=2, iterations=6)
     solver = SolverStrandXPBD(model, effects, cfg, col)
-    assert not solver.config.ftl  # compliance > 0: no FTL pass
+    assert not solver.config.follow_the_leader  # compliance > 0: no FTL pass
     xj = _run(solver, 6, 1 / 24, control).positions()
     xn = _run(SolverStrandXPBD(model, effects, cfg, col, backend="numpy"), 6, 1 / 24, control).positions()
     assert np.abs(xn - model.rest).max() > 0.01  # moved
@@ -394,7 +395,7 @@ def test18b_symbolic_sweeps_match_numpy_without_ftl(every):
 def test18c_kernel_size_does_not_grow_with_iterations_or_substeps():
     """Sweeps and substeps run in symbolic loops: the frame's kernel (and its compile time) is
     the same for 2 and 8 iterations, 2 and 16 substeps (guard: an added effect does grow it)."""
-    import physhead_mi.sim.step as step
+    import physhead_mi.sim.backends as step
 
     model = build_model(_radial_strands(m=8))
     effects = {**BASE, "collision": CollisionConfig()}
@@ -533,7 +534,8 @@ def test26_packed_state_unpacks_to_its_columns(rng):
 def test27_contact_projection_is_the_closest_point_of_sphere_and_plane(rng):
     """step._on_sphere: on the parent's length sphere, on the contact plane, and the closest
     such point to the input (brute force over the circle); out of reach: P + L·n."""
-    from physhead_mi.sim.step import NumpyBackend, _on_sphere
+    from physhead_mi.sim.backends import NumpyBackend
+    from physhead_mi.sim.contacts import _on_sphere
 
     B = NumpyBackend()
     m = 200
@@ -570,7 +572,8 @@ def test28_packed_sdf_corners_match_the_trilinear_reference(variant, rng):
     import drjit as dr
     import mitsuba as mi
 
-    from physhead_mi.sim.step import DrJitBackend, NumpyBackend, _grid_sample, grid_corners
+    from physhead_mi.sim.backends import DrJitBackend, NumpyBackend
+    from physhead_mi.sim.contacts import _grid_sample, grid_corners
 
     head = sphere_head(radius=0.09, subdivisions=2)
     grid = bake_sdf(head.v_template, head.f, resolution=24, margin=0.05)
@@ -595,7 +598,8 @@ def test29_strand_thrown_at_the_flame_face_does_not_penetrate():
     """The bundled FLAME head (concave nose and eye sockets), not a sphere: ≤ 0.5 mm."""
     from physhead_mi.sim.colliders import build_colliders
     from physhead_mi.sim.head import load_head
-    from physhead_mi.sim.scene import ColliderSpec, HeadConfig
+    from physhead_mi.sim.effects import ColliderSpec
+    from physhead_mi.sim.scene_file import HeadConfig
 
     grid = build_colliders([ColliderSpec(type="sdf", resolution=64)], load_head(HeadConfig())).grid
     col = Colliders(grid=grid)
@@ -640,7 +644,6 @@ def test30_over_relaxation_keeps_the_fixed_point():
 @pytest.mark.parametrize("case", ["single_iteration", "stiff_bending", "wind_50"])
 def test31_hard_cases_at_the_largest_relaxation(case):
     """The hard cases stay finite and bounded with ω at its upper bound (1.9)."""
-    from physhead_mi.sim.run import wind_velocity
 
     effects, control = dict(BASE), None
     cfg = SolverConfig(substeps=1, iterations=1, relaxation=1.9) if case == "single_iteration" else \
@@ -652,7 +655,7 @@ def test31_hard_cases_at_the_largest_relaxation(case):
         effects["wind"] = wind
 
         def control(f):
-            return Control(wind_start=wind_velocity(wind, f / 24), wind_end=wind_velocity(wind, (f + 1) / 24),
+            return Control(wind_start=wind.mean_velocity(f / 24), wind_end=wind.mean_velocity((f + 1) / 24),
                            time=f / 24)
 
     _hard(effects, cfg, control=control)

@@ -1,8 +1,8 @@
 """Contact work skipped where it cannot matter, and the strand order that makes skipping pay.
 
 The follow-the-leader pass runs each contact round in a conditional over the lanes that may
-touch a collider (``step._ftl_contacts``): the first round where the particle's SDF cell has a
-corner within the contact thickness (``step.grid_lower_bounds``), a later round where the round
+touch a collider (``contacts._ftl_contacts``): the first round where the particle's SDF cell has a
+corner within the contact thickness (``contacts.grid_lower_bounds``), a later round where the round
 before found a contact, the body plane where the point lies below it. Skipping must not change
 the result: these tests hold the bound against the interpolant it bounds, and a run with the
 conditionals against one that resolves every round on every lane.
@@ -11,13 +11,16 @@ conditionals against one that resolves every round on every lane.
 import numpy as np
 import pytest
 
-from physhead_mi.sim import step as S
+from physhead_mi.sim import contacts as S
+from physhead_mi.sim.backends import NumpyBackend
+from physhead_mi.sim.step import Arrays
 from physhead_mi.sim.colliders import Colliders, bake_sdf, signed_distance
 from physhead_mi.sim.head import head_motion, sphere_head
 from physhead_mi.sim.model import Control, build_model, spatial_order
-from physhead_mi.sim.scene import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig, GravityConfig,
-                                   MotionConfig, SolverConfig, StretchConfig)
-from physhead_mi.sim.solver import SolverStrandXPBD
+from physhead_mi.sim.effects import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig, GravityConfig,
+                                     StretchConfig)
+from physhead_mi.sim.scene_file import MotionConfig
+from physhead_mi.sim.solver import SolverConfig, SolverStrandXPBD
 
 
 @pytest.fixture(scope="module")
@@ -60,15 +63,15 @@ def test02_contact_mask_is_conservative(sphere_sdf):
     col = Colliders(grid=sphere_sdf)
     cfg = frame_config({"stretch": StretchConfig(), "collision": CollisionConfig(thickness=1e-3)},
                        SolverConfig(), 8, col)
-    arr = S.Arrays(rest=[], seg=[], bend=[], arc=[], w=[], grid=S.grid_array(sphere_sdf.values, cfg.grid_packed))
+    arr = Arrays(rest=[], seg=[], bend=[], arc=[], w=[], grid=S.grid_array(sphere_sdf.values, cfg.grid_packed))
     rng = np.random.default_rng(1)
     dirs = rng.normal(size=(30000, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     q = dirs * rng.uniform(0.07, 0.13, size=(30000, 1))  # around the surface (radius 0.09)
-    mask, (base, _) = S._contact_mask(S.NumpyBackend, cfg, arr, q.T)
+    mask, (base, _) = S._contact_mask(NumpyBackend, cfg, arr, q.T)
     d, _ = sphere_sdf.sample(q)
-    assert (d[~mask] >= cfg.thickness).all()
-    assert mask[d < cfg.thickness].all()
+    assert (d[~mask] >= cfg.collision.thickness).all()
+    assert mask[d < cfg.collision.thickness].all()
     assert 0.2 < (~mask).mean() < 0.9  # points far from the surface are left out
 
 
@@ -134,7 +137,7 @@ def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch, mixe
     model = _scene_model(mixed)
     col = Colliders(grid=sphere_sdf)
     seen = {"off": 0, "on": 0}
-    cond = S.NumpyBackend.cond
+    cond = NumpyBackend.cond
 
     def counting(mask, state, body):
         m = np.asarray(mask)
@@ -142,7 +145,7 @@ def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch, mixe
         seen["on"] += int(m.sum())
         return cond(mask, state, body)
 
-    monkeypatch.setattr(S.NumpyBackend, "cond", staticmethod(counting))
+    monkeypatch.setattr(NumpyBackend, "cond", staticmethod(counting))
     x1, v1 = _run(model, col, True, "numpy")
     assert seen["off"] > seen["on"] > 0
     x0, v0 = _run(model, col, False, "numpy")
@@ -186,7 +189,7 @@ def test06_simulation_returns_strands_in_the_groom_order():
     """Every strand simulated (in Morton order inside): a still head and no forces leave each
     strand where the groom put it, in the groom's order."""
     from physhead_mi.sim.run import Simulation
-    from physhead_mi.sim.scene import parse_sim_string
+    from physhead_mi.sim.scene_file import parse_sim_string
 
     sc = parse_sim_string("""<simulation type="xpbd">
         <head type="sphere"><float name="radius" value="0.09"/></head>
@@ -244,7 +247,7 @@ def cavity_case():
     """Strands rooted inside a spherical cavity (radius 2 cm, a concave wall: a plane tangent to
     it lies in the wall away from its point), each pointing 5–25° off the radius into the wall;
     one contact round, one substep: the projections onto sphere ∩ contact plane land in the wall
-    (the case ``step.STEEP_MOVE`` checks). Returns (model, colliders, effects, solver config)."""
+    (the case ``contacts.STEEP_MOVE`` checks). Returns (model, colliders, effects, solver config)."""
     from physhead_mi.sim.colliders import SDFGrid
 
     R, L, m, n = 0.02, 0.01, 32, 4

@@ -7,22 +7,26 @@ motion included; the Warp port is float32 and is held to float32 round-off. Firs
 (Numba ≈12 s, cached in ``__pycache__``; Warp ≈5 s, cached in ``$HOME/.cache/warp``).
 """
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from physhead_mi.sim.colliders import Colliders, bake_sdf, signed_distance
 from physhead_mi.sim.head import head_motion, sphere_head
 from physhead_mi.sim.model import Control, build_model
-from physhead_mi.sim.run import wind_velocity
-from physhead_mi.sim.scene import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig,
-                                   DragConfig, GravityConfig, MotionConfig, ShapeConfig, SolverConfig,
-                                   StretchConfig, WindConfig)
-from physhead_mi.sim.solver import SolverStrandXPBD
+from physhead_mi.sim.effects import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig, DragConfig,
+                                     GravityConfig, ShapeConfig, StretchConfig, WindConfig)
+from physhead_mi.sim.scene_file import MotionConfig
+from physhead_mi.sim.solver import SolverConfig, SolverStrandXPBD
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))  # the peers: scripts/sim_peers
 
 
 def _numba_frame():
     pytest.importorskip("numba")
-    from physhead_mi.sim.peers.numba_step import NumbaFrame
+    from sim_peers.numba_step import NumbaFrame
 
     return NumbaFrame
 
@@ -59,7 +63,7 @@ def _shake_control(wind=WindConfig(speed=4.0)):
 
     def control(f, dt=1 / 24):
         (R0, t0), (R1, t1) = motion(f * dt), motion((f + 1) * dt)
-        return Control(R0, t0, R1, t1, wind_velocity(wind, f * dt), wind_velocity(wind, (f + 1) * dt), f * dt)
+        return Control(R0, t0, R1, t1, wind.mean_velocity(f * dt), wind.mean_velocity((f + 1) * dt), f * dt)
 
     return control
 
@@ -115,7 +119,7 @@ def test02_numba_without_ftl_and_analytic_colliders_matches_numpy():
 def test03_warp_full_frame_matches_numpy_within_float32_round_off(sphere_sdf):
     pytest.importorskip("numba")  # the Warp port reads its configuration through NumbaFrame
     pytest.importorskip("warp")
-    from physhead_mi.sim.peers.warp_step import WarpFrame
+    from sim_peers.warp_step import WarpFrame
 
     model = build_model(_draped_strands())
     col = Colliders(grid=sphere_sdf)
@@ -149,7 +153,7 @@ def test04_ports_check_a_long_last_contact_move_as_numpy():
     x, v = nb.step(x, v, Control(), 1 / 24)
     assert np.abs(x - xn).max() < POS_TOL
     try:
-        from physhead_mi.sim.peers.warp_step import WarpFrame
+        from sim_peers.warp_step import WarpFrame
     except ImportError:
         return
     wf = WarpFrame(ref, col, device="cpu")

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from physhead_mi.sim.scene import (EFFECTS, SimSceneError, load_sim_scene, parse_sim_string,
-                                   strip_simulation)
+from physhead_mi.sim.effects import EFFECTS
+from physhead_mi.sim.scene_file import SimSceneError, load_sim_scene, parse_sim_string, strip_simulation
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -139,7 +139,7 @@ def test09_flame_parameter_motion_follows_head_transform(tmp_path):
     from scipy.spatial.transform import Rotation
 
     from physhead_mi.sim.head import head_motion, load_head
-    from physhead_mi.sim.scene import HeadConfig, MotionConfig
+    from physhead_mi.sim.scene_file import HeadConfig, MotionConfig
 
     T = 4
     rot = np.zeros((T, 3))

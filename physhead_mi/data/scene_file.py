@@ -19,7 +19,7 @@ Child elements of ``<capture>`` fill the dataclasses of :mod:`physhead_mi.data.s
 ``hair``, ``motion``, ``envmap``, ``skin``, ``split``; ``area_light`` may repeat). Values are
 ``<integer>``, ``<float>``, ``<boolean>``, ``<string>`` and ``<vector>``/``<point>``/``<rgb>``
 (``value="a, b, c"``); ``<default name value>`` and ``$name`` work as in Mitsuba. A
-``<simulation>`` element beside it (see :mod:`physhead_mi.sim.scene`) makes the simulator groom,
+``<simulation>`` element beside it (see :mod:`physhead_mi.sim.scene_file`) makes the simulator groom,
 settle and move the hair. Errors name the file, the line, the element and what is allowed.
 """
 

@@ -186,12 +186,13 @@ def _file_strands(spec: HairSpec) -> np.ndarray:
 
 def _groom_strands(cfg: CaptureConfig, head: HeadAsset) -> np.ndarray:
     from ..hair.groom import GroomConfig, generate_groom
+    from ..sim.colliders import groom_sdf
 
     spec = cfg.hair
     gcfg = GroomConfig(count=spec.count, points=spec.points, length=spec.length,
                        waviness=spec.waviness, clumping=spec.clumping,
                        clumps=max(1, spec.count // 25) if spec.clumping > 0 else 0)
-    return np.asarray(generate_groom(head.model, gcfg, cfg.seed), np.float64)
+    return np.asarray(generate_groom(head.model, gcfg, cfg.seed, sdf=groom_sdf(head.model)), np.float64)
 
 
 def _interpolated_motion(transforms: list, dt: float):
@@ -225,7 +226,7 @@ def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: 
         return None, [None] * len(params)
     if src == "simulation":
         from ..sim.run import Simulation
-        from ..sim.scene import load_sim_scene
+        from ..sim import load_sim_scene
 
         scene = load_sim_scene(cfg.scene_file, **cfg.defines)
         info["simulation"] = _jsonable(dataclasses.asdict(scene))

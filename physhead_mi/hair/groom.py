@@ -7,8 +7,9 @@ layer above the scalp (signed-distance push-out), then adds waviness, curls and 
 resamples every strand by arc length. All strands are grown together (vectorised NumPy).
 
 ``model`` is anything with ``v_template [V, 3]``, ``f [F, 3]`` and ``scalp_mask [V]`` (a
-``FlameModel``, ``physhead_mi.sim.head.HeadGeometry``); units are metres, FLAME's frame (y up,
-face along +z). A rest pose that has settled under gravity comes from the simulator
+``FlameModel``, ``physhead_mi.sim.head.HeadGeometry``); the head's signed distance comes in as a
+callable (``sdf``: the groom knows no colliders); units are metres, FLAME's frame (y up, face
+along +z). A rest pose that has settled under gravity comes from the simulator
 (``physhead_mi.sim.run.settle``).
 """
 
@@ -75,26 +76,17 @@ def _unit(x):
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
 
-def _sdf(model):
-    """A signed distance sampler of the head for the push-out (sphere heads: exact)."""
-    if getattr(model, "analytic_sphere", False):
-        c, r = np.asarray(model.center, float), float(model.radius)
+def _sphere_sdf(model):
+    """The exact signed distance of a sphere head (``analytic_sphere``), or None."""
+    if not getattr(model, "analytic_sphere", False):
+        return None
+    c, r = np.asarray(model.center, float), float(model.radius)
 
-        def sphere(p):
-            d = p - c
-            n = np.linalg.norm(d, axis=1)
-            return n - r, d / np.maximum(n, 1e-12)[:, None]
-        return sphere
-    from ..sim.colliders import bake_sdf
-
-    v, f, _ = _scalp_triangles(model)
-    f = getattr(model, "faces", None) if getattr(model, "faces", None) is not None else f  # skin only
-    grid = bake_sdf(v, f, resolution=48, margin=0.05)
-
-    def sample(p):
-        d, g = grid.sample(p)
-        return d, _unit(g)
-    return sample
+    def sphere(p):
+        d = p - c
+        n = np.linalg.norm(d, axis=1)
+        return n - r, d / np.maximum(n, 1e-12)[:, None]
+    return sphere
 
 
 def _grow(roots, normals, lengths, cfg: GroomConfig, sdf, steps: int) -> np.ndarray:
@@ -147,7 +139,7 @@ def _clump(strands, roots, cfg: GroomConfig) -> np.ndarray:
         return strands
     from scipy.spatial import cKDTree
 
-    from ..sim.guides import farthest_point_sampling
+    from .guides import farthest_point_sampling
 
     centers = farthest_point_sampling(roots, min(cfg.clumps, len(roots)))
     _, owner = cKDTree(roots[centers]).query(roots)
@@ -159,8 +151,14 @@ def _clump(strands, roots, cfg: GroomConfig) -> np.ndarray:
     return strands + cfg.clumping * u * (target - strands)
 
 
-def generate_groom(model, config: GroomConfig | None = None, seed: int = 0) -> np.ndarray:
-    """Procedural strands ``[count, points, 3]`` (m, head frame) on ``model``'s scalp."""
+def generate_groom(model, config: GroomConfig | None = None, seed: int = 0, sdf=None) -> np.ndarray:
+    """Procedural strands ``[count, points, 3]`` (m, head frame) on ``model``'s scalp.
+
+    ``sdf``: the head's signed distance, a callable ``points [N, 3] -> (distance [N] m, unit
+    outward gradient [N, 3])`` that keeps the strands above the scalp (e.g.
+    ``physhead_mi.sim.colliders.groom_sdf(model)``, a baked grid); a sphere head
+    (``analytic_sphere``) needs none.
+    """
     cfg = config or GroomConfig()
     for f in fields(GroomConfig):
         val, meta = getattr(cfg, f.name), f.metadata
@@ -170,7 +168,10 @@ def generate_groom(model, config: GroomConfig | None = None, seed: int = 0) -> n
     rng = np.random.default_rng(seed)
     roots, normals = sample_scalp(model, cfg.count, rng)
     lengths = cfg.length * (1 + cfg.length_jitter * rng.uniform(-1, 1, cfg.count))
-    sdf = _sdf(model)
+    sdf = _sphere_sdf(model) if sdf is None else sdf
+    if sdf is None:
+        raise TypeError("generate_groom: pass sdf=, the head's signed distance (e.g. "
+                        "physhead_mi.sim.colliders.groom_sdf(model)); only a sphere head needs none")
     steps = max(cfg.points - 1, 2) * 2
     strands = _grow(roots, normals, lengths, cfg, sdf, steps)
     strands = _style(strands, lengths, cfg, rng)

@@ -133,6 +133,23 @@ def bake_sdf(vertices: np.ndarray, faces: np.ndarray, resolution: int = 64, marg
     return SDFGrid(origin=lo, spacing=spacing, values=values)
 
 
+def groom_sdf(model, resolution: int = 48, margin: float = 0.05):
+    """The head's signed distance for :func:`physhead_mi.hair.groom.generate_groom`'s ``sdf``:
+    a callable ``points [N, 3] -> (distance [N] m, unit gradient [N, 3])`` from a grid baked of
+    ``model``'s skin (``faces`` where it has them, else ``f``); None for a sphere head
+    (``analytic_sphere``: the groom uses the exact sphere)."""
+    if getattr(model, "analytic_sphere", False):
+        return None
+    v = np.asarray(model.v_template, np.float64)
+    faces = getattr(model, "faces", None)
+    grid = bake_sdf(v, np.asarray(model.f, np.int64) if faces is None else faces, resolution=resolution, margin=margin)
+
+    def sample(p):
+        d, g = grid.sample(p)
+        return d, g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
+    return sample
+
+
 def fit_spheres(grid: SDFGrid, count: int = 12) -> list[tuple[np.ndarray, float]]:
     """Greedy inscribed spheres: repeatedly take the deepest grid node not yet covered."""
     nodes = np.stack(np.meshgrid(*[grid.origin[i] + grid.spacing * np.arange(grid.shape[i])

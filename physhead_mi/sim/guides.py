@@ -1,7 +1,7 @@
-"""Guide strands and the guide → dense propagation.
+"""The guide → dense propagation.
 
 Guides are chosen among the dense strands by farthest-point sampling of their roots and
-resampled by arc length. A dense strand follows its ``k`` nearest guides (rest root positions)
+resampled by arc length (:mod:`physhead_mi.hair.guides`, re-exported here). A dense strand follows its ``k`` nearest guides (rest root positions)
 with weights ``1 / (d + 1e-8)^power`` normalised to sum to 1 — the paper's released code uses
 k = 10, power = 1. The guides' displacements from their rest pose are taken in the **head
 frame**, blended, added to the dense strand's rest pose and carried back to the world by the
@@ -17,40 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..hair.guides import farthest_point_sampling, select_guides  # noqa: F401 (re-exported)
 from .model import check_finite
 
 __all__ = ["farthest_point_sampling", "select_guides", "knn_weights", "Propagator", "propagate_numpy"]
-
-
-def farthest_point_sampling(points: np.ndarray, count: int, start: int | None = None) -> np.ndarray:
-    """Indices ``[count]`` of points ``[M, 3]`` chosen greedily farthest from those already chosen.
-
-    Deterministic: starts at ``start`` (default: the point nearest the centroid).
-    """
-    points = check_finite("points", points)
-    M = len(points)
-    if not 1 <= count <= M:
-        raise ValueError(f"farthest_point_sampling: count must be in [1, {M}], got {count}")
-    if start is None:
-        start = int(np.argmin(np.linalg.norm(points - points.mean(0), axis=1)))
-    idx = np.empty(count, np.int64)
-    idx[0] = start
-    dist = np.linalg.norm(points - points[start], axis=1)
-    for i in range(1, count):
-        idx[i] = int(np.argmax(dist))
-        dist = np.minimum(dist, np.linalg.norm(points - points[idx[i]], axis=1))
-    return idx
-
-
-def select_guides(dense_rest: np.ndarray, count: int, points: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``(indices [G], guides [G, points, 3])``: FPS on the roots, arc-length resampled."""
-    idx = farthest_point_sampling(dense_rest[:, 0], count)
-    guides = dense_rest[idx]
-    if points is not None and points != dense_rest.shape[1]:
-        from ..hair.resample import resample_arclength
-
-        guides = resample_arclength(guides, points)
-    return idx, np.asarray(guides, np.float64)
 
 
 def knn_weights(guide_roots: np.ndarray, dense_roots: np.ndarray, k: int = 10,

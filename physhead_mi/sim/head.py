@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scene import HeadConfig, MotionConfig
+from .scene_file import HeadConfig, MotionConfig
 
 __all__ = ["HeadGeometry", "load_head", "sphere_head", "head_motion"]
 

@@ -1,6 +1,6 @@
 """From a scene to moving hair: head, groom, guides, solver, propagation, per-frame statistics.
 
-``Simulation(scene)`` builds everything a :class:`~physhead_mi.sim.scene.SimScene` declares;
+``Simulation(scene)`` builds everything a :class:`~physhead_mi.sim.scene_file.SimScene` declares;
 ``Simulation.run(frames)`` yields ``(dense positions [M, n, 3], FrameStats)`` per frame;
 :func:`simulate` yields the positions only (the interface other parts use).
 """
@@ -13,14 +13,16 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .colliders import Colliders, build_colliders, signed_distance
-from .guides import Propagator, select_guides
+from .colliders import Colliders, build_colliders, groom_sdf, signed_distance
+from ..hair.guides import select_guides
+from .guides import Propagator
 from .head import HeadGeometry, head_motion, load_head
 from .model import Control, Model, build_model, spatial_order
-from .scene import SimScene, SolverConfig, WindConfig, load_sim_scene
-from .solver import SolverStrandXPBD
+from .effects import DampingConfig
+from .scene_file import SimScene, load_sim_scene
+from .solver import SolverConfig, SolverStrandXPBD
 
-__all__ = ["Simulation", "FrameStats", "simulate", "settle", "wind_velocity", "strand_stats"]
+__all__ = ["Simulation", "FrameStats", "simulate", "settle", "strand_stats"]
 
 
 @dataclass
@@ -34,18 +36,6 @@ class FrameStats:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def wind_velocity(w: WindConfig, t: float) -> np.ndarray:
-    """Mean wind ``[3]`` m/s at time t: speed × direction × (1 + gust_amplitude · g(t)), |g| ≤ 1."""
-    d = np.asarray(w.direction, float)
-    nd = np.linalg.norm(d)
-    if nd == 0:
-        raise ValueError("wind: direction must not be zero")
-    ph = np.random.default_rng(w.seed + 1).uniform(0, 2 * np.pi, 3)
-    f = 2 * np.pi * w.gust_frequency * t
-    g = 0.6 * np.sin(f + ph[0]) + 0.3 * np.sin(2.3 * f + ph[1]) + 0.1 * np.sin(5.1 * f + ph[2])
-    return d / nd * w.speed * (1.0 + w.gust_amplitude * g)
 
 
 def strand_stats(model: Model, x: np.ndarray, v: np.ndarray, colliders: Colliders | None,
@@ -140,14 +130,14 @@ class Simulation:
             return np.asarray(resample_arclength([strands[i] for i in keep], self.scene.guides.points), np.float64)
         from ..hair.groom import GroomConfig, generate_groom
 
-        return generate_groom(self.head, GroomConfig(**spec.params), spec.seed)
+        return generate_groom(self.head, GroomConfig(**spec.params), spec.seed, sdf=groom_sdf(self.head))
 
     def control(self, frame: int) -> Control:
         t0, t1 = frame * self.dt, (frame + 1) * self.dt
         (R0, tr0), (R1, tr1) = self.motion(t0), self.motion(t1)
         w = self.scene.effects.get("wind")
-        w0 = wind_velocity(w, t0) if w is not None else np.zeros(3)
-        w1 = wind_velocity(w, t1) if w is not None else np.zeros(3)
+        w0 = w.mean_velocity(t0) if w is not None else np.zeros(3)
+        w1 = w.mean_velocity(t1) if w is not None else np.zeros(3)
         return Control(R0, tr0, R1, tr1, w0, w1, t0)
 
     def run(self, frames: int, progress: bool = False):
@@ -206,8 +196,6 @@ def settle(model: Model, scene: SimScene, colliders, seconds: float) -> Model:
     the settled positions become the new rest shape.
     """
     keep = {k: v for k, v in scene.effects.items() if k in ("gravity", "stretch", "bending", "collision", "body")}
-    from .scene import DampingConfig
-
     keep["damping"] = DampingConfig(rate=10.0)
     solver = SolverStrandXPBD(model, keep, SolverConfig(substeps=scene.solver.substeps,
                                                         iterations=scene.solver.iterations,

@@ -1,6 +1,6 @@
 """``SolverStrandXPBD``: the strand solver, its step assembled from the declared effects.
 
-.. list-table:: effects (see ``scene.py`` for every parameter)
+.. list-table:: effects (see ``effects.py`` for every parameter)
    :header-rows: 1
 
    * - effect
@@ -25,91 +25,66 @@
 The Dr.Jit backend traces one frame — one thread per strand, the particles unrolled, the
 substeps and the constraint sweeps in nested symbolic loops (the kernel, hence its compile
 time, does not grow with either count) — and replays it with ``dr.freeze``; the NumPy backend
-runs the same code in float64 (``step.py``).
+runs the same code in float64 (:mod:`.step`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..llvm import native_packet_width, packet_width_set
+from ..xmlsyntax import meta as _p
 from . import step as _step
+from .backends import DrJitBackend, NumpyBackend
+from .contacts import grid_array
+from .effects import EFFECTS
 from .model import Control, Model, State, check_finite
-from .scene import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig, DragConfig,
-                    GravityConfig, ShapeConfig, SolverConfig, StretchConfig, WindConfig)
-
-__all__ = ["SolverStrandXPBD", "TERM_ORDER"]
-
-#: execution order of the terms inside a substep
-TERM_ORDER = ("gravity", "damping", "drag", "wind", "stretch", "bending", "shape", "collision", "body")
 
 
-def _unit(v) -> tuple:
-    v = np.asarray(v, float)
-    n = np.linalg.norm(v)
-    if n == 0:
-        raise ValueError(f"direction {tuple(v)} has zero length")
-    return tuple(v / n)
+__all__ = ["SolverStrandXPBD", "SolverConfig", "frame_config"]
 
 
-def _turbulence_modes(w: WindConfig) -> tuple:
-    """Three fixed random plane waves k, with polarisation e ⟂ k (divergence free)."""
-    rng = np.random.default_rng(w.seed)
-    modes = []
-    for _ in range(3):
-        k = rng.normal(size=3)
-        k *= 2 * math.pi / w.turbulence_scale / np.linalg.norm(k)
-        e = np.cross(k, rng.normal(size=3))
-        e /= np.linalg.norm(e)
-        omega = 2 * math.pi * max(w.gust_frequency, 0.1) * rng.uniform(0.5, 2.0)
-        modes.append((tuple(map(float, k)), tuple(map(float, e / math.sqrt(3))), float(omega), float(rng.uniform(0, 2 * math.pi))))
-    return tuple(modes)
+@dataclass
+class SolverConfig:
+    """The solver's own values (the ``<simulation type="xpbd">`` element's)."""
+    fps: float = field(default=24.0, metadata=_p("frames per second (the frame time step is 1/fps)", 1e-3, 1e5))
+    substeps: int = field(default=4, metadata=_p("semi-implicit Euler substeps per frame", 1, 256))
+    iterations: int = field(default=3, metadata=_p("constraint iterations per substep", 1, 256))
+    relaxation: float = field(default=1.4, metadata=_p(
+        "over-relaxation ω of the stretch and bending constraints in each sweep (1: plain Gauss-Seidel; "
+        "above 1 the same fixed point, approached in fewer sweeps on long stiff strands)", 1.0, 1.9))
+    max_speed: float = field(default=50.0, metadata=_p("m/s velocity clamp (0 = none)", 0.0, 1e5))
+    frames: int = field(default=48, metadata=_p("default number of frames for `simulate`", 1, 10**7))
+    packet_width: int = field(default=0, metadata=_p(
+        "Dr.Jit LLVM: strands per kernel packet (0: automatic — 4 × the native SIMD width, 64 with "
+        "AVX-512, from 4096 strands, else the native width; wider overlaps more strands' dependency "
+        "chains and compiles longer)",
+        choices=(0, 8, 16, 32, 64)))
 
 
 def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) -> _step.FrameConfig:
-    """Static frame configuration from the declared effects (only those become terms)."""
-    unknown = set(effects) - set(TERM_ORDER)
+    """Static frame configuration from the declared effects (only those become terms, in the
+    order of :data:`~physhead_mi.sim.effects.EFFECTS`)."""
+    unknown = set(effects) - set(EFFECTS)
     if unknown:
-        raise ValueError(f"unknown effect(s) {sorted(unknown)}; allowed: {', '.join(TERM_ORDER)}")
-    terms = tuple(t for t in TERM_ORDER if t in effects)
-    kw = {}
-    g: GravityConfig | None = effects.get("gravity")
-    if g is not None:
-        kw["gravity"] = tuple(float(a) for a in g.acceleration)
-    s: StretchConfig | None = effects.get("stretch")
-    if s is not None:
-        kw["stretch_compliance"], kw["lra"] = float(s.compliance), bool(s.lra)
-        kw["ftl"] = bool(s.ftl) and s.compliance == 0.0
-    b: BendingConfig | None = effects.get("bending")
-    if b is not None:
-        kw["bend_compliance"] = float(b.compliance)
-    sh: ShapeConfig | None = effects.get("shape")
-    if sh is not None:
-        comp = []
-        for j in range(n):
-            weight = 1.0 - (j / max(n - 1, 1)) / max(sh.extent, 1e-12)
-            comp.append(sh.compliance / weight if weight > 0 else math.inf)
-        kw["shape_compliance"] = tuple(comp)
-    d: DampingConfig | None = effects.get("damping")
-    if d is not None:
-        kw["damping_rate"] = float(d.rate)
-    dr_: DragConfig | None = effects.get("drag")
-    if dr_ is not None:
-        kw["drag"] = float(dr_.coefficient)
-    w: WindConfig | None = effects.get("wind")
-    if w is not None:
-        kw["wind_coupling"], kw["turbulence"] = float(w.coupling), float(w.turbulence)
-        kw["turbulence_modes"] = _turbulence_modes(w)
-    c: CollisionConfig | None = effects.get("collision")
-    if c is not None:
+        raise ValueError(f"unknown effect(s) {sorted(unknown)}; allowed: {', '.join(EFFECTS)}")
+    for name, cfg in effects.items():
+        if not isinstance(cfg, EFFECTS[name]):
+            raise TypeError(f"effect {name!r} needs a {EFFECTS[name].__name__}, got {type(cfg).__name__}")
+    terms = tuple(t for t in EFFECTS if t in effects)
+    kw = {name: effects[name] for name in terms}
+    if "shape" in effects:
+        kw["shape_compliance"] = effects["shape"].column_compliance(n)
+    if "wind" in effects:
+        kw["turbulence_modes"] = effects["wind"].turbulence_modes()
+    if "body" in effects:
+        kw["body_plane"] = effects["body"].plane()
+    if "collision" in effects:
         if colliders is None:
             raise ValueError("effect 'collision' needs colliders (build them with colliders.build_colliders)")
-        kw["thickness"], kw["friction"] = float(c.thickness), float(c.friction)
-        kw["contact_every_iteration"], kw["ftl_contact_rounds"] = bool(c.every_iteration), int(c.rounds)
-        kw["sdf_linear_rounds"] = bool(c.linear_rounds)
         kw["spheres"] = tuple((tuple(map(float, ctr)), float(r)) for ctr, r in colliders.spheres)
         kw["capsules"] = tuple((tuple(map(float, a)), tuple(map(float, b_)), float(r)) for a, b_, r in colliders.capsules)
         if colliders.grid is not None:
@@ -117,11 +92,6 @@ def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) ->
             kw["grid"] = (tuple(map(float, gr.origin)), float(gr.spacing), tuple(int(x) for x in gr.shape))
             kw["grid_packed"] = gr.values.size * 8 * 4 <= PACKED_GRID_BYTES
             kw["grid_lower_offset"] = gr.values.size * (8 if kw["grid_packed"] else 1)
-        kw["contact_skip"] = bool(c.skip)
-    bd: BodyConfig | None = effects.get("body")
-    if bd is not None:
-        nrm = tuple(map(float, _unit(bd.normal)))
-        kw["body"] = (nrm, float(np.dot(nrm, bd.point)), float(bd.friction))
     return _step.FrameConfig(n=n, substeps=solver.substeps, iterations=solver.iterations, terms=terms,
                              relaxation=float(solver.relaxation), max_speed=float(solver.max_speed), **kw)
 
@@ -287,7 +257,7 @@ class SolverStrandXPBD:
        * - ``effects``
          - ``{type: config}`` from the scene (only these are assembled into the step)
        * - ``solver``
-         - :class:`~physhead_mi.sim.scene.SolverConfig` (substeps, iterations, max_speed)
+         - :class:`SolverConfig` (substeps, iterations, max_speed)
        * - ``colliders``
          - :class:`~physhead_mi.sim.colliders.Colliders` (needed by ``collision``)
        * - ``backend``
@@ -302,7 +272,7 @@ class SolverStrandXPBD:
         self.solver = solver or SolverConfig()
         self.config = frame_config(effects, self.solver, model.point_count, colliders)
         self.backend = backend
-        self.B = _step.DrJitBackend() if backend == "drjit" else _step.NumpyBackend()
+        self.B = DrJitBackend() if backend == "drjit" else NumpyBackend()
         self.arrays = self._arrays(colliders)
         # no reference to self inside the frozen function: a reference cycle would leave the
         # solver to the cyclic GC, which may free its arrays while another frozen function is
@@ -351,7 +321,7 @@ class SolverStrandXPBD:
         grid = None
         if colliders is not None and colliders.grid is not None and "collision" in self.config.terms:
             # packed: one packet load per SDF sample; then the cells' lower bounds (contact skipping)
-            flat = _step.grid_array(colliders.grid.values, self.config.grid_packed)
+            flat = grid_array(colliders.grid.values, self.config.grid_packed)
             grid = flat.copy() if self.backend == "numpy" else self._column(flat)
         if self.backend == "numpy":
             return _step.Arrays(

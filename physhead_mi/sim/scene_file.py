@@ -2,7 +2,9 @@
 
 A scene file is a Mitsuba-syntax document. Its ``<simulation>`` element (the root, or a child of
 ``<scene>``) declares the head, its motion, the groom, the guide strands and the physical
-*effects*; the solver's step is assembled from the declared effects alone. Example::
+*effects* (:data:`~physhead_mi.sim.effects.EFFECTS`: each effect's parameters and ranges are
+defined there, the solver's values in :class:`~physhead_mi.sim.solver.SolverConfig`); the
+solver's step is assembled from the declared effects alone. Example::
 
     <scene version="3.0.0">
         <default name="frames" value="48"/>
@@ -38,10 +40,12 @@ from pathlib import Path
 
 from ..scene import SceneError
 from ..xmlsyntax import VALUE_TAGS, Node, Reader, field_kind, meta, parse_xml
+from .effects import COLLIDER_PARAMS, EFFECTS, ColliderSpec, Vec3
+from .solver import SolverConfig
 
 __all__ = [
-    "SimSceneError", "SimScene", "SolverConfig", "HeadConfig", "MotionConfig", "GroomSpec",
-    "GuidesConfig", "EFFECTS", "load_sim_scene", "parse_sim_string", "strip_simulation",
+    "SimSceneError", "SimScene", "HeadConfig", "MotionConfig", "GroomSpec", "GuidesConfig",
+    "load_sim_scene", "parse_sim_string", "strip_simulation",
 ]
 
 
@@ -52,141 +56,7 @@ class SimSceneError(SceneError):
 _p = meta  # field metadata: documentation, inclusive range, allowed values (checked on reading)
 
 
-Vec3 = tuple[float, float, float]
-
-# ---------------------------------------------------------------- effects (one per type)
-
-
-@dataclass
-class GravityConfig:
-    """Uniform acceleration on every free particle."""
-    acceleration: Vec3 = field(default=(0.0, -9.81, 0.0), metadata=_p("m/s², world frame"))
-
-
-@dataclass
-class StretchConfig:
-    """Segment-length (inextensibility) constraints, Gauss-Seidel (even segments, then odd)."""
-    compliance: float = field(default=0.0, metadata=_p(
-        "mass-normalised XPBD compliance, s² (0 = inextensible; 1/√c is the natural angular frequency)", 0.0, 1.0))
-    lra: bool = field(default=True, metadata=_p(
-        "long-range attachment: no particle farther from its root than its rest arc length"))
-    ftl: bool = field(default=True, metadata=_p(
-        "final follow-the-leader pass root → tip: exact segment lengths (compliance 0 only)"))
-
-
-@dataclass
-class BendingConfig:
-    """Rest-angle bending: XPBD constraint on the distance between particles j and j+2."""
-    compliance: float = field(default=1e-3, metadata=_p("mass-normalised compliance, s²", 0.0, 1e3))
-
-
-@dataclass
-class ShapeConfig:
-    """Global shape attraction near the root: particles pulled to their rest pose in the head frame."""
-    compliance: float = field(default=1e-3, metadata=_p("compliance at the root, s²", 0.0, 1e3))
-    extent: float = field(default=0.3, metadata=_p(
-        "fraction of the strand (by arc length) over which the attraction fades to zero", 0.0, 1.0))
-
-
-@dataclass
-class DampingConfig:
-    """Velocity damping relative to the moving head (rigid head motion is not damped)."""
-    rate: float = field(default=2.0, metadata=_p("1/s: relative velocity decays as exp(-rate·t)", 0.0, 1e4))
-
-
-@dataclass
-class DragConfig:
-    """Linear drag against still air (implicit, unconditionally stable)."""
-    coefficient: float = field(default=0.5, metadata=_p("1/s: acceleration = -coefficient · v", 0.0, 1e4))
-
-
-@dataclass
-class WindConfig:
-    """Air velocity field: mean wind × (1 + gusts in time) + turbulence in space; couples by drag."""
-    direction: Vec3 = field(default=(1.0, 0.0, 0.0), metadata=_p("world frame, normalised on use"))
-    speed: float = field(default=2.0, metadata=_p("mean wind speed, m/s", 0.0, 200.0))
-    coupling: float = field(default=1.0, metadata=_p("1/s: acceleration = coupling · (v_air − v)", 0.0, 1e4))
-    gust_amplitude: float = field(default=0.3, metadata=_p("relative gust strength", 0.0, 10.0))
-    gust_frequency: float = field(default=0.5, metadata=_p("Hz, base frequency of the gusts", 0.0, 100.0))
-    turbulence: float = field(default=0.3, metadata=_p("relative amplitude of the spatial turbulence", 0.0, 10.0))
-    turbulence_scale: float = field(default=0.1, metadata=_p("m, wavelength of the turbulence", 1e-4, 100.0))
-    seed: int = field(default=0, metadata=_p("seed of the gust phases and turbulence wave vectors", 0))
-
-
-@dataclass
-class ColliderSpec:
-    """One collider of a ``collision`` effect (head frame)."""
-    type: str = "sdf"
-    center: Vec3 = (0.0, 0.0, 0.0)
-    radius: float = 0.1
-    a: Vec3 = (0.0, 0.0, 0.0)
-    b: Vec3 = (0.0, 0.1, 0.0)
-    resolution: int = 64
-    count: int = 12
-    margin: float = 0.03
-
-
-COLLIDER_PARAMS = {
-    "sphere": {"center": _p("m, head frame"), "radius": _p("m", 1e-6, 10.0)},
-    "capsule": {"a": _p("m, head frame"), "b": _p("m, head frame"), "radius": _p("m", 1e-6, 10.0)},
-    "sdf": {"resolution": _p("grid cells along the longest side of the head box", 8, 512),
-            "margin": _p("m of empty space around the head in the grid", 0.0, 1.0)},
-    "fitted": {"count": _p("number of spheres fitted inside the head mesh", 1, 256),
-               "resolution": _p("resolution of the signed-distance grid the fit uses", 8, 512)},
-}
-
-
-@dataclass
-class CollisionConfig:
-    """Collisions with the head (head frame) and Coulomb friction."""
-    thickness: float = field(default=1e-3, metadata=_p("m, particle radius kept outside the collider", 0.0, 0.05))
-    friction: float = field(default=0.2, metadata=_p("Coulomb friction coefficient", 0.0, 10.0))
-    every_iteration: bool = field(default=False, metadata=_p(
-        "resolve contacts in every constraint sweep (default: in the final follow-the-leader pass, "
-        "or the last sweep without it)"))
-    rounds: int = field(default=2, metadata=_p(
-        "contact rounds per particle in the follow-the-leader pass (each: SDF sample, projection onto the "
-        "segment-length sphere inside the contact plane)", 1, 16))
-    linear_rounds: bool = field(default=False, metadata=_p(
-        "rounds after the first reuse its SDF sample, linearised (≈20 % faster frame, more penetration in concave spots)"))
-    skip: bool = field(default=True, metadata=_p(
-        "skip the contact rounds of the follow-the-leader pass for packets of strands (16 at the native width) "
-        "none of which can touch (SDF cell lower bounds; exact: the results do not change)"))
-    colliders: list = field(default_factory=list)
-
-
-@dataclass
-class BodyConfig:
-    """A half-space the hair stays above (shoulders, body), world frame."""
-    normal: Vec3 = field(default=(0.0, 1.0, 0.0), metadata=_p("outward normal, normalised on use"))
-    point: Vec3 = field(default=(0.0, -0.25, 0.0), metadata=_p("a point on the plane, m"))
-    friction: float = field(default=0.5, metadata=_p("Coulomb friction coefficient", 0.0, 10.0))
-
-
-EFFECTS: dict[str, type] = {
-    "gravity": GravityConfig, "stretch": StretchConfig, "bending": BendingConfig,
-    "shape": ShapeConfig, "damping": DampingConfig, "drag": DragConfig, "wind": WindConfig,
-    "collision": CollisionConfig, "body": BodyConfig,
-}
-
 # ---------------------------------------------------------------- the other elements
-
-
-@dataclass
-class SolverConfig:
-    fps: float = field(default=24.0, metadata=_p("frames per second (the frame time step is 1/fps)", 1e-3, 1e5))
-    substeps: int = field(default=4, metadata=_p("semi-implicit Euler substeps per frame", 1, 256))
-    iterations: int = field(default=3, metadata=_p("constraint iterations per substep", 1, 256))
-    relaxation: float = field(default=1.4, metadata=_p(
-        "over-relaxation ω of the stretch and bending constraints in each sweep (1: plain Gauss-Seidel; "
-        "above 1 the same fixed point, approached in fewer sweeps on long stiff strands)", 1.0, 1.9))
-    max_speed: float = field(default=50.0, metadata=_p("m/s velocity clamp (0 = none)", 0.0, 1e5))
-    frames: int = field(default=48, metadata=_p("default number of frames for `simulate`", 1, 10**7))
-    packet_width: int = field(default=0, metadata=_p(
-        "Dr.Jit LLVM: strands per kernel packet (0: automatic — 4 × the native SIMD width, 64 with "
-        "AVX-512, from 4096 strands, else the native width; wider overlaps more strands' dependency "
-        "chains and compiles longer)",
-        choices=(0, 8, 16, 32, 64)))
 
 
 @dataclass

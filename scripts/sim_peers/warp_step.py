@@ -1,7 +1,7 @@
 """The simulator's frame written in NVIDIA Warp: the second benchmark peer.
 
 Optional (``pip install warp-lang``); nothing in the library imports it. The same port as
-:mod:`~physhead_mi.sim.peers.numba_step` (same substeps, constraint order, follow-the-leader pass
+:mod:`numba_step` (same substeps, constraint order, follow-the-leader pass
 with contacts on the length sphere, trilinear SDF, friction, damping, drag, wind with gusts and
 turbulence), in **float32** (Warp's native precision), one strand per Warp thread with the whole
 frame inside the kernel, on Warp's CPU device (``device="cpu"``) or a GPU (``"cuda"``). Warp's
@@ -20,12 +20,12 @@ import numpy as np
 try:
     import warp as wp
 except ImportError as e:  # pragma: no cover - the peer is optional
-    raise ImportError("physhead_mi.sim.peers.warp_step needs warp (pip install warp-lang)") from e
+    raise ImportError("sim_peers.warp_step needs warp (pip install warp-lang)") from e
 
 from .numba_step import (BENDING, BODY, COLLISION, DAMPING, DRAG, FTL, GRAVITY, LRA, SHAPE, SPHERE,
                          STRETCH, WIND, NumbaFrame)
 
-from ..step import _SIN_POLY  # noqa: E402
+from physhead_mi.sim.step import SIN_POLY  # noqa: E402
 
 __all__ = ["WarpFrame"]
 
@@ -40,12 +40,12 @@ _COLLISION, _BODY, _FTL, _LRA, _SPHERE = (wp.constant(COLLISION), wp.constant(BO
                                           wp.constant(LRA), wp.constant(SPHERE))
 
 
-_S0, _S1, _S2, _S3, _S4 = (wp.constant(float(c)) for c in _SIN_POLY)
+_S0, _S1, _S2, _S3, _S4 = (wp.constant(float(c)) for c in SIN_POLY)
 
 
 @wp.func
 def _sin(x: float):
-    """step._sin: reduction by 2π, then the odd polynomial step._SIN_POLY."""
+    """step._sin: reduction by 2π, then the odd polynomial step.SIN_POLY."""
     r = x - 6.283185307179586 * wp.round(x * 0.15915494309189535)
     r2 = r * r
     return r * ((((_S4 * r2 + _S3) * r2 + _S2) * r2 + _S1) * r2 + _S0)
@@ -368,7 +368,7 @@ def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.
 class WarpFrame:
     """The frame of a :class:`~physhead_mi.sim.solver.SolverStrandXPBD` in Warp (float32).
 
-    ``solver``, ``colliders``: as :class:`~physhead_mi.sim.peers.numba_step.NumbaFrame` (whose
+    ``solver``, ``colliders``: as :class:`~sim_peers.numba_step.NumbaFrame` (whose
     configuration reading it reuses); ``device``: ``"cpu"`` or ``"cuda"``.
     """
 

@@ -35,9 +35,10 @@ try:
     import numba
     from numba import njit, prange
 except ImportError as e:  # pragma: no cover - the peer is optional
-    raise ImportError("physhead_mi.sim.peers.numba_step needs numba (pip install 'physhead-mi[bench]')") from e
+    raise ImportError("sim_peers.numba_step needs numba (pip install 'physhead-mi[bench]')") from e
 
-from ..step import _SIN_POLY, steep_move2
+from physhead_mi.sim.contacts import steep_move2
+from physhead_mi.sim.step import SIN_POLY
 
 __all__ = ["NumbaFrame"]
 
@@ -50,12 +51,12 @@ def _rsqrt(x):
     return 1.0 / math.sqrt(x)
 
 
-_S0, _S1, _S2, _S3, _S4 = _SIN_POLY
+_S0, _S1, _S2, _S3, _S4 = SIN_POLY
 
 
 @njit(inline="always")
 def _sin(x):
-    """step._sin: reduction by 2π, then the odd polynomial step._SIN_POLY."""
+    """step._sin: reduction by 2π, then the odd polynomial step.SIN_POLY."""
     r = x - 2.0 * math.pi * np.rint(x * (0.5 / math.pi))
     r2 = r * r
     return r * ((((_S4 * r2 + _S3) * r2 + _S2) * r2 + _S1) * r2 + _S0)
@@ -381,7 +382,8 @@ class NumbaFrame:
 
     def __init__(self, solver, colliders=None):
         cfg, model = solver.config, solver.model
-        if cfg.contact_every_iteration or cfg.sdf_linear_rounds:
+        col = cfg.collision
+        if col.every_iteration or col.linear_rounds:
             raise NotImplementedError("NumbaFrame: every_iteration / linear_rounds contacts are not ported")
         names = {"gravity": GRAVITY, "damping": DAMPING, "drag": DRAG, "wind": WIND, "stretch": STRETCH,
                  "bending": BENDING, "shape": SHAPE, "collision": COLLISION, "body": BODY}
@@ -391,9 +393,9 @@ class NumbaFrame:
         has_head = "collision" in cfg.terms and bool(cfg.spheres or cfg.capsules or cfg.grid is not None)
         if "collision" in cfg.terms and not has_head:
             flags &= ~COLLISION
-        if "stretch" in cfg.terms and cfg.ftl:
+        if cfg.follow_the_leader:
             flags |= FTL
-        if "stretch" in cfg.terms and cfg.lra:
+        if "stretch" in cfg.terms and cfg.stretch.lra:
             flags |= LRA
         if cfg.contact_on_sphere:
             flags |= SPHERE
@@ -405,10 +407,15 @@ class NumbaFrame:
         self.arc = np.ascontiguousarray(model.arc_length, np.float64)
         self.w = np.ascontiguousarray(~model.pinned, np.float64)       # inverse mass 0 / 1
         self.colpin = np.ascontiguousarray(model.pinned.all(axis=0))   # whole column pinned
-        self.sc = np.array([cfg.thickness, cfg.friction, cfg.stretch_compliance, cfg.bend_compliance,
-                            cfg.damping_rate, cfg.drag, cfg.wind_coupling, cfg.turbulence, cfg.max_speed,
-                            cfg.ftl_damping, cfg.ftl_contact_rounds, cfg.relaxation, steep_move2(cfg)], np.float64)
-        self.gravity = np.array(cfg.gravity, np.float64)
+        def declared(name, value):  # an effect's parameter, 0 where it is not declared
+            return float(value) if name in cfg.terms else 0.0
+
+        self.sc = np.array([col.thickness, declared("collision", col.friction), cfg.stretch.compliance,
+                            cfg.bending.compliance, declared("damping", cfg.damping.rate),
+                            declared("drag", cfg.drag.coefficient), declared("wind", cfg.wind.coupling),
+                            declared("wind", cfg.wind.turbulence), cfg.max_speed, cfg.ftl_damping, col.rounds,
+                            cfg.relaxation, steep_move2(cfg)], np.float64)
+        self.gravity = np.array(cfg.gravity.acceleration, np.float64)
         shape = list(cfg.shape_compliance) + [math.inf] * (n - len(cfg.shape_compliance))
         self.shape_comp = np.array(shape, np.float64)
         self.modes = np.array([[*k, *e, om, ph] for k, e, om, ph in cfg.turbulence_modes], np.float64).reshape(-1, 8)
@@ -423,7 +430,8 @@ class NumbaFrame:
             self.gf = np.array([*origin, spacing], np.float64)
         else:
             self.grid, self.gi, self.gf = np.zeros((2, 2, 2)), np.zeros(4, np.int64), np.ones(4)
-        self.body = np.array([*cfg.body[0], cfg.body[1], cfg.body[2]] if cfg.body else [0, 1, 0, -1e9, 0], np.float64)
+        bp = cfg.body_plane
+        self.body = np.array([*bp[0], bp[1], bp[2]] if bp else [0, 1, 0, -1e9, 0], np.float64)
         self._p = np.zeros((m, n, 3))
         self._ps = np.zeros((m, n, 3))
         self._lam = np.zeros((m, 5, n))   # stretch, bending, shape x / y / z multipliers

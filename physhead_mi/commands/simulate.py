@@ -28,8 +28,8 @@ def run(args) -> int:
     import numpy as np
 
     from ..scene import parse_defines
-    from .run import Simulation
-    from .scene import load_sim_scene
+    from ..sim.run import Simulation
+    from ..sim.scene_file import load_sim_scene
 
     scene = load_sim_scene(args.scene, **parse_defines(args.defines))
     frames = args.frames if args.frames is not None else scene.solver.frames
