@@ -173,7 +173,7 @@ def list_time(sc, integ, spp) -> float:
 
     t = []
     for _ in range(2):
-        integ._tile_cache.clear()
+        integ.tile_cache.clear()
         t0 = time.perf_counter()
         np.array(mi.render(sc, integrator=integ, spp=spp, seed=1))
         dr.sync_thread()

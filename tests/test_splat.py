@@ -1,5 +1,7 @@
 """gaussian_splat: single rays against the NumPy reference, hit completeness, volprim_rf_basic."""
 
+import sys
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -42,8 +44,7 @@ def perspective(origin, target, res=16, fov=30.0, spp=1):
 
 def trace(scene, integrator, origins, dirs):
     """Primal sample() on explicit rays -> (rgb [M, 3], state channels [C, M])."""
-    integrator._scene = scene
-    integrator._sensor = scene.sensors()[0] if scene.sensors() else None
+    integrator._scene = scene  # aov_names() (Mitsuba asks it without the scene)
     o = np.asarray(origins, np.float32).reshape(-1, 3)
     d = np.asarray(dirs, np.float32).reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
@@ -315,7 +316,7 @@ def test13_footprint_filter_keeps_projected_coverage():
     σ′ = sqrt(σ² + s²) and the peak alpha becomes o·Π(σ/σ′) over the axes across the ray
     (= o·σ/σ′ of the thin axis for a long needle), so its coverage ∫∫α (what a converged render
     integrates) is unchanged; a disc seen face-on keeps its coverage too."""
-    from physhead_mi.gaussians.splat import pixel_angle
+    from physhead_mi.plugins.integrators._splat_scene import pixel_angle
 
     k, long, opacity, dist = 1e-4, 0.02, 0.5, 1.0
     sensor = perspective([0, 0, 0], [0, 0, 1], res=64, fov=30)
@@ -376,7 +377,9 @@ def test15_camera_culled_hull_is_complete_for_rays_from_its_centre(rng, distance
         for cull in (False, True):
             sc = scene_of(g, proxy="hull")
             i = integ(min_transmittance=0.0)
-            i._cull_origin = tuple(c) if cull else None  # what render() sets for a pinhole sensor
+            # what render() notes for a pinhole sensor (its centre; tile lists off)
+            i._pass = sys.modules[type(i).__module__].SensorPass(None, None, tuple(c), False) \
+                if cull else None
             rgb, _ = trace(sc, i, origins, dirs)
             assert sc.shapes()[0].cull_origin == (tuple(c) if cull else None)
             crossings[cull] = np.array(i.last_iterations)

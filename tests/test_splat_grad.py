@@ -183,10 +183,9 @@ def test05_rays_with_more_hits_than_recorded_are_traced_again(monkeypatch, cap):
     """The primal pass of a derivative render records RECORD_CAP hits per ray; rays with more
     are traced once more before the replay. With a cap of 1 or 2 most rays of the overlapping
     scene take that path: gradients still match the finite differences."""
-    import importlib
+    from physhead_mi.gaussians import replay
 
-    mod = importlib.import_module(type(mi.load_dict({"type": "gaussian_splat"})).__module__)
-    monkeypatch.setattr(mod, "RECORD_CAP", cap)
+    monkeypatch.setattr(replay, "RECORD_CAP", cap)
     scene = small_scene()
     integrator = mi.load_dict({"type": "gaussian_splat"})
     w = weights()

@@ -51,14 +51,10 @@ def sensor_rays(sensor, pos):
 
 def trace_sensor(scene, integrator, pos):
     """Primal sample() on the sensor's own rays, as render() runs it (tile lists on)."""
-    integrator._remember(scene, 0)
     ray, o, d = sensor_rays(scene.sensors()[0], pos)
-
-    def run():
+    with integrator.sensor_pass(scene, 0):
         L, _, _, (state, *_) = integrator.sample(dr.ADMode.Primal, scene, None, ray)
-        return np.array(L).T, np.array([np.array(a) for a in state])
-
-    rgb, state = integrator._sensor_rays(run)
+        rgb, state = np.array(L).T, np.array([np.array(a) for a in state])
     return rgb, state, o, d
 
 

@@ -1,10 +1,12 @@
-"""Exact per-hit Gaussian evaluation for the ``gaussian_splat`` integrator (Dr.Jit, differentiable).
+"""Exact per-hit Gaussian evaluation for ``gaussian_splat`` and ``render_gaussians`` (Dr.Jit,
+differentiable).
 
-:func:`build_pack` gathers every Gaussian shape of a scene into one structure-of-arrays
-:class:`SplatPack` (global index = shape offset + Gaussian index), computed from the shapes' own
-parameter arrays (``data``, ``opacities``, ``sh_coeffs``) and, for shapes with the footprint
-filter, from the sensor being rendered. :func:`peak_eval` evaluates a Gaussian at its peak
-response along a ray in the Gaussian's local frame (3D Gaussian Ray Tracing):
+:func:`build_pack` gathers Gaussian parameter arrays (one :class:`ShapeView` per layer: flat
+``data``, ``opacities``, ``sh_coeffs`` as Mitsuba's ``ellipsoids`` store them) into one
+structure-of-arrays :class:`SplatPack` (global index = layer offset + Gaussian index); with the
+footprint filter, from the camera being rendered (:class:`Footprint`). :func:`peak_eval`
+evaluates a Gaussian at its peak response along a ray in the Gaussian's local frame (3D Gaussian
+Ray Tracing), from a per-Gaussian record (:func:`record_columns`):
 
     o_l = diag(1/σ′) Rᵀ (o − μ),  d_l = diag(1/σ′) Rᵀ d,
     t*  = −(o_l · d_l) / (d_l · d_l),   m² = |o_l + t* d_l|²,   G = exp(−m²/2)
@@ -17,15 +19,21 @@ opacity by the ratio of the projected (2D) Gaussian areas seen along the ray,
 
 using det Σ⊥ = det Σ · dᵀ Σ⁻¹ d; for a hair segment seen from the side this is σ/σ′ of the
 thin axis (the rule of the issue), for a disc seen face-on it is 1. α = min(opacity · κ · G, 0.99).
+
+Nothing here knows a Mitsuba scene or sensor: the plugins (``plugins/integrators``) read those
+and hand arrays over.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
-from .proxy import FACES_PER_GAUSSIAN, face_normals_local
+from .proxy import face_normals_local
+from .sh import eval_sh
 
 ALPHA_MAX = 0.99
 
@@ -34,55 +42,36 @@ class SplatSceneError(ValueError):
     """A scene the integrator cannot render (no Gaussian shapes, mixed colour spaces, …)."""
 
 
-_SHAPE_FLAGS: dict = {}  # flags of built-in (C++) proxy shapes, which hold no Python attributes
+@dataclass
+class ShapeView:
+    """One layer of Gaussians as the renderer needs it, whichever shape (if any) holds it."""
+
+    shape: object        # the Mitsuba shape (BVH hits name it), or None outside a scene
+    count: int
+    data: object         # mi.Float [N·10] (centre, scale, quaternion xyzw)
+    opacities: object    # mi.Float [N]
+    sh_coeffs: object    # mi.Float [N·K·3]
+    sh_degree: int
+    extent: float
+    srgb: bool
+    footprint_filter: bool
+    footprint_scale: float
+    faces_per_gaussian: int = 1   # hull triangles per Gaussian (1 for analytic ``ellipsoids``)
+    two_sided: bool = False       # exits are hit too (our hull) and must be skipped
+    hull_footprint: object = None  # mi.Float [N]: the footprint the hulls cover (two-sided only)
 
 
-def _shape_key(shape) -> int:
-    import drjit as dr
-    import mitsuba as mi
+@dataclass(frozen=True)
+class Footprint:
+    """What the footprint filter needs of the camera being rendered."""
 
-    return int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0])  # registry id
-
-
-def set_shape_flags(shape, **flags) -> None:
-    """Remember ``srgb`` / ``strand_points`` of a built-in ``ellipsoidsmesh`` Gaussian shape."""
-    _SHAPE_FLAGS[_shape_key(shape)] = dict(flags)
-
-
-def shape_flags(shape) -> dict:
-    return _SHAPE_FLAGS.get(_shape_key(shape), {})
-
-
-def gaussian_shapes(scene) -> list:
-    """The scene's Gaussian shapes, in scene order: ``gaussians`` shapes (either proxy) and
-    Mitsuba's own ``ellipsoidsmesh`` / ``ellipsoids``."""
-    return [s for s in scene.shapes()
-            if getattr(s, "is_gaussian_shape", False) or s.is_ellipsoids()]
-
-
-def pixel_angle(sensor) -> float:
-    """Angle (radians) one pixel subtends at the centre of a perspective sensor."""
-    import mitsuba as mi
-
-    params = mi.traverse(sensor)
-    if "x_fov" not in params:
-        raise SplatSceneError(f"footprint_filter needs a perspective sensor (with x_fov); "
-                              f"got {type(sensor).__name__}")
-    fov = float(np.asarray(params["x_fov"]).reshape(-1)[0])
-    width = sensor.film().crop_size()[0]
-    return float(2.0 * np.tan(np.radians(fov) / 2.0) / width)  # a Python float keeps mi.Float
-
-
-def sensor_origin(sensor):
-    import mitsuba as mi
-
-    m = np.asarray(sensor.world_transform().matrix.numpy()).reshape(-1, 4, 4)[0]
-    return mi.ScalarPoint3f(*[float(v) for v in m[:3, 3]])
+    origin: tuple        # camera centre (metres)
+    pixel_angle: float   # radians one pixel subtends at the centre
 
 
 @dataclass
 class SplatPack:
-    """All Gaussians of a scene, structure of arrays (each ``mi.Float [N_total]``)."""
+    """All Gaussians of a render, structure of arrays (each ``mi.Float [N_total]``)."""
 
     mu: list            # 3 arrays, metres
     q: list             # 4 arrays, unit quaternion x, y, z, w
@@ -109,88 +98,46 @@ class SplatPack:
                          offsets=self.offsets, counts=self.counts, extents=self.extents,
                          sh_degree=self.sh_degree, filtered=self.filtered)
 
-
-@dataclass
-class ShapeView:
-    """What the integrator needs of one Gaussian shape, whichever its proxy."""
-
-    shape: object
-    count: int
-    data: object         # mi.Float [N·10] (centre, scale, quaternion xyzw)
-    opacities: object    # mi.Float [N]
-    sh_coeffs: object    # mi.Float [N·K·3]
-    sh_degree: int
-    extent: float
-    srgb: bool
-    footprint_filter: bool
-    footprint_scale: float
-    faces_per_gaussian: int  # hull triangles per Gaussian (1 for analytic ``ellipsoids``)
-    two_sided: bool          # exits are hit too (our hull) and must be skipped
+    def detached(self) -> "SplatPack":
+        return self.with_leaves([dr.detach(a) for a in self.leaves()])
 
 
-def shape_view(shape) -> ShapeView:
-    """A :class:`ShapeView` of a ``gaussians`` hull shape or a built-in ellipsoid shape."""
-    import drjit as dr
-    import mitsuba as mi
-
-    if getattr(shape, "is_gaussian_shape", False):
-        return ShapeView(shape, shape.count, shape.data, shape.opacities, shape.sh_coeffs,
-                         shape.sh_degree, shape.extent, shape.srgb, shape.footprint_filter,
-                         shape.footprint_scale, FACES_PER_GAUSSIAN, True)
-    params = mi.traverse(shape)
-    data, sh = params["data"], params["sh_coeffs"]
-    n = dr.width(data) // 10
-    k = dr.width(sh) // (3 * n)
-    flags = shape_flags(shape)
-    mesh = shape.shape_type() == int(mi.ShapeType.EllipsoidsMesh)
-    return ShapeView(shape, n, data, params["opacities"], sh, int(round(np.sqrt(k))) - 1,
-                     float(params["extent"]), bool(flags.get("srgb", False)), False, 0.0,
-                     FACES_PER_GAUSSIAN if mesh else 1, False)
+def _column(arr, stride: int, j: int, n: int):
+    return dr.gather(mi.Float, arr, dr.arange(mi.UInt32, n) * stride + j)
 
 
-def pinhole_origin(sensor):
-    """The centre every ray of ``sensor`` passes through (a ``perspective`` sensor), else None."""
-    if sensor is None or sensor.class_name() != "PerspectiveCamera":
-        return None  # thinlens, orthographic, ... : rays do not share a point
-    return tuple(float(c) for c in sensor_origin(sensor))
+def footprint_sizes(v: ShapeView, fp: Footprint):
+    """Footprint standard deviation ``s [N]`` (metres, detached) of each Gaussian of ``v``."""
+    o = fp.origin
+    mu = [_column(v.data, 10, j, v.count) for j in range(3)]
+    dist = dr.detach(dr.sqrt(sum(dr.square(mu[j] - o[j]) for j in range(3))))
+    return v.footprint_scale * fp.pixel_angle * dist
 
 
-def _shape_arrays(v: ShapeView, sensor, k_max: int, cull_origin=None, proxies=True):
-    import drjit as dr
-    import mitsuba as mi
-
+def _shape_arrays(v: ShapeView, fp: Footprint | None, k_max: int):
     n = v.count
-    idx = dr.arange(mi.UInt32, n)
-    col = lambda arr, stride, j: dr.gather(mi.Float, arr, idx * stride + j)  # noqa: E731
+    col = lambda arr, stride, j: _column(arr, stride, j, n)  # noqa: E731
     mu = [col(v.data, 10, j) for j in range(3)]
     s = [col(v.data, 10, 3 + j) for j in range(3)]
     q = [col(v.data, 10, 6 + j) for j in range(4)]
     qn = dr.rsqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
     q = [c * qn for c in q]
     opacity = mi.Float(v.opacities)
-    fp = None
     if v.footprint_filter:
-        o = sensor_origin(sensor)
-        dist = dr.detach(dr.sqrt(sum(dr.square(mu[j] - o[j]) for j in range(3))))
-        s_px = v.footprint_scale * pixel_angle(sensor) * dist
-        if proxies and v.shape.ensure_footprint(s_px):
-            v.shape._hulls_changed = True
+        if fp is None:
+            raise SplatSceneError("footprint_filter needs a perspective camera (its pixel angle)")
+        s_px = footprint_sizes(v, fp)
         sf = [dr.sqrt(dr.square(c) + dr.square(s_px)) for c in s]
         opacity = opacity * (s[0] / sf[0]) * (s[1] / sf[1]) * (s[2] / sf[2])
-        fp = v.shape.proxy_footprint
     else:
         sf = s
     k = (v.sh_degree + 1) ** 2
     sh = [col(v.sh_coeffs, 3 * k, j) for j in range(3 * k)]
     sh += [dr.zeros(mi.Float, n) for _ in range(3 * (k_max - k))]
-    if proxies and v.two_sided and v.shape.ensure_cull_origin(cull_origin):
-        v.shape._hulls_changed = True
-    if proxies and v.two_sided and v.shape.ensure_hulls():  # first BVH traversal: build them
-        v.shape._hulls_changed = True
     if v.two_sided:
         sd = [dr.detach(c) for c in s]
-        if fp is not None:
-            sd = [dr.sqrt(dr.square(c) + dr.square(fp)) for c in sd]
+        if v.hull_footprint is not None:
+            sd = [dr.sqrt(dr.square(c) + dr.square(v.hull_footprint)) for c in sd]
         inv_h = [dr.rcp(c * v.extent) for c in sd]
     else:
         inv_h = [dr.zeros(mi.Float, n) for _ in range(3)]  # culled proxies need no entry test
@@ -198,29 +145,15 @@ def _shape_arrays(v: ShapeView, sensor, k_max: int, cull_origin=None, proxies=Tr
                 opacity=opacity, sh=sh, inv_h=inv_h)
 
 
-def build_pack(scene, sensor, views=None, cull_origin=None, proxies=True) -> SplatPack:
-    """One :class:`SplatPack` for every Gaussian shape of ``scene`` (differentiable where
-    gradients are enabled on the shapes' parameters and not suspended).
-
-    ``cull_origin``: a point every ray of the coming traversal passes through (the centre of a
-    pinhole sensor, see :func:`pinhole_origin`) or None; ``hull`` shapes are culled for it (or
-    un-culled for None), rebuilding the BVH when that changes their faces.
-    ``proxies=False``: the traversal will not use the hit proxies (tile lists): leave them as
-    they are (no footprint growth, no culling).
-    """
-    import drjit as dr
-
-    views = views if views is not None else [shape_view(s) for s in gaussian_shapes(scene)]
+def build_pack(views: list, footprint: Footprint | None = None) -> SplatPack:
+    """One :class:`SplatPack` for the layers ``views`` (differentiable where gradients are
+    enabled on their arrays and not suspended); ``footprint``: the camera, for layers with the
+    footprint filter."""
     if not views:
         raise SplatSceneError("gaussian_splat: the scene holds no Gaussian shape ('gaussians', "
                               "'ellipsoidsmesh' or 'ellipsoids')")
     k_max = max((v.sh_degree + 1) ** 2 for v in views)
-    per = [_shape_arrays(v, sensor, k_max, cull_origin, proxies) for v in views]
-    grown = [v.shape for v in views if getattr(v.shape, "_hulls_changed", False)]
-    if grown:
-        scene.parameters_changed([])  # hulls grew for this sensor's footprint: rebuild the BVH
-        for shape in grown:
-            shape._hulls_changed = False
+    per = [_shape_arrays(v, footprint, k_max) for v in views]
     cat = (lambda xs: xs[0]) if len(per) == 1 else dr.concat
 
     def join(key):
@@ -238,53 +171,14 @@ def build_pack(scene, sensor, views=None, cull_origin=None, proxies=True) -> Spl
 
 
 def _gather3(arrs, g, active):
-    import drjit as dr
-    import mitsuba as mi
-
     return mi.Vector3f(*[dr.gather(mi.Float, a, g, active) for a in arrs])
 
 
-def rotation_t(pack: SplatPack, g, active):
-    """Rᵀ (world → local) of Gaussians ``g``."""
-    import drjit as dr
-    import mitsuba as mi
-
+def is_entry(pack: SplatPack, g, face, d, active):
+    """True where the hull face ``face`` (0..19) of Gaussian ``g`` is entered along ``d``
+    (n · d < 0 in the hull's unit-template frame)."""
     q = mi.Quaternion4f(*[dr.gather(mi.Float, a, g, active) for a in pack.q])
-    return dr.quat_to_matrix(mi.Matrix3f, q).T
-
-
-def peak_eval(pack: SplatPack, g, o, d, active):
-    """Evaluate Gaussians ``g`` along rays ``o + t d`` (``d`` unit) at their peak.
-
-    Returns ``(t_peak, m2, alpha, rt_d)``: ``t_peak`` relative to ``o`` (metres), the squared
-    Mahalanobis distance of the peak, ``α = min(opacity·κ·G, 0.99)`` and ``Rᵀ d``. Put ``o`` near
-    the Gaussian (the hit point, or the peak itself) for float32 accuracy.
-    """
-    import drjit as dr
-
-    rt = rotation_t(pack, g, active)
-    mu = _gather3(pack.mu, g, active)
-    inv_sf = _gather3(pack.inv_sf, g, active)
-    rt_d = rt @ d
-    dl = rt_d * inv_sf
-    ol = (rt @ (o - mu)) * inv_sf
-    dd = dr.dot(dl, dl)
-    t = -dr.dot(ol, dl) / dd
-    pl = dr.fma(dl, t, ol)
-    m2 = dr.dot(pl, pl)
-    opacity = dr.gather(type(t), pack.opacity, g, active)
-    if pack.filtered:
-        du = rt_d * _gather3(pack.inv_s, g, active)
-        opacity = opacity * dr.sqrt(dr.dot(du, du) / dd)
-    alpha = dr.minimum(opacity * dr.exp(-0.5 * m2), ALPHA_MAX)
-    return t, m2, alpha, rt_d
-
-
-def is_entry(pack: SplatPack, g, face, rt_d, active):
-    """True where the hull face ``face`` (0..19) of Gaussian ``g`` is entered (n · d < 0)."""
-    import drjit as dr
-    import mitsuba as mi
-
+    rt_d = dr.quat_to_matrix(mi.Matrix3f, q).T @ d
     normals = face_normals_local()
     nf = mi.Vector3f(*[dr.gather(mi.Float, mi.Float(normals[:, j]), face, active)
                        for j in range(3)])
@@ -293,11 +187,6 @@ def is_entry(pack: SplatPack, g, face, rt_d, active):
 
 def sh_colour(pack: SplatPack, g, d, active):
     """3DGS colour of Gaussians ``g`` seen along unit ``d`` (``mi.Color3f``)."""
-    import drjit as dr
-    import mitsuba as mi
-
-    from .sh import eval_sh
-
     k = (pack.sh_degree + 1) ** 2
     coeffs = [mi.Color3f(*[dr.gather(mi.Float, pack.sh[3 * i + c], g, active) for c in range(3)])
               for i in range(k)]
@@ -305,18 +194,14 @@ def sh_colour(pack: SplatPack, g, d, active):
 
 
 def shape_index(pack: SplatPack, g):
-    """Index (into :func:`gaussian_shapes`) of the shape holding global Gaussian ``g``."""
-    import drjit as dr
-    import mitsuba as mi
-
+    """Index (into the pack's layers) of the layer holding global Gaussian ``g``."""
     out = mi.UInt32(0)
     for k, off in enumerate(pack.offsets[1:], start=1):
         out = dr.select(g >= off, mi.UInt32(k), out)
     return out
 
 
-
-# ------------------------------------------------------------ primal evaluation records
+# ------------------------------------------------------------ per-Gaussian evaluation records
 RECORD_FLOATS = 16  # one 4×4 block (64 bytes) per Gaussian, two with the footprint filter
 
 
@@ -325,9 +210,6 @@ def record_columns(pack: SplatPack):
     for padding), differentiable in the pack. Block 0 rows: ``(M row i, μ_i)`` for i = 0..2
     with ``M = diag(1/σ′) Rᵀ``, then ``(opacity·Πσ/σ′, extent², 0, 0)``; with the footprint
     filter block 1 holds the rows of ``diag(1/σ) Rᵀ`` (for κ). Returns ``(columns, blocks)``."""
-    import drjit as dr
-    import mitsuba as mi
-
     n = dr.width(pack.opacity)
     idx = dr.arange(mi.UInt32, n)
     rt = dr.quat_to_matrix(mi.Matrix3f, mi.Quaternion4f(*pack.q)).T
@@ -356,9 +238,6 @@ def sh_columns(pack: SplatPack):
 
 def flatten_columns(cols):
     """Detached columns → one flat record array ``[N·len(cols)]`` (None → 0), evaluated."""
-    import drjit as dr
-    import mitsuba as mi
-
     n = dr.width(next(c for c in cols if c is not None))
     stride = len(cols)
     base = dr.arange(mi.UInt32, n) * stride
@@ -372,16 +251,13 @@ def flatten_columns(cols):
 
 def column_of(records, stride: int, k: int, n: int):
     """Column ``k`` (``[n]``) of a flat record array of ``stride`` floats per Gaussian."""
-    import drjit as dr
-    import mitsuba as mi
-
-    return dr.gather(mi.Float, records, dr.arange(mi.UInt32, n) * stride + k)
+    return _column(records, stride, k, n)
 
 
 def eval_records(pack: SplatPack):
-    """Per-Gaussian records for fast primal evaluation along many candidate rays (tile lists):
-    one gather of a 64-byte block instead of eleven scattered ones and no quaternion algebra
-    (layout: :func:`record_columns`; detached). Returns ``(mi.Float [N·16·blocks], blocks)``."""
+    """Per-Gaussian records for fast evaluation along many rays: one gather of a 64-byte block
+    instead of eleven scattered ones and no quaternion algebra (layout: :func:`record_columns`;
+    detached). Returns ``(mi.Float [N·16·blocks], blocks)``."""
     cols, blocks = record_columns(pack)
     return flatten_columns(cols), blocks
 
@@ -390,11 +266,6 @@ def sh_colour_record(records, stride: int, degree: int, g, d, active, mode=None)
     """:func:`sh_colour` from a flat SH record array (:func:`sh_columns` flattened by
     :func:`flatten_columns`): gathers of 4 consecutive floats; ``mode``: the reduction mode of
     their adjoint scatter-adds."""
-    import drjit as dr
-    import mitsuba as mi
-
-    from .sh import eval_sh
-
     mode = dr.ReduceMode.Auto if mode is None else mode
     flat = []
     for j in range(stride // 4):
@@ -407,21 +278,17 @@ def sh_colour_record(records, stride: int, degree: int, g, d, active, mode=None)
 
 def _rows_dot(m, v):
     """The first three rows of the 4×4 block ``m`` (their 3×3 part) times the vector ``v``."""
-    import mitsuba as mi
-
     return mi.Vector3f(*[m[i][0] * v.x + m[i][1] * v.y + m[i][2] * v.z for i in range(3)])
 
 
-def peak_eval_record(records, blocks: int, g, o, d, active, mode=None):
-    """:func:`peak_eval` from the records of :func:`eval_records` (or their differentiable
-    copy in a replay), evaluated from the point of the ray nearest the centre (float32 accuracy
-    for thin Gaussians far away).
+def peak_eval(records, blocks: int, g, o, d, active, mode=None):
+    """Evaluate Gaussians ``g`` along rays ``o + t d`` (``d`` unit) at their peak, from the
+    records of :func:`eval_records` (or their differentiable copy in a replay), evaluated from
+    the point of the ray nearest the centre (float32 accuracy for thin Gaussians far away).
 
-    Returns ``(t_peak, m2, alpha, extent²)``, ``t_peak`` relative to ``o`` (metres).
+    Returns ``(t_peak, m2, alpha, extent²)``: ``t_peak`` relative to ``o`` (metres), the squared
+    Mahalanobis distance of the peak, ``α = min(opacity·κ·G, 0.99)``.
     """
-    import drjit as dr
-    import mitsuba as mi
-
     mode = dr.ReduceMode.Auto if mode is None else mode  # of the adjoint scatter-adds
     m = dr.gather(mi.Matrix4f, records, g * blocks, active, mode=mode)
     mu = mi.Point3f(m[0][3], m[1][3], m[2][3])

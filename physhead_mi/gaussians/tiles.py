@@ -320,3 +320,88 @@ def _bin_chunk(g, box, state, m_e, S_e, m, tw, th, nx, ny, max_pairs):
     order = _stable_order(tile)                            # ... so each tile stays in key order
     start = np.searchsorted(tile[order], np.arange(nx * ny + 1))
     return start, g[row_g[rep_row[order]]]
+
+
+# ------------------------------------------------------------------ the lists a render uses
+TILE_CACHE = 8  # cameras whose tile lists are kept while the Gaussians do not change ...
+TILE_CACHE_PAIRS = 32_000_000  # ... within this many list entries (~8 bytes each)
+
+
+def tile_shape(tile_size: int, tile_height: int, cam: PinholeCamera) -> tuple:
+    """(width, height) of the tiles in pixels: ``tile_size``, or for -1 two pixels per 256 of
+    the film's larger side (measured: at 512², 4-px tiles render faster than 2-px ones and
+    halve the list building; at 256² 2 px is the faster); ``tile_height`` 0: square."""
+    ts = tile_size
+    if ts < 0:
+        ts = int(min(16, max(2, 2 ** round(np.log2(max(cam.width, cam.height) / 128)))))
+    return ts, tile_height or ts
+
+
+def pack_ellipsoids(pack):
+    """``(mu [N, 3], rot [N, 3, 3], h [N, 3])`` float64 of a ``splat.SplatPack``: centres,
+    local → world rotations and the ``extent``-σ′ half-axes the lists bin."""
+    import drjit as dr
+
+    from .quaternion import quat_to_matrix_numpy
+
+    mu = np.stack([np.asarray(dr.detach(a), np.float64) for a in pack.mu], 1)
+    q = np.stack([np.asarray(dr.detach(a), np.float64) for a in pack.q], 1)  # x y z w
+    sig = np.stack([1.0 / np.asarray(dr.detach(a), np.float64) for a in pack.inv_sf], 1)
+    ext = np.repeat(np.asarray(pack.extents, np.float64), pack.counts)
+    return mu, quat_to_matrix_numpy(q[:, [3, 0, 1, 2]]), sig * ext[:, None]
+
+
+def upload(cam: PinholeCamera, lists: TileLists, records, blocks: int):
+    """The Dr.Jit arrays a traversal reads (``composite.TileHits``)."""
+    import mitsuba as mi
+
+    from .composite import TileHits
+
+    return TileHits(cam, (lists.nx, lists.ny, lists.tile_w, lists.tile_h), mi.UInt32(lists.start),
+                    # one sentinel entry: gathers never read from an empty array
+                    mi.UInt32(np.append(lists.gaussian, np.uint32(0))),
+                    mi.Float(np.append(lists.key, np.float32(np.inf))), records, blocks)
+
+
+class TileListCache:
+    """Tile lists per camera (the last ``TILE_CACHE`` cameras: views rendered in turn, within
+    ``TILE_CACHE_PAIRS`` entries), kept while the Gaussians do not change. The key holds the
+    Dr.Jit variable ids of the parameter arrays, kept alive by the cache so that an id cannot
+    be reused. ``built`` counts the builds; ``last`` is the TileLists of the last lookup."""
+
+    def __init__(self):
+        self._entries = {}  # key -> (arrays kept alive, TileHits, TileLists)
+        self.built = 0
+        self.last = None
+
+    def clear(self):
+        self._entries.clear()
+
+    def lists(self, cam: PinholeCamera, tile: tuple, pack, views):
+        """``composite.TileHits`` of ``pack`` (the layers ``views``, ``splat.ShapeView``) seen
+        from ``cam`` with tiles of ``tile`` = (width, height) pixels."""
+        import drjit as dr
+
+        from . import splat
+
+        alive = [a for v in views for a in (v.data, v.opacities)]
+        key = (cam.key(), tuple(tile),
+               tuple((a.index, dr.width(a)) for a in alive),
+               tuple((v.extent, v.footprint_filter, v.footprint_scale) for v in views))
+        hit = self._entries.pop(key, None)
+        if hit is not None:
+            self._entries[key] = hit  # most recently used last
+            self.last = hit[2]
+            return hit[1]
+        if any(k[2] != key[2] for k in self._entries):
+            self._entries.clear()  # the Gaussians changed: every camera's lists are stale
+        records, blocks = splat.eval_records(pack)
+        lists = build_tile_lists(cam, *pack_ellipsoids(pack), tile)
+        hits = upload(cam, lists, records, blocks)
+        self._entries[key] = (alive, hits, lists)
+        while len(self._entries) > 1 and (len(self._entries) > TILE_CACHE or sum(
+                e[2].pairs for e in self._entries.values()) > TILE_CACHE_PAIRS):
+            self._entries.pop(next(iter(self._entries)))  # least recently used first
+        self.built += 1
+        self.last = lists
+        return hits

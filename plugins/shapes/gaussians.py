@@ -69,7 +69,7 @@ from physhead_mi.gaussians import proxy
 from physhead_mi.gaussians.core import (ELLIPSOID_STRUCT_SIZE, GaussianSet, GaussianSetError,
                                         from_ellipsoid_data, sh_degree_from_count,
                                         to_ellipsoid_data)
-from physhead_mi.gaussians.splat import set_shape_flags
+from physhead_mi.plugins.integrators._splat_scene import set_shape_flags
 from physhead_mi.props import Param, PluginParameterError, read_props
 
 PLUGIN_NAME = "gaussians"
