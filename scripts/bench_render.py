@@ -319,6 +319,81 @@ def bench_step(n, res, spp):
     return tf, t_all, t_sh, t_move, t_lists
 
 
+# ------------------------------------------------------------------- head-density fitting step
+def head_camera(vertices, res: int):
+    """A camera 0.6 m in front of the bundled head (OpenCV intrinsics), framing it."""
+    from physhead_mi.data.cameras import Camera, look_at
+
+    lo, hi = vertices.min(0), vertices.max(0)
+    centre = (lo + hi) / 2
+    eye = centre + np.array([0.0, 0.0, 0.6])
+    f = res / 2 / (0.6 * np.tan(np.radians(1))) * (0.6 * np.tan(np.radians(1))) / \
+        (0.55 * float(np.max(hi - lo)) / 0.6)
+    return Camera(f, f, res / 2, res / 2, res, res, look_at(eye, centre))
+
+
+def bench_head_step(res: int = 128, steps: int = 4):
+    """One fitting step of the head layer at a real head's density: the bundled FLAME head,
+    one Gaussian per triangle as GaussianAvatars initialises them (scale = triangle size,
+    opacity 0.3), L1 in the mask of a target (the same head with other colours and opacity
+    0.6, rendered once) with mi.ad.Adam on every parameter, ``res``², 1 spp, through
+    ``render_gaussians``. Returns (forward Timing, step Timing, stats)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from physhead_mi.flame.model import load_flame
+    from physhead_mi.gaussians.binding import (TriangleBinding, binding_table, bound_gaussians,
+                                               init_per_triangle)
+    from physhead_mi.gaussians.render import render_gaussians
+    from physhead_mi.gaussians.tiles import TileListCache
+
+    model = load_flame()
+    verts, faces = np.asarray(model.v_template, np.float64), np.asarray(model.f)
+    cam = head_camera(verts, res)
+    vt = mi.Float(verts.astype(np.float32).reshape(-1))
+    rng = np.random.default_rng(0)
+    truth = init_per_triangle(len(faces), opacity=0.6)
+    truth.sh[:, 0] = (rng.uniform(0.2, 0.8, (len(faces), 3)) - 0.5) / 0.28209479177387814
+    tgt = render_gaussians(bound_gaussians(truth.to_drjit(), vt, faces), cam, spp=4, aovs=True)
+    target, mask = tgt.image, mi.TensorXf(dr.select(tgt.alpha.array > 0.5, 1.0, 0.0),
+                                          tgt.alpha.shape + (1,))
+    weight = 1.0 / (3 * max(float(dr.sum(mask.array)[0]), 1.0))
+    b = init_per_triangle(len(faces), opacity=0.3).to_drjit()
+    table = binding_table(faces, b)
+    names = ["local_means", "log_scales", "local_quats", "opacity_logits", "sh"]
+    opt = mi.ad.Adam(lr=1e-3)
+    for k in names:
+        opt[k] = getattr(b, k)
+    cache = TileListCache()
+    state = {"step": 0, "stats": None}
+
+    def gaussians():
+        return bound_gaussians(TriangleBinding(b.face_index, *[opt[k] for k in names]), vt,
+                               faces, table=table)
+
+    def forward():
+        return render_gaussians(gaussians(), cam, spp=1, seed=state["step"], cache=cache).image
+
+    def step():
+        state["step"] += 1
+        out = render_gaussians(gaussians(), cam, spp=1, seed=state["step"], cache=cache)
+        loss = dr.sum(dr.abs(out.image - target) * mask, axis=None) * weight  # L1 in the mask
+        dr.backward(loss)
+        opt.step()
+        state["stats"] = out.stats
+        return loss
+
+    _, tf = timed(forward)
+    _, ts = timed(step, repeats=steps)
+    st = state["stats"]
+    n_rays = res * res
+    stats = {"candidates": float(dr.sum(st["candidates"])[0]) / n_rays,
+             "p95": float(np.percentile(np.array(st["candidates"]), 95)),
+             "restarts": float(dr.sum(st["restarts"])[0]) / n_rays,
+             "builds": cache.built, "steps": state["step"], "gaussians": len(faces)}
+    return tf, ts, stats
+
+
 # ---------------------------------------------------------------------------------------- main
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])

@@ -311,3 +311,25 @@ def test13_lists_are_cached_per_camera_until_the_gaussians_change(rng):
     params.update()
     moved = np.array(mi.render(sc, sensor=views[0], integrator=i, spp=1))
     assert i.lists_built == 3 and np.abs(moved - imgs[0]).max() > 1e-3  # rebuilt, and it moved
+
+
+def test14_peak_keys_bound_every_accepted_peak(rng):
+    """peak_keys (the lists' sort keys) lower-bound the distance from the centre of the peak of
+    every ray from it that the Gaussian accepts (peak inside its ellipsoid), are at least the
+    support-plane keys, and are nearly attained by a sphere: sqrt(D² − r²), not D − r."""
+    cam = tiles.pinhole_camera(sensor_of())
+    c = np.asarray(cam.centre)
+    mu, rot, h = random_ellipsoids(rng, 40)
+    key = tiles.peak_keys(cam, mu, rot, h)
+    assert (key >= tiles.distance_keys(cam, mu, rot, h) - 1e-15).all()
+    pts = surface_points(rng, mu, rot, h, 3000)
+    pts = mu[:, None] + (pts - mu[:, None]) * rng.uniform(0, 1, (1, 3000, 1)) ** (1 / 3)
+    d = pts - c
+    d /= np.linalg.norm(d, axis=2, keepdims=True)                       # rays from c, [N, M, 3]
+    w = np.einsum("nji,nmj->nmi", rot, d) / h[:, None]                   # whitened direction
+    cw = np.einsum("nji,nj->ni", rot, c - mu) / h                        # whitened centre
+    t = -np.einsum("nmi,ni->nm", w, cw) / np.einsum("nmi,nmi->nm", w, w)  # peak along each ray
+    inside = np.linalg.norm(cw[:, None] + t[..., None] * w, axis=2) <= 1 + 1e-12
+    assert inside.mean() > 0.9 and (t[inside] >= key[:, None].repeat(3000, 1)[inside] - 1e-12).all()
+    k = tiles.peak_keys(cam, np.array([[0, 0, 1.0]]), np.eye(3)[None], np.full((1, 3), 0.1))
+    assert np.allclose(k, np.sqrt(1.0 - 0.01), atol=1e-12)

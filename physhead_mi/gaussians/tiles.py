@@ -151,6 +151,21 @@ def distance_keys(cam: PinholeCamera, mu, rot, h):
     return dist - np.linalg.norm(local, axis=1)
 
 
+def peak_keys(cam: PinholeCamera, mu, rot, h):
+    """Lower bound ``[N]`` of the distance from the camera centre ``c`` of every **peak** a ray
+    from ``c`` can accept (peak inside the ``h`` ellipsoid): the larger of
+    :func:`distance_keys` and the bound of the whitened frame. There (``x′ = diag(1/h) Rᵀ
+    (x − μ)``, the ellipsoid the unit ball) a ray's peak ``p′`` is the foot of the
+    perpendicular from the origin, so ``|p′ − c′|² = |c′|² − |p′|² ≥ |c′|² − 1``, and back in
+    the world ``|p − c| ≥ h_min · sqrt(|c′|² − 1)``. For a sphere of radius r at distance D
+    that is sqrt(D² − r²) ≈ D − r²/2D instead of D − r: the buffer composites a hit soon after
+    its peak instead of holding every hit of a surface layer pending (fewer restarts)."""
+    rel = mu - np.asarray(cam.centre, np.float64)
+    cw = np.matmul(rel[:, None, :], rot)[:, 0] / h            # −c′ (its norm is what counts)
+    thales = h.min(axis=1) * np.sqrt(np.maximum(np.einsum("ni,ni->n", cw, cw) - 1.0, 0.0))
+    return np.maximum(distance_keys(cam, mu, rot, h), thales)
+
+
 def _ellipse_rows(m, S, ya, yb):
     """x-range ``(left, right)`` of the ellipses ``(x − m)ᵀ S⁻¹ (x − m) ≤ 1`` (``m [R, 2]``,
     ``S [R, 2, 2]``) within the strips ``ya ≤ y ≤ yb``; left > right where a strip misses.
@@ -191,7 +206,7 @@ MAX_PAIRS = 64_000_000  # list entries (≈ 512 MB while binning): beyond, the t
 def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size=8,
                      max_pairs: int = MAX_PAIRS) -> TileLists:
     """Bin ellipsoids (see :func:`silhouette_boxes`) into ``tile_size``-pixel tiles, each list
-    sorted by :func:`distance_keys`. Arrays as in :func:`silhouette_boxes` (float64);
+    sorted by :func:`peak_keys`. Arrays as in :func:`silhouette_boxes` (float64);
     ``tile_size``: pixels, an int (square tiles) or ``(width, height)``.
 
     Gaussians that cover much of the screen (a fresh optimisation, a camera inside the cloud)
@@ -224,10 +239,10 @@ def _map_chunks(work, chunks) -> list:
 
 
 def _per_gaussian(cam, mu, rot, h):
-    """:func:`silhouettes` and :func:`distance_keys`, in chunks on worker threads."""
+    """:func:`silhouettes` and :func:`peak_keys`, in chunks on worker threads."""
     parts = np.array_split(np.arange(len(mu)), _threads(len(mu)))
     out = _map_chunks(lambda i: (silhouettes(cam, mu[i], rot[i], h[i]),
-                                 distance_keys(cam, mu[i], rot[i], h[i])), parts)
+                                 peak_keys(cam, mu[i], rot[i], h[i])), parts)
     sil = tuple(np.concatenate([o[0][k] for o in out]) for k in range(7))
     return sil, np.concatenate([o[1] for o in out])
 
