@@ -2,21 +2,40 @@
 
 Each subcommand lives in its own module exposing ``HELP`` (one line), ``add_arguments(parser)``
 and ``run(args) -> int``. The variant is set here, once, before a subcommand runs.
+
+One error path: every refusal the project raises on purpose derives from
+:class:`physhead_mi.errors.PhysheadError` (plus the few standard ones listed in
+:data:`USER_ERRORS`); each is printed as one line ``physhead-mi <subcommand>: <message>`` with exit
+code 2. Any other exception is a bug and keeps its traceback. ``--debug`` shows the traceback of
+a refusal too. SIGINT and SIGTERM stop a subcommand (exit 130 / 143); the output helpers leave an
+interrupted output folder as ``<out>.partial``, never as a folder that looks complete.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import traceback
+
+from .errors import PhysheadError
+from .llvm import LLVMNotFoundError
 
 # subcommand -> module; a module that is not there yet is left out of the CLI.
 SUBCOMMANDS = {
     "doctor": "physhead_mi.commands.doctor",
     "render": "physhead_mi.commands.render",
     "simulate": "physhead_mi.sim.command",
-    "capture": "physhead_mi.data.command",
+    "capture": "physhead_mi.commands.capture",
 }
+
+EXIT_REFUSED = 2      # a bad file, scene, option or output folder (one line on stderr)
+EXIT_INTERRUPTED = 130
+
+# standard exceptions that mean "the input is bad", not "the code is wrong"
+USER_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError,
+               LLVMNotFoundError)  # llvm.py runs as a plain script in setup: stdlib only
 
 
 def _available():
@@ -38,18 +57,41 @@ def build_parser() -> argparse.ArgumentParser:
         help="Mitsuba variant: llvm_ad_rgb (CPU, default) or cuda_ad_rgb "
              "(also set by $PHYSHEAD_VARIANT)",
     )
+    debug_help = "show the traceback of a refused input too (errors are one line otherwise)"
+    parser.add_argument("--debug", action="store_true", help=debug_help)
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND", required=True)
     for name, module in _available():
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
+        # accepted after the subcommand too; SUPPRESS keeps the main parser's value otherwise
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=debug_help)
         p.set_defaults(_module=module)
     return parser
 
 
+def refusal_types() -> tuple[type, ...]:
+    """The exception types reported as one line with exit code 2."""
+    types = [PhysheadError, *USER_ERRORS]
+    # errors of modules that predate the common base class (only when they are loaded at all)
+    for module, name in (("physhead_mi.gaussians.splat", "SplatSceneError"),):
+        cls = getattr(sys.modules.get(module), name, None)
+        if isinstance(cls, type) and not issubclass(cls, PhysheadError):
+            types.append(cls)
+    return tuple(types)
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the main thread is (the same clean-up path as Ctrl-C)."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .llvm import LLVMNotFoundError
-
+    where = f"physhead-mi {args.command}"
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         # doctor checks the variant itself, so that it can report instead of fail
         if getattr(args._module, "NEEDS_VARIANT", True):
@@ -57,18 +99,25 @@ def main(argv: list[str] | None = None) -> int:
 
             set_variant(args.variant)
         return int(args._module.run(args) or 0)
-    except (LLVMNotFoundError,) as e:
-        print(f"physhead-mi: {e}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt as e:
+        term = isinstance(e, _Terminated)
+        if args.debug:
+            traceback.print_exc()
+        print(f"{where}: {'terminated' if term else 'interrupted'}; nothing complete was left "
+              "behind (an output folder being written stays as <out>.partial)", file=sys.stderr)
+        return 128 + signal.SIGTERM if term else EXIT_INTERRUPTED
     except Exception as e:
-        from .scene import SceneError
-        from .variant import VariantError
-        from .props import PluginParameterError
-
-        if isinstance(e, (SceneError, VariantError, PluginParameterError, FileNotFoundError)):
-            print(f"physhead-mi {args.command}: {e}", file=sys.stderr)
-            return 2
-        raise
+        if not isinstance(e, refusal_types()):
+            raise
+        if args.debug:
+            traceback.print_exc()
+        message = "; ".join(ln.strip() for ln in str(e).splitlines() if ln.strip()) or type(e).__name__
+        if isinstance(e, USER_ERRORS) and getattr(e, "filename", None):
+            message = f"{e.strerror or type(e).__name__}: {e.filename}"
+        print(f"{where}: {message}", file=sys.stderr)
+        return EXIT_REFUSED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -10,8 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
+from .errors import PhysheadError
 
-class PluginParameterError(ValueError):
+
+class PluginParameterError(PhysheadError, ValueError):
     """A bad plugin parameter; the message names the plugin, the key and what is allowed."""
 
 

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import os
 
+from .errors import PhysheadError
+
 DEFAULT_VARIANT = "llvm_ad_rgb"
 ENV_VAR = "PHYSHEAD_VARIANT"
 SUPPORTED_VARIANTS = ("llvm_ad_rgb", "cuda_ad_rgb")
 
 
-class VariantError(RuntimeError):
+class VariantError(PhysheadError, RuntimeError):
     """The requested variant does not exist or cannot run on this machine."""
 
 
@@ -62,8 +64,22 @@ def set_variant(name: str | None = None) -> str:
     return name
 
 
-def register_plugins() -> list[str]:
-    """Register every plugin under ``physhead_mi.plugins`` for the current variant (idempotent)."""
-    from .plugins import register_all
+_plugin_names: list[str] = []  # what the last registration registered (plugin type names)
 
-    return register_all()
+
+def register_plugins() -> list[str]:
+    """Register every plugin under ``physhead_mi.plugins`` for the current variant (idempotent).
+
+    The only place in the core that imports the plugins: entry points reach it through
+    :func:`set_variant`; the rest of the core asks :func:`registered_plugin_names`.
+    """
+    from .plugins import register_all, registered_plugin_names as _names
+
+    modules = register_all()
+    _plugin_names[:] = _names()
+    return modules
+
+
+def registered_plugin_names() -> list[str]:
+    """Plugin type names registered by :func:`register_plugins` (empty before it ran)."""
+    return list(_plugin_names)

@@ -25,7 +25,7 @@ kind       elements                          ``value="..."``
 ``Reader(..., rgb=True)`` also accepts ``<rgb>`` for the vector kinds. A field's metadata
 (:func:`meta`) may give an inclusive range (``low``, ``high``), allowed values (``choices``) and
 ``doc`` (quoted in the range error). Every error is raised as the caller's exception class (a subclass of
-:class:`physhead_mi.scene.SceneError`) and names the file, the line, the element and what is
+:class:`physhead_mi.mitsuba_scene.SceneError`) and names the file, the line, the element and what is
 allowed.
 """
 

@@ -13,6 +13,8 @@ import importlib
 import pkgutil
 import sys
 
+import mitsuba as mi
+
 _SUBPACKAGES = ("integrators", "shapes")
 _registered: dict[str, str] = {}  # module name -> variant it was registered for
 
@@ -29,8 +31,6 @@ def plugin_modules() -> list[str]:
 
 def register_all() -> list[str]:
     """Import (or re-import for a new variant) every plugin module; returns their names."""
-    import mitsuba as mi
-
     variant = mi.variant()
     if variant is None:
         raise RuntimeError("set a Mitsuba variant before registering plugins "

@@ -34,7 +34,7 @@ def _render(scene, sensor, spp, seed=0):
 def _setup(strands: int, res: int, tmp: Path):
     from physhead_mi.data import synthetic as S
     from physhead_mi.data.cameras import RigConfig, sphere_cap_rig
-    from physhead_mi.data.scene_file import load_capture_scene
+    from physhead_mi.data.capture_scene import load_capture_scene
     from physhead_mi.hair.groom import GroomConfig, generate_groom
 
     repo = Path(__file__).resolve().parents[1]

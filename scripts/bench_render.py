@@ -66,7 +66,7 @@ def rmse(a, b) -> float:
 def surface_gaussians(n: int, seed: int = 0, radius: float = 0.25, flatness: float = 0.1):
     """N flat Gaussians tangent to a sphere, ~10 deep (σ = R·sqrt(10/N)), centres in a shell
     2σ thick; normal axis ``flatness``·σ."""
-    from physhead_mi.gaussians.core import GaussianSet
+    from physhead_mi.gaussians.gaussian_set import GaussianSet
     from physhead_mi.gaussians.sh import SH_C0
 
     rng = np.random.default_rng(seed)
@@ -95,7 +95,7 @@ def surface_gaussians(n: int, seed: int = 0, radius: float = 0.25, flatness: flo
 
 def hair_gaussians(strands: int, segments: int, seed: int = 1, thin: float = 1e-4):
     """Procedural hanging strands on a sphere cap, one thin Gaussian per segment."""
-    from physhead_mi.gaussians.core import GaussianSet
+    from physhead_mi.gaussians.gaussian_set import GaussianSet
     from physhead_mi.gaussians.sh import SH_C0
 
     rng = np.random.default_rng(seed)
@@ -156,7 +156,7 @@ def our_scene(g, res, sampler=None, **kw):
 def volprim_scene(g, res, shape_type="ellipsoids", camera=([0, 0, 1.0], [0, 0, 0], 35.0)):
     import mitsuba as mi
 
-    from physhead_mi.gaussians.core import to_ellipsoid_data
+    from physhead_mi.gaussians.gaussian_set import to_ellipsoid_data
 
     n = g.count
     return mi.load_dict({"type": "scene", "sensor": sensor_dict(res, 1, *camera), "e": {

@@ -11,7 +11,7 @@ import pytest
 
 from physhead_mi.cli import main as cli_main
 from physhead_mi.data.dataset import read_capture
-from physhead_mi.data.scene_file import CaptureSceneError, load_capture_scene, parse_capture_string
+from physhead_mi.data.capture_scene import CaptureSceneError, load_capture_scene, parse_capture_string
 
 TINY = """<scene version="3.0.0">
     <default name="frames" value="2"/>
@@ -227,7 +227,7 @@ def test06_scene_file_errors_name_line_element_and_allowed(text, match):
 def test07_default_scene_parses_and_cli_overrides_win(repo_root):
     from argparse import Namespace
 
-    from physhead_mi.data.command import apply_overrides
+    from physhead_mi.commands.capture import apply_overrides
 
     cfg = load_capture_scene(repo_root / "scenes" / "synthetic" / "default.xml")
     assert cfg.rig.n_views == 16 and cfg.has_simulation and cfg.hair.source == "auto"
@@ -274,7 +274,7 @@ def test08_hair_from_a_strand_file_moves_rigidly_without_a_simulation(tmp_path):
     assert not cfg.has_simulation
     from argparse import Namespace
 
-    from physhead_mi.data.command import apply_overrides
+    from physhead_mi.commands.capture import apply_overrides
 
     cfg = apply_overrides(cfg, Namespace(views=1, frames=2, res=32, spp=1, static_views=0,
                                          strands=None, seed=None))

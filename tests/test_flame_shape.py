@@ -7,7 +7,7 @@ import pytest
 
 from physhead_mi.flame import FlameParams, flame_vertices_numpy, load_flame
 from physhead_mi.props import PluginParameterError
-from physhead_mi.scene import load_scene
+from physhead_mi.mitsuba_scene import load_scene
 
 SCENE = "scenes/flame/head.xml"
 SEED_GRAD = 2

@@ -12,7 +12,7 @@ import physhead_mi
 from physhead_mi import llvm
 from physhead_mi.cli import main as cli_main
 from physhead_mi.props import Param, PluginParameterError, read_props
-from physhead_mi.scene import SceneError, load_scene, parse_defines
+from physhead_mi.mitsuba_scene import SceneError, load_scene, parse_defines
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -7,7 +7,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from physhead_mi.gaussians.core import (GaussianSet, GaussianSetError, from_ellipsoid_data,
+from physhead_mi.gaussians.gaussian_set import (GaussianSet, GaussianSetError, from_ellipsoid_data,
                                         to_ellipsoid_data)
 from physhead_mi.gaussians.ply import GaussianPlyError, read_gaussians_ply, write_gaussians_ply
 from physhead_mi.gaussians.sh import eval_sh_numpy, sh_basis_numpy, SH_C0
@@ -219,7 +219,7 @@ def test12_strand_shape_checks_segment_count(rng):
 
 def test13_scene_files_load_and_render(tmp_path, rng, repo_root):
     """scenes/gaussians/*.xml with .ply files written here; AOV channels come out."""
-    from physhead_mi.scene import load_scene
+    from physhead_mi.mitsuba_scene import load_scene
 
     g = random_set(rng, n=20, degree=3)
     g.means = (g.means * 0.03).astype(np.float32)

@@ -105,7 +105,7 @@ def test03_curve_file_round_trip_and_mitsuba_control_points(tmp_path):
 def test04_scene_renders_with_gaussian_splat_and_as_curves_with_path(tmp_path, curtain_file, repo_root):
     """The two hair scenes draw the same strands: the splat alpha matches the curves' silhouette."""
     import mitsuba as mi
-    from physhead_mi.scene import load_scene
+    from physhead_mi.mitsuba_scene import load_scene
 
     curves = write_curve_file(tmp_path / "curtain.txt", resample_arclength(_curtain(), 12), 5e-4)
     # footprint filter off: the Gaussians are made thick (5e-4 m) so both renders resolve them
@@ -206,7 +206,7 @@ def test08_animation_frame_update_of_a_strand_shape(curtain_file):
     """update_strand_shape writes the packed Gaussians of moved strands into <id>.data."""
     import mitsuba as mi
 
-    from physhead_mi.gaussians.core import to_ellipsoid_data
+    from physhead_mi.gaussians.gaussian_set import to_ellipsoid_data
     from physhead_mi.gaussians.strands import (strand_ellipsoid_data, strand_gaussians,
                                                update_strand_shape)
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from physhead_mi.hair.strands import Strands, point_index
+from physhead_mi.hair.resample import point_index
+from physhead_mi.hair.strands import Strands
 
 
 def test01_views_and_selection(rng):

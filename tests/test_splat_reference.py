@@ -83,7 +83,7 @@ def test01_quat_matrix_is_rotation_and_w_first():
 
 
 def test02_single_gaussian_peak_is_analytic():
-    from physhead_mi.gaussians.core import GaussianSet
+    from physhead_mi.gaussians.gaussian_set import GaussianSet
 
     g = GaussianSet(means=np.array([[0.0, 0.0, 1.0]]), scales=np.array([[0.1, 0.2, 0.05]]),
                     quats=np.array([[1.0, 0, 0, 0]]), opacities=np.array([0.8]),

@@ -59,7 +59,7 @@ def test03_quaternion_conversion_round_trip(rng):
     np.testing.assert_allclose(matrix_to_quat_numpy(quat_to_matrix_numpy(q)), q, atol=1e-12)
     # the branch-free Dr.Jit version on frames near each of the four Shepperd cases
     import mitsuba as mi
-    from physhead_mi.gaussians.strands import _quat_from_columns
+    from physhead_mi.gaussians.quaternion import quat_from_columns_drjit as _quat_from_columns
     r = quat_to_matrix_numpy(q).astype(np.float32)
     cols = [mi.Vector3f(*[mi.Float(r[:, k, c]) for k in range(3)]) for c in range(3)]
     qd = np.stack([np.asarray(v) for v in _quat_from_columns(*cols)], axis=1)

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from physhead_mi.scene import SceneError
+from physhead_mi.mitsuba_scene import SceneError
 from physhead_mi.xmlsyntax import Reader, field_kind, meta, parse_xml
 
 

@@ -70,7 +70,7 @@ def run(args) -> int:
         v = dr.detail.llvm_version()
         print(f"LLVM backend  {'.'.join(map(str, v))} (as loaded by Dr.Jit), "
               f"{dr.thread_count()} threads")
-    from ..plugins import registered_plugin_names
+    from ..variant import registered_plugin_names
 
     print(f"plugins       {', '.join(registered_plugin_names()) or '(none yet)'}")
     try:

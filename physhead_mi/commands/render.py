@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import time
 
+import mitsuba as mi
+
 HELP = "render a Mitsuba scene file (with physhead-mi plugins) to EXR and/or PNG"
 
 
@@ -20,11 +22,10 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    import mitsuba as mi
     import numpy as np
 
     from ..io.images import write_image
-    from ..scene import load_scene, parse_defines
+    from ..mitsuba_scene import load_scene, parse_defines
 
     if args.spp is not None and args.spp < 1:
         raise ValueError(f"--spp must be >= 1, got {args.spp}")

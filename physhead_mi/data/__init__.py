@@ -3,7 +3,7 @@
 - :mod:`.cameras`   ``Camera`` (OpenCV intrinsics + camera-to-world), rigs, ``camera_to_sensor``
 - :mod:`.dataset`   ``read_capture`` (typed records, clear errors), the writer
 - :mod:`.synthetic` ``generate_capture``: path-traced ground truth (RGB, bald, masks, strands)
-- :mod:`.scene_file` ``load_capture_scene`` for ``<capture>`` scene files
+- :mod:`.capture_scene` ``load_capture_scene`` for ``<capture>`` scene files
 - :mod:`.texture`, :mod:`.lighting`, :mod:`.subject`: the procedural subject and its light
 See ``docs/capture.md``.
 """

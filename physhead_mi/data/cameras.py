@@ -26,7 +26,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
+import mitsuba as mi
 import numpy as np
+
+from ..errors import PhysheadError
 
 # OpenCV camera axes (x right, y down, z forward) -> OpenGL/NeRF axes (x right, y up, z back)
 # and -> Mitsuba's sensor axes (x left, y up, z forward); both are their own inverse.
@@ -34,7 +37,7 @@ CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 CV_TO_MITSUBA = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 
-class CameraError(ValueError):
+class CameraError(PhysheadError, ValueError):
     """Invalid camera parameters; the message names the camera and the value."""
 
 
@@ -163,7 +166,6 @@ def sensor_dict(cam: Camera, *, spp: int = 16, sampler: str = "independent", see
             f"{cam.camera_id or 'camera'}: non-square pixels (fx={cam.fx}, fy={cam.fy}) would put "
             f"points up to {err:.2f} px off vertically in Mitsuba's square-pixel perspective "
             f"sensor (allowed {max_pixel_aspect_error_px} px); resample the image to square pixels")
-    import mitsuba as mi
 
     film = dict(film) if film is not None else {}
     film.setdefault("type", "hdrfilm")
@@ -186,8 +188,6 @@ def sensor_dict(cam: Camera, *, spp: int = 16, sampler: str = "independent", see
 
 def camera_to_sensor(cam: Camera, **kw):
     """The Mitsuba ``perspective`` sensor (``mi.Sensor``) of ``cam``; options as :func:`sensor_dict`."""
-    import mitsuba as mi
-
     return mi.load_dict(sensor_dict(cam, **kw))
 
 

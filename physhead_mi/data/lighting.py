@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import mitsuba as mi
 import numpy as np
 
 
@@ -58,8 +59,6 @@ def sky_envmap(cfg: EnvLightConfig | None = None) -> np.ndarray:
 
 def envmap_emitter(image: np.ndarray, scale: float = 1.0) -> dict:
     """``mi.load_dict`` entry of an ``envmap`` emitter showing ``image`` ``[H, W, 3]`` (linear)."""
-    import mitsuba as mi
-
     image = np.ascontiguousarray(image, dtype=np.float32)
     if image.ndim != 3 or image.shape[2] != 3 or not np.all(np.isfinite(image)) or image.min() < 0:
         raise ValueError(f"envmap image must be finite, >= 0, [H, W, 3]; got shape {image.shape}")
@@ -68,8 +67,6 @@ def envmap_emitter(image: np.ndarray, scale: float = 1.0) -> dict:
 
 def area_light(position, target, size: float = 0.3, radiance=(5.0, 5.0, 5.0)) -> dict:
     """A square ``rectangle`` area light of side ``size`` (m) at ``position`` facing ``target``."""
-    import mitsuba as mi
-
     position = np.asarray(position, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
     d = target - position

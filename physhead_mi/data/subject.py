@@ -13,6 +13,7 @@ import dataclasses
 import os
 from dataclasses import dataclass
 
+import mitsuba as mi
 import numpy as np
 
 from .texture import mitsuba_texcoords
@@ -128,8 +129,6 @@ def vertex_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def head_mesh(head: HeadAsset, vertices: np.ndarray, bsdf: dict, shape_id: str = "head"):
     """A Mitsuba mesh of ``head`` at ``vertices`` ``[V, 3]`` with ``bsdf`` (a load_dict entry)."""
-    import mitsuba as mi
-
     split = split_corners(head.faces, head.f_uv)
     props = mi.Properties()
     props["bsdf"] = mi.load_dict(bsdf)
@@ -149,8 +148,6 @@ def update_head_mesh(params, key_prefix: str, split: CornerSplit, vertices: np.n
                      faces: np.ndarray) -> None:
     """Move the mesh ``<key_prefix>`` in scene ``params`` to new FLAME ``vertices`` ``[V, 3]``
     (``faces [F, 3]`` the FLAME triangles, for the normals)."""
-    import mitsuba as mi
-
     params[f"{key_prefix}.vertex_positions"] = mi.Float(np.asarray(vertices, np.float32)[split.vertex_of].ravel())
     # given with the positions, Mitsuba keeps them instead of recomputing (non-deterministically)
     params[f"{key_prefix}.vertex_normals"] = mi.Float(
@@ -175,8 +172,6 @@ def hair_curves(strands: np.ndarray, radius: float, bsdf: dict, path: str) -> di
 
 def update_hair_curves(params, key_prefix: str, strands: np.ndarray, radius: float) -> None:
     """Move the curves ``<key_prefix>`` in scene ``params`` to ``strands`` ``[m, n, 3]``."""
-    import mitsuba as mi
-
     s = np.asarray(strands, np.float32)
     cp = np.concatenate([s, np.full(s.shape[:2] + (1,), radius, np.float32)], -1)
     params[f"{key_prefix}.control_points"] = mi.Float(cp.ravel())

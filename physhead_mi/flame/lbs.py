@@ -12,8 +12,11 @@ The model's constant arrays are converted once per variant and cached on the mod
 
 from __future__ import annotations
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
+from ..gaussians.quaternion import rodrigues_drjit
 from .lbs_reference import head_transform, posed_joints  # noqa: F401  (NumPy, re-exported)
 from .model import FlameModel
 from .params import FlameParams, padded
@@ -23,8 +26,6 @@ class _DrJitModel:
     """The model's constant arrays as Dr.Jit arrays of one variant."""
 
     def __init__(self, model: FlameModel):
-        import mitsuba as mi
-
         V = model.n_vertices
         f32 = np.float32
         self.V = V
@@ -40,8 +41,6 @@ class _DrJitModel:
 
 def drjit_model(model: FlameModel) -> _DrJitModel:
     """Cached Dr.Jit arrays of ``model`` for the current variant."""
-    import mitsuba as mi
-
     key = ("lbs", mi.variant())
     if key not in model._cache:
         model._cache[key] = _DrJitModel(model)
@@ -50,9 +49,6 @@ def drjit_model(model: FlameModel) -> _DrJitModel:
 
 def _flat(x, n: int, name: str):
     """A parameter as an ``mi.Float`` of width ``n`` (NumPy padded with zeros; Dr.Jit gathered)."""
-    import drjit as dr
-    import mitsuba as mi
-
     if x is None:
         return dr.zeros(mi.Float, n)
     if isinstance(x, mi.TensorXf):
@@ -68,37 +64,12 @@ def _flat(x, n: int, name: str):
     return mi.Float(padded(x, n, name).astype(np.float32))
 
 
-def rodrigues_drjit(aa):
-    """Axis-angle ``mi.Vector3f`` → ``mi.Matrix3f`` (R = I + a·K + b·K², series near θ = 0).
-
-    θ² is clamped before the square root in the series branch, so the gradient at θ = 0 is
-    finite (a plain norm would give NaN there).
-    """
-    import drjit as dr
-    import mitsuba as mi
-
-    th2 = dr.squared_norm(aa)
-    small = th2 < 1e-8
-    th = dr.sqrt(dr.select(small, 1.0, th2))
-    a = dr.select(small, 1.0 - th2 / 6.0, dr.sin(th) / th)
-    b = dr.select(small, 0.5 - th2 / 24.0, (1.0 - dr.cos(th)) / (th * th))
-    x, y, z = aa.x, aa.y, aa.z
-    zero = dr.zeros(mi.Float, dr.width(x))
-    K = mi.Matrix3f(zero, -z, y, z, zero, -x, -y, x, zero)
-    return mi.Matrix3f(1.0) + a * K + b * (K @ K)
-
-
 def _vec3(flat, k: int):
     """Element k (a width-1 ``mi.Vector3f``) of a flat xyz-interleaved ``mi.Float``."""
-    import drjit as dr
-    import mitsuba as mi
-
     return mi.Vector3f(*(dr.gather(mi.Float, flat, mi.UInt32(3 * k + i)) for i in range(3)))
 
 
 def _rigid(R, t):
-    import mitsuba as mi
-
     return mi.Matrix4f(R[0, 0], R[0, 1], R[0, 2], t.x,
                        R[1, 0], R[1, 1], R[1, 2], t.y,
                        R[2, 0], R[2, 1], R[2, 2], t.z,
@@ -106,8 +77,6 @@ def _rigid(R, t):
 
 
 def _rot(M):
-    import mitsuba as mi
-
     return mi.Matrix3f(M[0, 0], M[0, 1], M[0, 2], M[1, 0], M[1, 1], M[1, 2], M[2, 0], M[2, 1], M[2, 2])
 
 
@@ -116,9 +85,6 @@ def flame_vertices(model: FlameModel, params: FlameParams, return_joints: bool =
 
     With ``return_joints`` also the posed joints ``mi.TensorXf [5,3]``.
     """
-    import drjit as dr
-    import mitsuba as mi
-
     m = drjit_model(model)
     V = m.V
     # 1. blend shapes (+ GaussianAvatars' static offset, before the joints are regressed)

@@ -14,27 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..gaussians.quaternion import rodrigues
 from .model import FlameModel
 from .params import FlameParams, padded
-
-
-def rodrigues(aa: np.ndarray) -> np.ndarray:
-    """Axis-angle [N,3] (radians) → rotation matrices [N,3,3].
-
-    ``R = I + a·K + b·K²`` with K = skew(aa), a = sin θ/θ, b = (1 − cos θ)/θ²; Taylor series
-    below θ = 1e-4 (smooth through θ = 0, where a → 1, b → ½).
-    """
-    aa = np.asarray(aa, dtype=np.float64).reshape(-1, 3)
-    th2 = np.sum(aa * aa, axis=1)
-    th = np.sqrt(th2)
-    small = th < 1e-4
-    safe = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    x, y, z = aa.T
-    zero = np.zeros_like(x)
-    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=1).reshape(-1, 3, 3)
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
 def shaped_vertices(model: FlameModel, params: FlameParams) -> np.ndarray:

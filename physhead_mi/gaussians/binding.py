@@ -12,7 +12,7 @@ parameters in that triangle's frame:
 
 :func:`bound_gaussians` evaluates this in Dr.Jit (differentiable in the local parameters and in
 the vertices, hence in FLAME's parameters through :func:`physhead_mi.flame.lbs.flame_vertices`)
-and returns a :class:`~physhead_mi.gaussians.core.GaussianSet` of ``mi.TensorXf``;
+and returns a :class:`~physhead_mi.gaussians.gaussian_set.GaussianSet` of ``mi.TensorXf``;
 :func:`bound_gaussians_numpy` is the float64 reference. :func:`init_per_triangle`,
 :func:`densify_clone`, :func:`densify_split` and :func:`prune` edit a :class:`TriangleBinding`
 so that every Gaussian stays bound and every triangle keeps at least one Gaussian; each returns
@@ -23,9 +23,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
-from .core import GaussianSet
+from .gaussian_set import GaussianSet
 from .quaternion import matrix_to_quat_numpy, quat_multiply_numpy, quat_to_matrix_numpy
 
 SH_C0 = 0.28209479177387814
@@ -59,8 +61,6 @@ class TriangleBinding:
 
     def to_drjit(self) -> "TriangleBinding":
         """Local parameters as ``mi.TensorXf`` (for ``dr.enable_grad`` / an optimizer)."""
-        import mitsuba as mi
-
         out = {"face_index": np.asarray(self.face_index, dtype=np.int64)}
         for f in fields(self):
             if f.name != "face_index":
@@ -75,8 +75,6 @@ class TriangleBinding:
 
 def _np(x) -> np.ndarray:
     if type(x).__module__.startswith("drjit"):
-        import drjit as dr
-
         return np.array(dr.detach(x).numpy())
     return np.asarray(x)
 
@@ -133,8 +131,6 @@ def bound_gaussians_numpy(binding: TriangleBinding, vertices: np.ndarray, faces:
 # ---------------------------------------------------------------- Dr.Jit
 
 def _flat_vertices(vertices):
-    import mitsuba as mi
-
     if isinstance(vertices, mi.TensorXf):
         return vertices.array
     if isinstance(vertices, mi.Float):
@@ -143,17 +139,11 @@ def _flat_vertices(vertices):
 
 
 def _gather3(flat, index):
-    import drjit as dr
-    import mitsuba as mi
-
     return mi.Vector3f(*(dr.gather(mi.Float, flat, 3 * index + i) for i in range(3)))
 
 
 def _columns(t, n: int, width: int):
     """Columns of a [n, width] tensor (or numpy array) as Dr.Jit Floats."""
-    import drjit as dr
-    import mitsuba as mi
-
     flat = t.array if isinstance(t, mi.TensorXf) else mi.Float(np.asarray(t, np.float32).ravel())
     idx = dr.arange(mi.UInt32, n) * width
     return [dr.gather(mi.Float, flat, idx + i) for i in range(width)]
@@ -163,17 +153,12 @@ class _FaceTable:
     """Per-Gaussian vertex indices of the bound triangle, cached per (faces, binding) pair."""
 
     def __init__(self, faces: np.ndarray, face_index: np.ndarray):
-        import mitsuba as mi
-
         tri = np.asarray(faces, dtype=np.int64)[np.asarray(face_index, dtype=np.int64)]
         self.i0, self.i1, self.i2 = (mi.UInt32(tri[:, j].astype(np.uint32)) for j in range(3))
 
 
 def triangle_frames(vertices, i0, i1, i2):
     """Dr.Jit frames of the triangles (i0, i1, i2): ``(R mi.Matrix3f, k mi.Float, centroid)``."""
-    import drjit as dr
-    import mitsuba as mi
-
     flat = _flat_vertices(vertices)
     v0, v1, v2 = _gather3(flat, i0), _gather3(flat, i1), _gather3(flat, i2)
     a0 = dr.normalize(v1 - v0)
@@ -191,9 +176,6 @@ def bound_gaussians(binding: TriangleBinding, vertices, faces: np.ndarray, *, ta
     NumPy; ``faces [F,3]`` NumPy. Pass ``table=binding_table(faces, binding)`` to reuse the
     per-Gaussian index arrays across frames.
     """
-    import drjit as dr
-    import mitsuba as mi
-
     n = binding.count
     t = table or _FaceTable(faces, binding.face_index)
     R, k, c = triangle_frames(vertices, t.i0, t.i1, t.i2)
@@ -222,9 +204,6 @@ def binding_table(faces: np.ndarray, binding: TriangleBinding) -> _FaceTable:
 def ellipsoid_data(g: GaussianSet):
     """``mi.Float [N·10]`` in Mitsuba's ``ellipsoids`` layout (centre, scale, quaternion x y z w),
     differentiable: assign it to ``mi.traverse(scene)['<id>.data']`` of a ``gaussians`` shape."""
-    import drjit as dr
-    import mitsuba as mi
-
     n = int(g.means.shape[0])
     m, s, q = _columns(g.means, n, 3), _columns(g.scales, n, 3), _columns(g.quats, n, 4)
     cols = m + s + [q[1], q[2], q[3], q[0]]

@@ -9,6 +9,8 @@ Dr.Jit's ``dr.sh_eval`` uses this basis (checked against :func:`sh_basis_numpy` 
 
 from __future__ import annotations
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
 SH_C0 = 0.28209479177387814
@@ -55,9 +57,6 @@ def eval_sh(d, coeffs, degree: int):
 
     Differentiable in the coefficients (and in ``d``).
     """
-    import drjit as dr
-    import mitsuba as mi
-
     basis = dr.sh_eval(d, degree)
     c = mi.Color3f(0.5)
     for y, ck in zip(basis, coeffs):

@@ -29,17 +29,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
-from .core import GaussianSet
-from .quaternion import matrix_to_quat_numpy
+from .gaussian_set import GaussianSet
+from .quaternion import matrix_to_quat_numpy, quat_from_columns_drjit
 
 
 
 def dr_syntax(f):
     """``dr.syntax`` applied at import (Dr.Jit itself is variant-free; Mitsuba is not touched)."""
-    import drjit as dr
-
     return dr.syntax(f)
 
 
@@ -84,8 +84,6 @@ def strand_gaussians(strands, thickness: float = DEFAULT_THICKNESS, frame: str =
     ``colors``: linear RGB in [0, 1] — ``[3]`` (all), ``[m, 3]`` (per strand) or ``[m, n−1, 3]``
     (per segment); default dark brown. SH coefficients beyond the DC term start at 0.
     """
-    import mitsuba as mi
-
     cfg = StrandGaussianConfig(thickness, frame, long_axis_factor, sh_degree)
     flat, m, n = _flat_points(strands)
     means, scales, quats = strand_geometry(flat, m, n, cfg.frame, cfg.long_axis_factor, cfg.thickness)
@@ -105,8 +103,6 @@ def strand_geometry(points, m: int, n: int, frame: str = "rmf",
     from NumPy may be mapped memory: pass it through :func:`owned_float` (NumPy input here is) or
     expect one more trace the first time its alignment differs (Dr.Jit's documented behaviour).
     """
-    import mitsuba as mi
-
     points = _check_points(points, m, n, frame)
     means, scales, quats = _frozen_geometry()(points, m, n, frame, float(long_axis_factor),
                                               float(thickness))
@@ -120,9 +116,6 @@ def strand_ellipsoid_data(points, m: int, n: int, frame: str = "rmf",
                           thickness: float = DEFAULT_THICKNESS):
     """The same Gaussians as :func:`strand_geometry`, packed as a shape's ``data``: ``mi.Float
     [N·10]`` (centre, scale, quaternion **x y z w**), one frozen kernel (for animation frames)."""
-    import drjit as dr
-    import mitsuba as mi
-
     points = _check_points(points, m, n, frame)
     return _frozen_geometry()(points, m, n, frame, float(long_axis_factor), float(thickness), True)
 
@@ -139,7 +132,6 @@ def update_strand_shape(params, shape_id: str, points, m: int, n: int, *, frame:
     if key not in params:
         raise KeyError(f"update_strand_shape: no parameter {key!r} in the scene "
                        f"(shape ids with data: {sorted(k[:-5] for k in params.keys() if k.endswith('.data'))})")
-    import drjit as dr
 
     data = strand_ellipsoid_data(points, m, n, frame, long_axis_factor, thickness)
     if dr.width(params[key]) != dr.width(data):
@@ -179,9 +171,6 @@ def expand_per_strand(values, m: int, s: int, width: int):
     writing ``expand_per_strand(values, m, s, K·3)`` into ``<id>.sh_coeffs``; the gradient of
     each strand value is the sum over its s segments.
     """
-    import drjit as dr
-    import mitsuba as mi
-
     if dr.width(values) != m * width:
         raise ValueError(f"expand_per_strand: {dr.width(values)} values for m={m}, width={width}")
     k = dr.arange(mi.UInt32, m * s * width)
@@ -196,9 +185,6 @@ def neighbour_colour_loss(values, edges: np.ndarray, width: int = 3):
     :func:`physhead_mi.hair.neighbours.knn_edges` (``"union"`` counts each pair once,
     ``"directed"`` as the paper's Σ_i Σ_{j∈N(i)} writes it).
     """
-    import drjit as dr
-    import mitsuba as mi
-
     e = np.asarray(edges, np.int64)
     if e.ndim != 2 or e.shape[1] != 2:
         raise ValueError(f"neighbour_colour_loss: edges must be [E, 2], got {e.shape}")
@@ -212,9 +198,6 @@ def neighbour_colour_loss(values, edges: np.ndarray, width: int = 3):
 
 
 def _check_points(points, m: int, n: int, frame: str):
-    import drjit as dr
-    import mitsuba as mi
-
     if frame not in FRAMES:
         raise ValueError(f"frame={frame!r}: choose one of {', '.join(FRAMES)}")
     if n < 2 or m < 1:
@@ -229,8 +212,6 @@ def _check_points(points, m: int, n: int, frame: str):
 
 
 def _flat_points(strands):
-    import mitsuba as mi
-
     if isinstance(strands, mi.TensorXf):
         shape = tuple(strands.shape)
         if len(shape) != 3 or shape[2] != 3:
@@ -252,9 +233,6 @@ def owned_float(a: np.ndarray):
     would trace a second time whenever NumPy's allocator happens to return a 64-byte aligned
     buffer (measured). Adding an opaque zero forces one copy kernel into Dr.Jit's own memory.
     """
-    import drjit as dr
-    import mitsuba as mi
-
     out = mi.Float(a) + dr.opaque(mi.Float, 0.0)
     dr.eval(out)
     return out
@@ -268,9 +246,6 @@ _FROZEN = {}
 
 def _frozen_geometry():
     """The frozen kernel for the current variant (frozen functions are per backend)."""
-    import drjit as dr
-    import mitsuba as mi
-
     key = mi.variant()
     if key not in _FROZEN:
         _FROZEN[key] = dr.freeze(_geometry_kernel, warn_after=20)
@@ -290,9 +265,6 @@ def _geometry_kernel(points, m: int, n: int, frame: str, factor: float, thicknes
     ``packed``: write one buffer in Mitsuba's ellipsoid layout instead (10 floats per Gaussian:
     centre, scale, quaternion x y z w), ready for a shape's ``<id>.data``.
     """
-    import drjit as dr
-    import mitsuba as mi
-
     s = n - 1
     strand = dr.arange(mi.UInt32, m)
     base = strand * (3 * n)
@@ -335,7 +307,7 @@ def _geometry_kernel(points, m: int, n: int, frame: str, factor: float, thicknes
             nb = dr.norm(b)
             frenet = _orthonormal_dr(t, dr.cross(b / dr.maximum(nb, EPS_TURN), t))
             r = dr.select(nb > EPS_TURN, frenet, r)
-        q = _quat_from_columns(t, r, dr.cross(t, r))      # (w, x, y, z)
+        q = quat_from_columns_drjit(t, r, dr.cross(t, r))      # (w, x, y, z)
         g = strand * s + j
         _emit(bufs, g, x, dr.maximum(factor * length, thickness), thickness, q, packed)
         t_prev = t
@@ -349,9 +321,6 @@ def _geometry_kernel(points, m: int, n: int, frame: str, factor: float, thicknes
 
 def _emit(bufs, g, x, long, thickness, q, packed: bool):
     """Scatter Gaussian ``g``: centre, scale (long, thin, thin), quaternion ``q`` = (w, x, y, z)."""
-    import drjit as dr
-    import mitsuba as mi
-
     thin = mi.Float(thickness)
     if packed:                     # 10 floats: centre, scale, quaternion x y z w (Mitsuba order)
         values = (x.x, x.y, x.z, long, thin, thin, q[1], q[2], q[3], q[0])
@@ -367,24 +336,17 @@ def _emit(bufs, g, x, long, thickness, q, packed: bool):
 
 
 def _point(points, base, j):
-    import drjit as dr
-    import mitsuba as mi
-
     i = base + 3 * j
     return mi.Vector3f(dr.gather(mi.Float, points, i), dr.gather(mi.Float, points, i + 1),
                        dr.gather(mi.Float, points, i + 2))
 
 
 def _fill(d, length, fallback):
-    import drjit as dr
-
     return dr.select(length > EPS_LEN, d / dr.maximum(length, EPS_LEN), fallback)
 
 
 def _rmf_step_dr(x0, x1, t0, t1, r0):
     """Double reflection (Wang et al. 2008): normal r0 at (x0, t0) → normal at (x1, t1)."""
-    import drjit as dr
-
     v1 = x1 - x0
     c1 = dr.dot(v1, v1)
     r_l = _reflect_dr(r0, v1, c1)
@@ -395,9 +357,6 @@ def _rmf_step_dr(x0, x1, t0, t1, r0):
 
 
 def _initial_normal_dr(t):
-    import drjit as dr
-    import mitsuba as mi
-
     a = dr.abs(t)
     use_x = (a.x <= a.y) & (a.x <= a.z)
     use_y = ~use_x & (a.y <= a.z)
@@ -407,57 +366,13 @@ def _initial_normal_dr(t):
 
 
 def _orthonormal_dr(t, r):
-    import drjit as dr
-
     r = r - dr.dot(r, t) * t
     norm = dr.norm(r)
     return dr.select(norm < EPS_ORTHO, _initial_normal_dr(t), r / dr.maximum(norm, EPS_ORTHO))
 
 
 def _reflect_dr(v, a, c):
-    import drjit as dr
-
     return v - dr.select(c > 0, 2.0 * dr.dot(a, v) / dr.select(c > 0, c, 1.0), 0.0) * a
-
-
-def _quat_from_columns(c0, c1, c2):
-    """Unit quaternion (w, x, y, z) of the rotation with columns c0, c1, c2 (Shepperd, branch-free)."""
-    import drjit as dr
-
-    r00, r10, r20 = c0.x, c0.y, c0.z
-    r01, r11, r21 = c1.x, c1.y, c1.z
-    r02, r12, r22 = c2.x, c2.y, c2.z
-    tr = r00 + r11 + r22
-    # the four candidate formulas; the one with the largest divisor is the stable one
-    cand = [
-        (1.0 + tr, (r21 - r12), (r02 - r20), (r10 - r01), 0),
-        (1.0 + r00 - r11 - r22, (r21 - r12), (r01 + r10), (r02 + r20), 1),
-        (1.0 - r00 + r11 - r22, (r02 - r20), (r01 + r10), (r12 + r21), 2),
-        (1.0 - r00 - r11 + r22, (r10 - r01), (r02 + r20), (r12 + r21), 3),
-    ]
-    quats = []
-    for k, (q4, a, b, c, which) in enumerate(cand):
-        sq = dr.sqrt(dr.maximum(q4, 1e-12)) * 2.0        # = 4·|component `which`|
-        inv = 1.0 / sq
-        if which == 0:
-            quats.append((0.25 * sq, a * inv, b * inv, c * inv))
-        elif which == 1:
-            quats.append((a * inv, 0.25 * sq, b * inv, c * inv))
-        elif which == 2:
-            quats.append((a * inv, b * inv, 0.25 * sq, c * inv))
-        else:
-            quats.append((a * inv, b * inv, c * inv, 0.25 * sq))
-    d = [cand[0][0], cand[1][0], cand[2][0], cand[3][0]]
-    best = quats[0]
-    best_d = d[0]
-    for k in range(1, 4):
-        take = d[k] > best_d
-        best = tuple(dr.select(take, qk, qb) for qk, qb in zip(quats[k], best))
-        best_d = dr.select(take, d[k], best_d)
-    w, xq, yq, zq = best
-    sign = dr.select(w < 0, -1.0, 1.0)                    # canonical: w >= 0
-    inv_n = sign / dr.sqrt(w * w + xq * xq + yq * yq + zq * zq)
-    return (w * inv_n, xq * inv_n, yq * inv_n, zq * inv_n)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,7 +10,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .strands import Strands, point_index
+from .resample import point_index
+from .strands import Strands
 
 
 @dataclass

@@ -127,7 +127,6 @@ def resample_flat(flat: np.ndarray, counts: np.ndarray, n: int, out_dtype=np.flo
     key = cum * np.repeat(inv, counts) + np.repeat(2.0 * np.arange(m) - cum[starts] * inv, counts)
     if not has_length.all():                               # zero-length strands: by point index
         zero = np.flatnonzero(~has_length)
-        from .strands import point_index
         idx = point_index(starts, counts, zero)
         j_in = idx - np.repeat(starts[zero], counts[zero])
         key[idx] = 2.0 * np.repeat(zero, counts[zero]) + j_in / np.repeat(counts[zero] - 1, counts[zero])
@@ -174,3 +173,10 @@ def _input_dtype(points):
         if np.issubdtype(first.dtype, np.floating):
             return first.dtype
     return np.float64
+
+
+def point_index(offsets: np.ndarray, counts: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Flat point indices of strands ``idx`` (in that order), without a Python loop."""
+    c = counts[idx]
+    first = np.cumsum(c) - c
+    return np.arange(int(c.sum())) - np.repeat(first, c) + np.repeat(offsets[idx], c)

@@ -12,6 +12,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .resample import point_index, resample_flat
+
 
 @dataclass
 class Strands:
@@ -129,8 +131,6 @@ class Strands:
     def resampled(self, n: int) -> "Strands":
         """Every strand resampled to ``n`` points uniformly in arc length; per-point thickness,
         transparency and colours are interpolated with the points (neighbours are kept)."""
-        from .resample import resample_flat
-
         names = [k for k in ("thickness", "transparency", "colors") if getattr(self, k) is not None]
         res = resample_flat(self.points, self.counts, n, np.float32,
                             attributes=[getattr(self, k) for k in names])
@@ -138,9 +138,3 @@ class Strands:
         kw = {k: a.reshape(-1, 3) if k == "colors" else a.reshape(-1) for k, a in zip(names, extra)}
         return Strands.from_dense(dense, source=self.source, neighbours=self.neighbours,
                                   extras=dict(self.extras), **kw)
-
-def point_index(offsets: np.ndarray, counts: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """Flat point indices of strands ``idx`` (in that order), without a Python loop."""
-    c = counts[idx]
-    first = np.cumsum(c) - c
-    return np.arange(int(c.sum())) - np.repeat(first, c) + np.repeat(offsets[idx], c)

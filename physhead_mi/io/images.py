@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import os
 
+import mitsuba as mi
 import numpy as np
 
 
 def write_image(path: str | os.PathLike, image) -> str:
     """Write a linear RGB(A) image ``[H, W, C]`` as ``.exr`` (float) or ``.png``/``.jpg`` (sRGB 8-bit)."""
-    import mitsuba as mi
-
     path = str(path)
     ext = os.path.splitext(path)[1].lower()
     arr = np.asarray(image, dtype=np.float32)
@@ -32,8 +31,6 @@ def write_image(path: str | os.PathLike, image) -> str:
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image as linear float32 ``[H, W, C]`` (sRGB 8-bit files are linearised)."""
-    import mitsuba as mi
-
     bmp = mi.Bitmap(str(path))
     if bmp.component_format() != mi.Struct.Type.Float32 or bmp.srgb_gamma():
         bmp = bmp.convert(component_format=mi.Struct.Type.Float32, srgb_gamma=False)

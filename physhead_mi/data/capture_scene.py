@@ -29,7 +29,7 @@ import dataclasses
 import os
 from dataclasses import dataclass
 
-from ..scene import SceneError
+from ..mitsuba_scene import SceneError
 from ..xmlsyntax import Node, Reader, parse_xml
 from .cameras import RigConfig
 from .lighting import EnvLightConfig

@@ -26,7 +26,7 @@ def add_arguments(parser) -> None:
 
 
 def _positive(name: str, v):
-    from .scene_file import CaptureSceneError
+    from ..data.capture_scene import CaptureSceneError
 
     if v is not None and v < 1:
         raise CaptureSceneError(f"--{name} must be >= 1, got {v}")
@@ -50,12 +50,12 @@ def apply_overrides(cfg, args):
         try:
             cfg.render = dataclasses.replace(cfg.render, spp=args.spp)
         except ValueError as e:
-            from .scene_file import CaptureSceneError
+            from ..data.capture_scene import CaptureSceneError
 
             raise CaptureSceneError(f"--spp {args.spp}: {e}") from None
     if args.static_views is not None:
         if args.static_views < 0:
-            from .scene_file import CaptureSceneError
+            from ..data.capture_scene import CaptureSceneError
 
             raise CaptureSceneError(f"--static-views must be >= 0, got {args.static_views}")
         cfg.static = args.static_views > 0
@@ -69,7 +69,7 @@ def apply_overrides(cfg, args):
 
 
 def _defines(args) -> dict:
-    from ..scene import parse_defines
+    from ..mitsuba_scene import parse_defines
 
     d = parse_defines(args.defines)
     # the simulation part of the scene reads the same $views/$frames/... substitutions
@@ -80,8 +80,8 @@ def _defines(args) -> dict:
 
 
 def run(args) -> int:
-    from .scene_file import load_capture_scene
-    from .synthetic import generate_capture
+    from ..data.capture_scene import load_capture_scene
+    from ..data.synthetic import generate_capture
 
     cfg = apply_overrides(load_capture_scene(args.scene, **_defines(args)), args)
     views = cfg.rig.n_views * cfg.motion.frames + (cfg.static_rig.n_views * len(cfg.static_elevations_deg)
