@@ -29,8 +29,11 @@ import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import mitsuba as mi
 import numpy as np
 
+from ..errors import PhysheadError
+from ..io.npz import NpzError, read_npz_members
 from .cameras import Camera, CameraError
 
 SPLITS = ("train", "val", "test")
@@ -44,7 +47,7 @@ EXTRA_FILE_KEYS = ("hair_mask_path", "face_mask_path", "bald_file_path", "strand
 _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h")
 
 
-class CaptureError(ValueError):
+class CaptureError(PhysheadError, ValueError):
     """A capture folder that cannot be read; the message names the file, the frame and the key."""
 
 
@@ -133,8 +136,6 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
 
 def read_rgb(path, linear: bool = True) -> np.ndarray:
     """An RGB image ``[H, W, 3]`` float32 (8-bit sRGB linearised when ``linear``)."""
-    import mitsuba as mi
-
     bmp = mi.Bitmap(str(path))
     srgb = bmp.srgb_gamma() and not linear
     arr = np.array(bmp.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=srgb))
@@ -156,13 +157,13 @@ def read_mask(path) -> np.ndarray:
 def read_flame_npz(path) -> dict[str, np.ndarray]:
     """FLAME parameters of one timestep, leading axis of 1 removed (``eyes_pose`` ``[6]`` etc.).
 
-    Arrays are loaded without pickle (files are data). Missing keys are absent, not zero-filled.
+    Arrays are loaded without pickle (files are data); only :data:`FLAME_KEYS` are read. Missing
+    keys are absent, not zero-filled.
     """
     path = str(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            raw = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
+    try:      # only the FLAME keys are read (others never decompressed), sizes checked first
+        raw = read_npz_members(path, FLAME_KEYS)
+    except NpzError as e:
         raise CaptureError(f"{path}: not a readable .npz of arrays ({e})") from None
     out = {}
     for k, v in raw.items():
@@ -198,21 +199,40 @@ def write_flame_npz(path, params: dict) -> str:
 
 # ---- reading -------------------------------------------------------------------------------
 
-def _load_json(path: Path) -> dict:
+MAX_JSON_BYTES = 1 << 28      # a transforms file of 256 MiB is ~10⁶ frames
+
+
+def _load_json(path: Path, what: str = "frames") -> dict:
     try:
-        with open(path) as fh:
-            data = json.load(fh)
-    except json.JSONDecodeError as e:
-        raise CaptureError(f"{path}: not valid JSON ({e})") from None
+        size = path.stat().st_size
+        if size > MAX_JSON_BYTES:
+            raise CaptureError(f"{path}: {size} bytes, above the limit of {MAX_JSON_BYTES} for a "
+                               "capture's JSON file")
+        with open(path, "rb") as fh:
+            data = json.loads(fh.read().decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+        raise CaptureError(f"{path}: not valid JSON ({type(e).__name__}: {e})") from None
+    except OSError as e:
+        raise CaptureError(f"{path}: cannot read ({e.strerror or e})") from None
+    if what is None:
+        if not isinstance(data, dict):
+            raise CaptureError(f"{path}: expected a JSON object")
+        return data
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
         raise CaptureError(f"{path}: expected an object with a 'frames' list")
     return data
 
 
 def _resolve(base: Path, rel, json_path: Path, i: int, key: str, check: bool,
-             add_extension: bool = False) -> Path:
-    if not isinstance(rel, str) or not rel:
+             add_extension: bool = False, allow_outside: bool = False) -> Path:
+    if not isinstance(rel, str) or not rel or "\0" in rel:
         raise CaptureError(f"{json_path}, frame {i}: key {key!r} must be a non-empty path, got {rel!r}")
+    if not allow_outside:
+        # lexical: a symlink inside the folder (to a dataset elsewhere) is fine, "../" is not
+        inside = not os.path.isabs(rel) and not os.path.normpath(rel).startswith(("..", os.sep))
+        if not inside:
+            raise CaptureError(f"{json_path}, frame {i}: {key!r} = {rel!r} leaves the capture folder "
+                               "(an absolute path or '..'); pass allow_outside=True to read it")
     p = Path(rel) if os.path.isabs(rel) else base / rel
     if add_extension and not p.suffix:
         for ext in (".png", ".jpg"):
@@ -253,6 +273,9 @@ def _frame_camera(frame: dict, shared: dict, image: Path, json_path: Path, i: in
         fx = _intrinsic(frame, shared, "fl_x", json_path, i)
     else:  # NeRF-synthetic style: only the horizontal field of view
         ax = _intrinsic(frame, shared, "camera_angle_x", json_path, i)
+        if not 0.0 < ax < math.pi:
+            raise CaptureError(f"{json_path}, frame {i}: 'camera_angle_x' = {ax} rad; a field of "
+                               "view lies in (0, π)")
         fx = 0.5 * w / math.tan(0.5 * ax)
     fy = _intrinsic(frame, shared, "fl_y", json_path, i, default=fx)
     cx = _intrinsic(frame, shared, "cx", json_path, i, default=w / 2)
@@ -284,13 +307,15 @@ def _int_key(frame: dict, key: str, json_path: Path, i: int, default: int | None
     return int(v)
 
 
-def _read_frame(frame, shared, split, i, json_path: Path, check: bool) -> FrameRecord:
+def _read_frame(frame, shared, split, i, json_path: Path, check: bool,
+                allow_outside: bool = False) -> FrameRecord:
     if not isinstance(frame, dict):
         raise CaptureError(f"{json_path}, frame {i}: expected an object, got {type(frame).__name__}")
     base = json_path.parent
     if "file_path" not in frame:
         raise CaptureError(f"{json_path}, frame {i}: missing 'file_path'")
-    image = _resolve(base, frame["file_path"], json_path, i, "file_path", check, add_extension=True)
+    image = _resolve(base, frame["file_path"], json_path, i, "file_path", check, add_extension=True,
+                     allow_outside=allow_outside)
     cam = _frame_camera(frame, shared, image, json_path, i, check)
     if check:
         size = image_size(image)
@@ -300,7 +325,8 @@ def _read_frame(frame, shared, split, i, json_path: Path, check: bool) -> FrameR
     paths = {}
     for key in ("fg_mask_path", "flame_param_path") + EXTRA_FILE_KEYS:
         if frame.get(key) is not None:
-            paths[key] = _resolve(base, frame[key], json_path, i, key, check)
+            paths[key] = _resolve(base, frame[key], json_path, i, key, check,
+                                  allow_outside=allow_outside)
             if check and (key.endswith("mask_path") or key == "bald_file_path"):
                 size = image_size(paths[key])
                 if size != (cam.width, cam.height):
@@ -316,12 +342,15 @@ def _read_frame(frame, shared, split, i, json_path: Path, check: bool) -> FrameR
         extra={k: v for k, v in frame.items() if k not in known}, **paths)
 
 
-def read_transforms(json_path, split: str = "train", check_files: bool = True) -> tuple[list[FrameRecord], dict]:
-    """Frames of one ``transforms*.json`` and its top-level entries (without ``frames``)."""
+def read_transforms(json_path, split: str = "train", check_files: bool = True, *,
+                    allow_outside: bool = False) -> tuple[list[FrameRecord], dict]:
+    """Frames of one ``transforms*.json`` and its top-level entries (without ``frames``).
+
+    Paths must stay inside the JSON's folder unless ``allow_outside`` (absolute, ``..``)."""
     json_path = Path(json_path)
     data = _load_json(json_path)
     shared = {k: v for k, v in data.items() if k != "frames"}
-    frames = [_read_frame(f, shared, split, i, json_path, check_files)
+    frames = [_read_frame(f, shared, split, i, json_path, check_files, allow_outside)
               for i, f in enumerate(data["frames"])]
     _check_frames(frames, shared, json_path)
     return frames, shared
@@ -344,38 +373,69 @@ def _check_frames(frames: list[FrameRecord], shared: dict, json_path: Path) -> N
                                    f"{list_key!r} does not list ({sorted(listed)})")
 
 
-def read_capture(folder, *, check_files: bool = True) -> Capture:
+def read_capture(folder, *, check_files: bool = True, allow_outside: bool = False,
+                 _nested: bool = False) -> Capture:
     """Read a capture folder (ours or a real GaussianAvatars / NeRSemble export).
 
     Reads ``transforms_{train,val,test}.json`` (those present); a folder with only
     ``transforms.json`` gives one ``train`` split. With ``check_files`` every referenced file must
     exist and images/masks must match the JSON's ``w``/``h``. A ``manifest.json`` (ours) is
     checked against the frame counts; a ``static/`` sub-folder is read as the static capture.
+
+    Refused with :class:`CaptureError`: a folder whose output manifest (``.physhead_output.json``,
+    written last by the ``capture`` command) does not match its files, or an interrupted one
+    (``<out>.partial``); frame paths that leave the folder (absolute, ``..``) unless
+    ``allow_outside``; a ``static/`` that links back to the capture or holds a ``static/`` itself.
     """
     root = Path(folder)
     if not root.is_dir():
         raise CaptureError(f"capture folder not found: {root}")
+    _check_output_manifest(root, nested=_nested)
     found = {s: root / f"transforms_{s}.json" for s in SPLITS if (root / f"transforms_{s}.json").is_file()}
     if not found and (root / "transforms.json").is_file():
         found = {"train": root / "transforms.json"}
     if not found:
         raise CaptureError(f"{root}: no transforms_train.json / transforms_val.json / "
                            f"transforms_test.json or transforms.json")
-    splits = {s: read_transforms(p, s, check_files)[0] for s, p in found.items()}
+    splits = {s: read_transforms(p, s, check_files, allow_outside=allow_outside)[0]
+              for s, p in found.items()}
     frames = [f for fs in splits.values() for f in fs]
     manifest = None
     if (root / "manifest.json").is_file():
-        with open(root / "manifest.json") as fh:
-            manifest = json.load(fh)
+        manifest = _load_json(root / "manifest.json", what=None)
         _check_manifest(root, manifest, splits)
     if check_files:
         _check_flame_files(frames, root)
-    static = read_capture(root / "static", check_files=check_files) \
-        if (root / "static").is_dir() else None
+    static = None
+    if (root / "static").is_dir():
+        if _nested:
+            raise CaptureError(f"{root / 'static'}: a static capture inside a static capture "
+                               "(a link loop?); refused")
+        real, here = (root / "static").resolve(), root.resolve()
+        if real == here or real in here.parents:
+            raise CaptureError(f"{root / 'static'} leads back to {real}, which holds the capture "
+                               "itself (a link loop); refused")
+        static = read_capture(root / "static", check_files=check_files,
+                              allow_outside=allow_outside, _nested=True)
     return Capture(root=root, splits=splits,
                    timestep_indices=sorted({f.timestep_index for f in frames}),
                    camera_indices=sorted({f.camera_index for f in frames}),
                    manifest=manifest, static=static)
+
+
+def _check_output_manifest(root: Path, nested: bool) -> None:
+    """A folder written by an output helper must match its manifest (written last)."""
+    from ..io.output import MANIFEST, PARTIAL_SUFFIX, OutputError, read_manifest
+
+    if root.name.endswith(PARTIAL_SUFFIX) and not (root / MANIFEST).is_file():
+        raise CaptureError(f"{root}: an interrupted output (no {MANIFEST}); re-run the command "
+                           "with --resume, or read the finished folder")
+    if nested or not (root / MANIFEST).is_file():
+        return          # a capture from another tool (or our library called directly)
+    try:
+        read_manifest(root)
+    except OutputError as e:
+        raise CaptureError(f"{e} (a mixed or changed capture is refused)") from None
 
 
 def _check_manifest(root: Path, manifest: dict, splits: dict) -> None:

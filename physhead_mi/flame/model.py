@@ -21,14 +21,21 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import PhysheadError
+from ..io.npz import NpzError, NpzReader
+
 JOINT_NAMES = ("global", "neck", "jaw", "eye_left", "eye_right")
 N_JOINTS = 5
 FLAME_N_SHAPE, FLAME_N_EXPR = 300, 100      # the split of the official 400 components
 REQUIRED_KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table", "f")
 
 
-class FlameModelError(ValueError):
+class FlameModelError(PhysheadError, ValueError):
     """A FLAME model file is missing a key or has an array of the wrong shape / values."""
+
+
+class FlameFileError(FlameModelError):
+    """A FLAME model / landmark file that cannot be read at all (corrupt, hostile, unbounded)."""
 
 
 @dataclass
@@ -118,6 +125,21 @@ def _finite(source, key, a):
         raise FlameModelError(f"{source}: key '{key}' contains NaN or inf")
 
 
+def _indices(source, key, a) -> np.ndarray:
+    """Integer index array: integer dtypes, or floats that are all whole numbers (never truncated)."""
+    a = np.asarray(a)
+    if a.dtype.kind in "iu":
+        return a.astype(np.int64)
+    if a.dtype.kind == "f":
+        bad = ~np.isfinite(a) | (a != np.round(a))
+        if not bad.any():
+            return a.astype(np.int64)
+        i = tuple(int(j) for j in np.argwhere(bad)[0])
+        raise FlameModelError(f"{source}: key '{key}' holds index {a[i]} at {i}: indices must be "
+                              "whole numbers (not truncated)")
+    raise FlameModelError(f"{source}: key '{key}' has dtype {a.dtype}, expected integer indices")
+
+
 def _dense(a):
     return np.asarray(a.toarray() if hasattr(a, "toarray") else a, dtype=np.float64)
 
@@ -132,7 +154,7 @@ def _check_arrays(d: dict, source: str) -> dict:
     if v.ndim != 2 or v.shape[1] != 3 or len(v) < 3:
         raise _shape_error(source, "v_template", v.shape, "(V, 3)")
     V = len(v)
-    kt = np.asarray(d["kintree_table"]).astype(np.int64)
+    kt = _indices(source, "kintree_table", d["kintree_table"])
     if kt.shape != (2, N_JOINTS):
         raise _shape_error(source, "kintree_table", kt.shape, f"(2, {N_JOINTS})")
     kt[0, kt[0] >= N_JOINTS] = -1      # official files store the root's parent as 2**32-1
@@ -148,19 +170,23 @@ def _check_arrays(d: dict, source: str) -> dict:
     P = (N_JOINTS - 1) * 9
     if pd.shape != (V, 3, P):
         raise _shape_error(source, "posedirs", pd.shape, f"({V}, 3, {P})")
+    if tuple(np.shape(d["J_regressor"])) != (N_JOINTS, V):   # before densifying a sparse one
+        raise _shape_error(source, "J_regressor", np.shape(d["J_regressor"]), f"({N_JOINTS}, {V})")
     jr = _dense(d["J_regressor"])
-    if jr.shape != (N_JOINTS, V):
-        raise _shape_error(source, "J_regressor", jr.shape, f"({N_JOINTS}, {V})")
     w = np.asarray(d["weights"], dtype=np.float64)
     if w.shape != (V, N_JOINTS):
         raise _shape_error(source, "weights", w.shape, f"({V}, {N_JOINTS})")
-    f = np.asarray(d["f"]).astype(np.int64)
+    f = _indices(source, "f", d["f"])
     if f.ndim != 2 or f.shape[1] != 3:
         raise _shape_error(source, "f", f.shape, "(F, 3)")
     if f.min() < 0 or f.max() >= V:
         raise FlameModelError(f"{source}: key 'f' indexes vertices outside [0, {V})")
     for k, a in (("v_template", v), ("shapedirs", sd), ("posedirs", pd), ("J_regressor", jr), ("weights", w)):
         _finite(source, k, a)
+    if (w < -1e-6).any():
+        i, j = (int(x) for x in np.argwhere(w < -1e-6)[0])
+        raise FlameModelError(f"{source}: key 'weights': vertex {i} has weight {w[i, j]:.4g} for "
+                              f"joint {j}; skinning weights must be >= 0")
     if np.max(np.abs(w.sum(axis=1) - 1.0)) > 1e-3:
         raise FlameModelError(f"{source}: key 'weights': rows must sum to 1 (skinning weights)")
     out.update(shapedirs=sd, posedirs=pd, J_regressor=jr, weights=w, f=f)
@@ -169,7 +195,7 @@ def _check_arrays(d: dict, source: str) -> dict:
 
 def _check_uv(uv, f_uv, n_faces: int, source: str):
     uv = np.asarray(uv, dtype=np.float64)
-    f_uv = np.asarray(f_uv).astype(np.int64)
+    f_uv = _indices(source, "f_uv", f_uv)
     if uv.ndim != 2 or uv.shape[1] != 2:
         raise _shape_error(source, "uv", uv.shape, "(V_uv, 2)")
     if f_uv.shape != (n_faces, 3):
@@ -259,9 +285,22 @@ def load_flame(path=None, n_shape: int | None = None, n_expr: int | None = None,
     return model
 
 
+NPZ_MODEL_KEYS = (*REQUIRED_KEYS, "uv", "f_uv", "n_shape", "n_expr", "shape_names", "expr_names",
+                  "lmk_faces_idx", "lmk_bary_coords")
+
+
+def _read_npz(path, wanted=None) -> dict:
+    """Members of a model ``.npz`` (only ``wanted`` ones and ``region_*``; sizes checked first)."""
+    try:
+        with NpzReader(path) as z:
+            keys = [k for k in z.files if wanted is None or k in wanted or k.startswith("region_")]
+            return {k: z[k] for k in keys}
+    except NpzError as e:
+        raise FlameFileError(str(e)) from None
+
+
 def _load_npz(path: Path, n_shape, n_expr) -> FlameModel:
-    with np.load(path, allow_pickle=False) as z:
-        d = {k: z[k] for k in z.files}
+    d = _read_npz(path, NPZ_MODEL_KEYS)
     extras = dict(uv=d.get("uv"), f_uv=d.get("f_uv"),
                   regions={k[len("region_"):]: v for k, v in d.items() if k.startswith("region_")},
                   shape_names=[str(s) for s in d.get("shape_names", [])],
@@ -366,7 +405,7 @@ def _check_landmarks(d: dict, n_faces: int, source: str) -> LandmarkEmbedding:
     if fi is None or bc is None:
         raise FlameModelError(f"{source}: a landmark embedding needs 'lmk_faces_idx' (or "
                               f"'lmk_face_idx') and 'lmk_bary_coords' (or 'lmk_b_coords')")
-    fi = np.asarray(fi).astype(np.int64).reshape(-1)
+    fi = _indices(source, "lmk_faces_idx", fi).reshape(-1)
     bc = np.asarray(bc, dtype=np.float64).reshape(-1, 3)
     if len(fi) != len(bc):
         raise FlameModelError(f"{source}: {len(fi)} landmark faces but {len(bc)} barycentric rows")
@@ -379,8 +418,8 @@ def load_landmark_embedding(path, n_faces: int) -> LandmarkEmbedding:
     """FLAME landmark embeddings: ``.npy`` (pickled dict, read safely), ``.pkl`` or ``.npz``."""
     path = Path(path)
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
+        d = _read_npz(path, ("lmk_faces_idx", "lmk_face_idx", "static_lmk_faces_idx",
+                             "lmk_bary_coords", "lmk_b_coords", "static_lmk_bary_coords"))
     elif path.suffix == ".npy":
         from .safe_pickle import load_object_npy
 

@@ -7,13 +7,37 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import PhysheadError
+from ..io.npz import NpzError, read_npz_members
+
 # key -> length of the vector (None: set by the model)
 NPZ_KEYS = ("translation", "rotation", "neck_pose", "jaw_pose", "eyes_pose", "shape", "expr", "static_offset")
 _FIXED = {"rotation": 3, "neck_pose": 3, "jaw_pose": 3, "eyes_pose": 6, "translation": 3}
 
 
-class FlameParamsError(ValueError):
+class FlameParamsError(PhysheadError, ValueError):
     """Bad FLAME parameters: wrong length, NaN/inf, or a file without the expected keys."""
+
+
+# Largest magnitude a parameter may have: far beyond any real head (components are ~unit σ,
+# angles in radians), well before the vertices leave float32's precise range.
+PARAM_LIMITS = {"shape": 100.0, "expr": 100.0, "rotation": 4 * np.pi, "neck_pose": 4 * np.pi,
+                "jaw_pose": 4 * np.pi, "eyes_pose": 4 * np.pi, "translation": 100.0,
+                "static_offset": 1.0}
+PARAM_UNITS = {"translation": "m", "static_offset": "m", "shape": "σ", "expr": "σ"}
+
+
+def check_param_range(name: str, values) -> None:
+    """Raise :class:`FlameParamsError` if ``values`` (NumPy) exceed :data:`PARAM_LIMITS` [name]."""
+    a = np.asarray(values, dtype=np.float64).reshape(-1)
+    limit = PARAM_LIMITS.get(name)
+    if limit is None or not a.size:
+        return
+    i = int(np.argmax(np.abs(a)))
+    if not np.abs(a[i]) <= limit:
+        unit = PARAM_UNITS.get(name, "rad")
+        raise FlameParamsError(f"FlameParams.{name}[{i}] = {a[i]:.4g} is outside ±{limit:.4g} {unit} "
+                               "(the largest value a FLAME parameter may take here)")
 
 
 def _zeros(n):
@@ -55,6 +79,7 @@ class FlameParams:
                     raise FlameParamsError(f"FlameParams.{f.name}: expected {_FIXED[f.name]} values, got {a.size}")
             if not np.all(np.isfinite(a)):
                 raise FlameParamsError(f"FlameParams.{f.name} contains NaN or inf")
+            check_param_range(f.name, a)
             setattr(self, f.name, a)
 
     @property
@@ -71,8 +96,10 @@ class FlameParams:
         T > 1). Unknown keys (e.g. ``dynamic_offset``) are ignored; missing keys are zeros.
         """
         path = Path(path)
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files if k in NPZ_KEYS}
+        try:
+            data = read_npz_members(path, NPZ_KEYS)
+        except NpzError as e:
+            raise FlameParamsError(str(e)) from None
         if not data:
             raise FlameParamsError(f"{path}: none of the FLAME parameter keys {', '.join(NPZ_KEYS)}")
         out = {}

@@ -20,8 +20,20 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import PhysheadError
 
-class UnsafePickleError(pickle.UnpicklingError):
+
+MAX_FILE_BYTES = 1 << 31     # official FLAME pickles are ~50 MB
+MAX_NODES = 1_000_000        # containers + arrays + placeholders after loading (FLAME: < 100)
+MAX_DEPTH = 100              # nesting of containers (FLAME: 3)
+
+
+class PickleFileError(PhysheadError, pickle.UnpicklingError):
+    """A pickle that is corrupt or whose structure is refused (a cycle, too many nodes, an array
+    whose declared size does not match its data); the message names the file and the element."""
+
+
+class UnsafePickleError(PickleFileError):
     """The pickle names a global that a FLAME file has no need for; nothing was called."""
 
 
@@ -53,12 +65,41 @@ def _placeholder(module: str, name: str) -> type:
     return _placeholder_classes[key]
 
 
+class _ArrayState:
+    """What ``numpy…_reconstruct(ndarray, shape, dtype)`` + BUILD would make, kept as data: the
+    array is allocated only in :func:`_convert`, after its size was checked against its bytes."""
+
+    _state = None
+
+    def __setstate__(self, state):
+        self._state = state
+
+    def __reduce__(self):
+        raise TypeError("an array placeholder cannot be pickled")
+
+
+def _safe_array_reconstruct(cls, shape, dtype):
+    """``numpy._core.multiarray._reconstruct`` for plain ndarrays (whose pickles pass shape (0,)
+    here and the real shape in the BUILD state): refuses other classes and any non-empty shape
+    (which NumPy would allocate at once)."""
+    if cls is not np.ndarray:
+        raise UnsafePickleError(f"numpy _reconstruct called with {cls!r}; refused")
+    try:
+        n = int(np.prod([int(s) for s in shape], dtype=np.float64))
+    except (TypeError, ValueError):
+        raise PickleFileError(f"numpy _reconstruct with shape {shape!r}") from None
+    if n != 0:
+        raise PickleFileError(f"numpy _reconstruct with shape {tuple(shape)}: an array pickle "
+                              "passes its shape in its state, not here (refused before allocating)")
+    return _ArrayState()
+
+
 def _safe_reconstructor(cls, base, state):
     """``copy_reg._reconstructor`` restricted to placeholders and NumPy arrays."""
     if isinstance(cls, type) and issubclass(cls, _Placeholder):
         return cls()
     if cls is np.ndarray and base is object:
-        return np.ndarray.__new__(cls, (0,))
+        return _ArrayState()   # allocated after its state's size is checked
     raise UnsafePickleError(f"copy_reg._reconstructor called with {cls!r}; refused")
 
 
@@ -90,7 +131,7 @@ def _allowed_globals() -> dict[tuple[str, str], Any]:
     _reconstruct, scalar = _numpy_reconstruct()
     out = {}
     for mod in ("numpy.core.multiarray", "numpy._core.multiarray"):
-        out[(mod, "_reconstruct")] = _reconstruct
+        out[(mod, "_reconstruct")] = lambda *args: _safe_array_reconstruct(*args)
         out[(mod, "scalar")] = scalar
     for mod in ("numpy", "numpy.core.numeric"):
         out[(mod, "ndarray")] = np.ndarray
@@ -132,40 +173,116 @@ class _RestrictedUnpickler(pickle.Unpickler):
         raise UnsafePickleError(f"{self._source}: persistent ids are not allowed in a model file")
 
 
+class _Converter:
+    """Turns the loaded object graph into plain data, each object **once** (memo by identity):
+    a pickle that references one list twice at each of 40 levels stays 40 lists, not 2⁴⁰.
+    Cycles, more than :data:`MAX_NODES` objects and nesting deeper than :data:`MAX_DEPTH` are
+    refused, naming the element."""
+
+    def __init__(self, source: str):
+        self.source = source
+        self.done: dict[int, Any] = {}
+        self.active: set[int] = set()
+        self.keep: list = []          # keeps converted inputs alive, so ids stay unique
+        self.nodes = 0
+
+    def __call__(self, obj, path: str = "", depth: int = 0) -> Any:
+        if not isinstance(obj, (_Placeholder, _ArrayState, dict, list, tuple, set, frozenset, np.ndarray)):
+            return obj
+        key = id(obj)
+        if key in self.done:
+            return self.done[key]
+        where = path or "the top-level object"
+        if key in self.active:
+            raise PickleFileError(f"{self.source}: {where} contains itself (a reference cycle); "
+                                  "a model file holds plain data")
+        if depth > MAX_DEPTH:
+            raise PickleFileError(f"{self.source}: {where} is nested deeper than {MAX_DEPTH} levels")
+        self.nodes += 1
+        if self.nodes > MAX_NODES:
+            raise PickleFileError(f"{self.source}: more than {MAX_NODES} objects (at {where}); "
+                                  "refused as no model file holds that many")
+        self.active.add(key)
+        try:
+            out = self._convert(obj, path, depth + 1)
+        finally:
+            self.active.discard(key)
+        self.done[key] = out
+        self.keep.append(obj)
+        return out
+
+    def _convert(self, obj, path, depth):
+        if isinstance(obj, _ArrayState):
+            return self._array(obj, path, depth)
+        if isinstance(obj, _Placeholder):
+            return _convert_placeholder(obj, self.source, path, self, depth)
+        if isinstance(obj, dict):
+            return {k: self(v, f"{path}[{k!r}]", depth) for k, v in obj.items()}
+        if isinstance(obj, (list, tuple, set, frozenset)):
+            return type(obj)(self(v, f"{path}[{i}]", depth) for i, v in enumerate(obj))
+        if obj.dtype == object:
+            flat = [self(v, path, depth) for v in obj.ravel()]
+            if obj.ndim == 0:
+                return flat[0]
+            out = np.empty(len(flat), dtype=object)
+            out[:] = flat
+            return out.reshape(obj.shape)
+        return obj
+
+    def _array(self, obj: _ArrayState, path, depth):
+        where = f"{self.source}: array {path or '(top level)'}"
+        try:
+            _version, shape, dtype, fortran, raw = obj._state
+            shape = tuple(int(s) for s in shape)
+            dtype = np.dtype(dtype)
+        except (TypeError, ValueError):
+            raise PickleFileError(f"{where}: unreadable array state") from None
+        if any(s < 0 for s in shape):
+            raise PickleFileError(f"{where}: negative shape {shape}")
+        n = int(np.prod(shape, dtype=np.float64)) if shape else 1
+        order = "F" if fortran else "C"
+        if dtype.hasobject:
+            if not isinstance(raw, list) or len(raw) != n:
+                raise PickleFileError(f"{where}: shape {shape} needs {n} objects, the file holds "
+                                      f"{len(raw) if isinstance(raw, list) else 'none'}")
+            out = np.empty(n, dtype=object)
+            out[:] = [self(v, path, depth) for v in raw]
+            return out.reshape(shape, order=order)
+        if isinstance(raw, str):      # Python 2 pickles read with encoding="latin1"
+            raw = raw.encode("latin1")
+        if not isinstance(raw, (bytes, bytearray)):
+            raise PickleFileError(f"{where}: array data of type {type(raw).__name__}")
+        if n * dtype.itemsize != len(raw):   # checked before anything is allocated
+            raise PickleFileError(f"{where}: shape {shape} of {dtype} needs {n * dtype.itemsize} "
+                                  f"bytes, the file holds {len(raw)}")
+        return np.frombuffer(bytearray(raw), dtype=dtype).reshape(shape, order=order)
+
+
 def _convert(obj, source: str, path: str = "") -> Any:
-    """Replace placeholders by arrays, recursively through dicts, lists and tuples."""
-    if isinstance(obj, _Placeholder):
-        return _convert_placeholder(obj, source, path)
-    if isinstance(obj, dict):
-        return {k: _convert(v, source, f"{path}[{k!r}]") for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_convert(v, source, f"{path}[{i}]") for i, v in enumerate(obj))
-    if isinstance(obj, np.ndarray) and obj.dtype == object:
-        flat = [_convert(v, source, path) for v in obj.ravel()]
-        if obj.ndim == 0:
-            return flat[0]
-        out = np.empty(len(flat), dtype=object)
-        out[:] = flat
-        return out.reshape(obj.shape)
-    return obj
+    """Replace placeholders by arrays through dicts, lists and tuples (see :class:`_Converter`)."""
+    return _Converter(source)(obj, path)
 
 
-def _convert_placeholder(obj: _Placeholder, source: str, path: str):
+def _convert_placeholder(obj: _Placeholder, source: str, path: str, convert: _Converter, depth: int):
     state = obj._state if isinstance(obj._state, dict) else {}
     if obj.module == "scipy.sparse":
         import scipy.sparse as sp
 
         try:
             shape = tuple(int(s) for s in state.get("_shape", state.get("shape")))
-            parts = (np.asarray(state["data"]), np.asarray(state["indices"]), np.asarray(state["indptr"]))
-        except (KeyError, TypeError) as e:
-            raise pickle.UnpicklingError(f"{source}: sparse matrix {path} lacks {e}") from None
+            parts = tuple(np.asarray(convert(state[k], f"{path}.{k}", depth))
+                          for k in ("data", "indices", "indptr"))
+        except (KeyError, TypeError, ValueError) as e:
+            raise PickleFileError(f"{source}: sparse matrix {path} lacks {e}") from None
         cls = sp.csc_matrix if obj.name.startswith("csc") else sp.csr_matrix
-        return cls(parts, shape=shape)
+        try:
+            return cls(parts, shape=shape)   # sparse: its shape costs nothing until densified
+        except (ValueError, TypeError, OverflowError) as e:
+            raise PickleFileError(f"{source}: sparse matrix {path}: {e}") from None
     # chumpy: a plain Ch keeps its value in 'x'; other Ch subclasses are expressions
     if "x" in state:
-        return np.asarray(_convert(state["x"], source, path), dtype=np.float64)
-    raise pickle.UnpicklingError(
+        return np.asarray(convert(state["x"], path, depth), dtype=np.float64)
+    raise PickleFileError(
         f"{source}: {path} is a chumpy expression ({obj.module}.{obj.name}) without a stored "
         f"value; re-save the model with plain arrays (e.g. as .npz)")
 
@@ -174,19 +291,26 @@ def load_pickle(path_or_bytes, source: str | None = None) -> Any:
     """Load a pickle of plain data through the restricted unpickler; chumpy → NumPy arrays.
 
     ``path_or_bytes`` is a path or the raw bytes. Raises :class:`UnsafePickleError` naming the
-    refused global, or :class:`pickle.UnpicklingError` for a corrupt file.
+    refused global, or :class:`PickleFileError` (a ``pickle.UnpicklingError``) for a corrupt
+    file or a refused structure (cycle, more than :data:`MAX_NODES` objects, an array whose
+    shape does not match its bytes). Every array's size is checked before it is allocated.
     """
     if isinstance(path_or_bytes, (bytes, bytearray)):
         data, source = bytes(path_or_bytes), source or "<bytes>"
     else:
         source = source or str(path_or_bytes)
+        size = Path(path_or_bytes).stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise PickleFileError(f"{source}: {size} bytes, above the limit of {MAX_FILE_BYTES} "
+                                  "for a model pickle")
         data = Path(path_or_bytes).read_bytes()
     try:
         obj = _RestrictedUnpickler(io.BytesIO(data), source).load()
     except UnsafePickleError:
         raise
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError) as e:
-        raise pickle.UnpicklingError(f"{source}: not a readable model pickle ({type(e).__name__}: {e})") from None
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError,
+            KeyError, RecursionError, MemoryError, OverflowError) as e:
+        raise PickleFileError(f"{source}: not a readable model pickle ({type(e).__name__}: {e})") from None
     return _convert(obj, source)
 
 

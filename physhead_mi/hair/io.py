@@ -37,12 +37,13 @@ else 100 when the vertex count is a multiple of 100.
 from __future__ import annotations
 
 import struct
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from .ply import PlyError, read_ply_vertices, write_ply_vertices
+from ..errors import PhysheadError
+from ..io.npz import NpzError, NpzReader, read_npy as read_npy_array
+from ..io.ply import PlyError, read_ply_vertices, write_ply_vertices
 from .strands import Strands
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -55,7 +56,7 @@ DEFAULT_PLY_RUN = 100  # NeuralHaircut / GaussianHaircut strand length
 DEFAULT_HAIR_THICKNESS = 1e-4  # metres: the .hair header default our writer puts
 
 
-class StrandFileError(ValueError):
+class StrandFileError(PhysheadError, ValueError):
     """A strand file that cannot be read as what it claims to be; the message names the file."""
 
 
@@ -187,7 +188,11 @@ def read_hair(path) -> Strands:
         _need(path, data, offset, 2 * n_strands, f"segments array of {n_strands} strands")
         counts = np.frombuffer(data, "<u2", n_strands, offset).astype(np.int64) + 1
         offset += 2 * n_strands
-    else:
+    else:   # np.full below is sized by the header: check it against the file first
+        if n_strands * (d_segments + 1) != n_points or 12 * n_points > len(data) - offset:
+            raise StrandFileError(f"{path}: header declares {n_strands} strands of {d_segments + 1} "
+                                  f"points (no segments array) and {n_points} points in all: "
+                                  f"impossible in a file of {len(data)} bytes (12 bytes per point)")
         counts = np.full(n_strands, d_segments + 1, dtype=np.int64)
     if int(counts.sum()) != n_points:
         raise StrandFileError(f"{path}: header says {n_points} points but the segments add up to "
@@ -319,12 +324,25 @@ def write_usc_data(path, strands: Strands) -> None:
 # ---------------------------------------------------------------------------------------------
 # NumPy
 
+NPZ_KEYS = ("strands", "points", "counts", "thickness", "transparency", "colors", "neighbours")
+
+
 def read_npz(path) -> Strands:
+    """``.npz`` strands; only the members named in the format are read (others never
+    decompressed), each checked against its size first (:mod:`physhead_mi.io.npz`)."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
-        raise StrandFileError(f"{path}: not a readable .npz ({e})") from None
+        with NpzReader(path) as z:
+            arr = [k for k in z.files if k.startswith("arr_")]
+            if "strands" in z or "points" in z:
+                keys = [k for k in NPZ_KEYS if k in z]
+            elif arr and len(arr) == len(z.files):
+                keys = arr
+            else:
+                raise StrandFileError(f"{path}: keys {sorted(z.files)}; expected 'strands' [m, n, 3], "
+                                      "or 'points' [P, 3] + 'counts' [m], or arr_0, arr_1, … (n_i, 3)")
+            arrays = {k: z[k] for k in keys}
+    except NpzError as e:
+        raise StrandFileError(str(e)) from None
     extras = {k: arrays[k] for k in ("thickness", "transparency", "colors") if k in arrays}
     if "strands" in arrays:
         dense = _numeric(path, "strands", arrays["strands"])
@@ -353,6 +371,10 @@ def read_npz(path) -> Strands:
                               "'points' [P, 3] + 'counts' [m], or arr_0, arr_1, … (n_i, 3)")
     if "neighbours" in arrays:
         nb = _numeric(path, "neighbours", arrays["neighbours"])
+        if nb.dtype.kind == "f" and (~np.isfinite(nb) | (nb != np.round(nb))).any():
+            i = tuple(int(j) for j in np.argwhere(~np.isfinite(nb) | (nb != np.round(nb)))[0])
+            raise StrandFileError(f"{path}: 'neighbours' holds {nb[i]} at {i}: strand indices must "
+                                  "be whole numbers (not truncated)")
         if nb.ndim != 2 or len(nb) != len(s) or (len(s) and ((nb < 0).any() or (nb >= len(s)).any())):
             raise StrandFileError(f"{path}: 'neighbours' must be [m, k] strand indices in [0, {len(s)})")
         s.neighbours = nb.astype(np.int64)
@@ -393,15 +415,9 @@ def write_npz(path, strands: Strands) -> None:
 
 def read_npy(path) -> Strands:
     try:
-        a = np.load(path, allow_pickle=False)
-    except ValueError as e:
-        if "allow_pickle" in str(e):
-            raise StrandFileError(f"{path}: holds Python objects (a ragged list?), which would need "
-                                  "pickle: refused for untrusted files; save ragged strands as "
-                                  ".npz with 'points' + 'counts'") from None
-        raise StrandFileError(f"{path}: not a readable .npy ({e})") from None
-    except (OSError, EOFError) as e:
-        raise StrandFileError(f"{path}: not a readable .npy ({e})") from None
+        a = read_npy_array(path)
+    except NpzError as e:
+        raise StrandFileError(str(e)) from None
     a = _numeric(path, "array", a)
     if a.ndim != 3 or a.shape[2] != 3:
         raise StrandFileError(f"{path}: array has shape {a.shape}, expected [m, n, 3]")

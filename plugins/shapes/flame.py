@@ -75,7 +75,7 @@ import numpy as np
 
 from physhead_mi.flame.lbs import flame_vertices
 from physhead_mi.flame.model import FlameModelError, load_flame
-from physhead_mi.flame.params import FlameParams, FlameParamsError
+from physhead_mi.flame.params import FlameParams, FlameParamsError, check_param_range
 from physhead_mi.props import Param, PluginParameterError, read_props
 
 PLUGIN_NAME = "flame"
@@ -100,6 +100,10 @@ def _floats(name: str, count: int | None = None):
             raise PluginParameterError(f"{PLUGIN_NAME}: {name} needs {count} values, got {a.size}")
         if not np.all(np.isfinite(a)):
             raise PluginParameterError(f"{PLUGIN_NAME}: {name}={value!r} contains NaN or inf")
+        try:
+            check_param_range(COEFF_FIELDS.get(name, name), a)
+        except FlameParamsError as e:
+            raise PluginParameterError(f"{PLUGIN_NAME}: {name}: {e}") from None
         return a
     return convert
 
