@@ -40,7 +40,8 @@ FLAME_KEYS = ("translation", "rotation", "neck_pose", "jaw_pose", "eyes_pose", "
 FLAME_PER_TIMESTEP = ("translation", "rotation", "neck_pose", "jaw_pose", "eyes_pose", "expr")
 FLAME_SIZES = {"translation": 3, "rotation": 3, "neck_pose": 3, "jaw_pose": 3, "eyes_pose": 6}
 # our own per-frame file keys (beside GaussianAvatars' file_path / fg_mask_path)
-EXTRA_FILE_KEYS = ("hair_mask_path", "face_mask_path", "bald_file_path", "strands_path")
+EXTRA_FILE_KEYS = ("hair_mask_path", "face_mask_path", "bald_file_path", "strands_path",
+                   "bald_fg_mask_path", "bald_face_mask_path")
 _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h")
 
 
@@ -64,6 +65,8 @@ class FrameRecord:
     face_mask_path: Path | None = None
     bald_file_path: Path | None = None
     strands_path: Path | None = None
+    bald_fg_mask_path: Path | None = None      # fg / face coverage of the bald render (ours)
+    bald_face_mask_path: Path | None = None
     timestep_id: str = ""
     extra: dict = field(default_factory=dict)   # every other key of the frame, untouched
 
@@ -301,7 +304,7 @@ def _read_frame(frame, shared, split, i, json_path: Path, check: bool) -> FrameR
     for key in ("fg_mask_path", "flame_param_path") + EXTRA_FILE_KEYS:
         if frame.get(key) is not None:
             paths[key] = _resolve(base, frame[key], json_path, i, key, check)
-            if check and (key.endswith("mask_path") or key == "bald_file_path"):
+            if check and (key.endswith("mask_path") or key == "bald_file_path"):  # bald_* too
                 size = image_size(paths[key])
                 if size != (cam.width, cam.height):
                     raise CaptureError(f"{json_path}, frame {i}: {key!r} {paths[key]} is "

@@ -39,14 +39,31 @@ class RenderConfig:
     mask_samples: int = 4          # per axis: mask_samples² stratified rays per pixel
     exr: bool = False              # also write linear EXR images
     background: str = "envmap"     # what the camera sees behind the head: "envmap" | "black"
+    # what metrics compare against is rendered cleaner than what is fitted: the bald ground truth
+    # of every frame at bald_spp, the held-out frames (val camera, test timesteps) at heldout_spp;
+    # 0 = the training spp (as before). Their noise floors are measured and written in the manifest.
+    bald_spp: int = 0
+    heldout_spp: int = 0
+    measure_noise: bool = True     # measure each spp's noise floor (one extra render per spp)
 
     def __post_init__(self):
         if self.spp < 1 or self.mask_samples < 1:
             raise ValueError(f"render: spp and mask_samples must be >= 1, got {self.spp}, "
                              f"{self.mask_samples}")
-        if self.sampler == "ldsampler" and 4 ** round(math.log(self.spp, 4)) != self.spp:
-            raise ValueError(f"render: the ldsampler needs spp = 4^k (1, 4, 16, 64, 256, ...), got "
-                             f"{self.spp}; choose one of those or sampler 'independent'")
+        if self.bald_spp < 0 or self.heldout_spp < 0:
+            raise ValueError(f"render: bald_spp and heldout_spp must be >= 0 (0: the training spp), "
+                             f"got {self.bald_spp}, {self.heldout_spp}")
+        for key in ("spp", "bald_spp", "heldout_spp"):
+            v = getattr(self, key)
+            if v and self.sampler == "ldsampler" and 4 ** round(math.log(v, 4)) != v:
+                raise ValueError(f"render: the ldsampler needs {key} = 4^k (1, 4, 16, 64, 256, ...), "
+                                 f"got {v}; choose one of those or sampler 'independent'")
+
+    def spp_of(self, kind: str) -> int:
+        """Samples per pixel of ``kind``: ``train`` (training RGB), ``bald`` (bald ground truth of
+        every frame), ``heldout`` (val / test RGB)."""
+        return {"train": self.spp, "bald": self.bald_spp or self.spp,
+                "heldout": self.heldout_spp or self.spp}[kind]
 
 
 @dataclass
@@ -339,13 +356,17 @@ class _Sequence:
     tag: str = "main"              # enters the render seeds (not the folder name: same seed, same files)
 
 
-def _render_view(cfg, scenes, sensor, face_tri, keys):
+def _render_view(cfg, scenes, sensor, face_tri, keys, heldout: bool = False):
+    """RGB (training or held-out spp), bald (bald spp), masks of the full and of the bald scene."""
     import mitsuba as mi
 
-    spp = cfg.render.spp
-    rgb = np.array(mi.render(scenes[0], sensor=sensor, spp=spp, seed=_render_seed(cfg.seed, "rgb", *keys)))
-    bald = np.array(mi.render(scenes[1], sensor=sensor, spp=spp, seed=_render_seed(cfg.seed, "rgb", *keys)))
+    seed = _render_seed(cfg.seed, "rgb", *keys)
+    spp = cfg.render.spp_of("heldout" if heldout else "train")
+    rgb = np.array(mi.render(scenes[0], sensor=sensor, spp=spp, seed=seed))
+    bald = np.array(mi.render(scenes[1], sensor=sensor, spp=cfg.render.spp_of("bald"), seed=seed))
     masks = render_masks(scenes[0], sensor, face_tri, cfg.render.mask_samples)
+    bald_masks = render_masks(scenes[1], sensor, face_tri, cfg.render.mask_samples)
+    masks.update({f"bald_{k}": bald_masks[k] for k in ("fg", "face")})
     return rgb[..., :3], bald[..., :3], masks
 
 
@@ -372,7 +393,9 @@ def _write_view(cfg, root: Path, name: str, rgb, bald, masks) -> dict:
                  fg_mask_path=root / "fg_masks" / f"{name}.png",
                  hair_mask_path=root / "hair_masks" / f"{name}.png",
                  face_mask_path=root / "face_masks" / f"{name}.png",
-                 bald_file_path=root / "bald" / f"{name}.png")
+                 bald_file_path=root / "bald" / f"{name}.png",
+                 bald_fg_mask_path=root / "bald_fg_masks" / f"{name}.png",
+                 bald_face_mask_path=root / "bald_face_masks" / f"{name}.png")
     _png(paths["image_path"], rgb)
     _png(paths["bald_file_path"], bald)
     if cfg.render.exr:
@@ -380,7 +403,7 @@ def _write_view(cfg, root: Path, name: str, rgb, bald, masks) -> dict:
 
         write_image(root / "images_exr" / f"{name}.exr", rgb)
         write_image(root / "bald_exr" / f"{name}.exr", bald)
-    for key in ("fg", "hair", "face"):
+    for key in ("fg", "hair", "face", "bald_fg", "bald_face"):
         _write_mask(paths[f"{key}_mask_path"], masks[key])
     return paths
 
@@ -398,7 +421,8 @@ def write_sequence(cfg, root: Path, seq: _Sequence, head, scenes, scene_params, 
         ti = t + seq.timestep_offset
         fp, sp = _pose_timestep(cfg, root, ti, p, v, s, scene_params, corners, head)
         for c, (cam, sensor) in enumerate(zip(seq.cameras, sensors)):
-            rgb, bald, masks = _render_view(cfg, scenes, sensor, face_tri, (seq.tag, ti, c))
+            heldout = split_of(ti, c) in ("val", "test")
+            rgb, bald, masks = _render_view(cfg, scenes, sensor, face_tri, (seq.tag, ti, c), heldout)
             paths = _write_view(cfg, root, f"{ti:05d}_{c:02d}", rgb, bald, masks)
             records.append(FrameRecord(split_of(ti, c), 0, cam, ti, c, flame_param_path=fp,
                                        strands_path=sp, timestep_id=f"frame_{ti:05d}", **paths))
@@ -422,6 +446,30 @@ def default_splits(cfg: CaptureConfig, n_frames: int, n_views: int):
             return "test"
         return "val" if c == val else "train"
     return split_of
+
+
+def measure_noise_floors(cfg: CaptureConfig, scenes, camera) -> dict:
+    """Noise floor (dB) of each spp the capture used, on one view: two renders with independent
+    seeds a, b of the same view; the noise variance of one is mse(a, b) / 2, so its PSNR against
+    the converged image is 10 log10(1 / (mse / 2)). Measured on the 8-bit sRGB values the PNGs
+    hold (in [0, 1]), as the metrics compare them."""
+    import mitsuba as mi
+
+    def srgb8(x):
+        x = np.clip(x[..., :3], 0.0, 1.0)
+        x = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+        return np.round(x * 255) / 255
+
+    out = {}
+    for kind, scene in (("train", scenes[0]), ("bald", scenes[1]), ("heldout", scenes[0])):
+        spp = cfg.render.spp_of(kind)
+        sensor = camera_to_sensor(camera, spp=spp, sampler=cfg.render.sampler)
+        a, b = (srgb8(np.array(mi.render(scene, sensor=sensor, spp=spp,
+                                         seed=_render_seed(cfg.seed, "noise", kind, k))))
+                for k in (0, 1))
+        m = float(np.mean((a - b) ** 2)) / 2
+        out[kind] = {"spp": spp, "noise_floor_db": round(10 * math.log10(1 / m), 2) if m > 0 else None}
+    return out
 
 
 def _jsonable(x):
@@ -504,5 +552,14 @@ def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict
                                lambda t, c: "train", bar)
         write_capture_index(root / "static", {"train": srecs}, dict(manifest, static=True))
     bar.close()
+    manifest["ground_truth"] = {
+        "what": "bald/ (every frame) at the bald spp; val and test images at the held-out spp; "
+                "train images at the training spp",
+        "spp": {k: cfg.render.spp_of(k) for k in ("train", "bald", "heldout")},
+        "noise_floor": (measure_noise_floors(cfg, scenes, cams[0]) if cfg.render.measure_noise
+                        else None),
+        "noise_floor_method": "two renders of camera 0 (last pose) with independent seeds; "
+                              "PSNR of one against the converged image = 10 log10(2 / mse(a, b)), "
+                              "8-bit sRGB values in [0, 1]"}
     write_capture_index(root, splits, manifest)
     return manifest

@@ -7,6 +7,10 @@
     <default name="frames" value="4"/>
     <default name="res" value="256"/>
     <default name="spp" value="16"/>
+    <!-- what metrics compare against, cleaner than what is fitted (measured noise floors, 8-bit
+         sRGB, 128², scripts: docs/capture.md): bald 64 spp 41.8 dB, hair 256 spp >= 40 dB -->
+    <default name="bald_spp" value="64"/>
+    <default name="heldout_spp" value="256"/>
     <default name="fps" value="6"/>
     <default name="strands" value="2000"/>
     <default name="seed" value="0"/>
@@ -36,6 +40,8 @@
             <!-- low-discrepancy samples: at 16 spp as little noise as 64 independent ones
                  (scripts/bench_capture.py); spp must be a power of 4 -->
             <integer name="spp" value="$spp"/>
+            <integer name="bald_spp" value="$bald_spp"/>
+            <integer name="heldout_spp" value="$heldout_spp"/>
             <string name="sampler" value="ldsampler"/>
             <integer name="max_depth" value="6"/>
             <integer name="mask_samples" value="4"/>
