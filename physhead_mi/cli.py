@@ -16,6 +16,7 @@ SUBCOMMANDS = {
     "render": "physhead_mi.commands.render",
     "simulate": "physhead_mi.sim.command",
     "capture": "physhead_mi.data.command",
+    "bald": "physhead_mi.commands.bald",
 }
 
 
