@@ -28,6 +28,7 @@ SUBCOMMANDS = {
     "render": "physhead_mi.commands.render",
     "simulate": "physhead_mi.commands.simulate",
     "capture": "physhead_mi.commands.capture",
+    "bald": "physhead_mi.commands.bald",
     "fit": "physhead_mi.commands.fit",
     "animate": "physhead_mi.commands.animate",
 }
