@@ -124,7 +124,7 @@ class AvatarAnimator:
         rest pose; guides with the strands' point count), its FLAME head as the collider, the
         sequence's skull motion."""
         from ..sim.run import Simulation
-        from ..sim.scene import HeadConfig
+        from ..sim.scene_file import HeadConfig
 
         if scene.head.type != "flame" or scene.head.filename:
             raise AvatarError(f"{scene.path}: an animation simulates on the avatar's own head; "

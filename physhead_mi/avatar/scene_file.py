@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..flame.sequence import ProceduralMotion
-from ..scene import SceneError
+from ..mitsuba_scene import SceneError
 from ..xmlsyntax import Node, Reader, meta, parse_xml
 
 _p = meta
@@ -129,7 +129,7 @@ def parse_animation_string(text: str, path: str = "<string>", **defines) -> Anim
         reader.fail(node, 'needs <string name="avatar" value="..."/> (or -D avatar=DIR)')
     scene.avatar = str(_resolve(base, scene.avatar, cwd=True))
     if any(c.tag == "simulation" for c in root.children):
-        from ..sim.scene import parse_sim_string
+        from ..sim.scene_file import parse_sim_string
 
         scene.simulation = parse_sim_string(text, path, **defines)
     return scene

@@ -54,7 +54,7 @@ def run(args) -> int:
     from ..io.images import write_image
     from ..io.output import OutputDir, write_json_atomic
     from ..io.video import VideoWriter
-    from ..scene import parse_defines
+    from ..mitsuba_scene import parse_defines
 
     scene = load_animation_scene(args.scene, **parse_defines(args.defines))
     if args.preview:
