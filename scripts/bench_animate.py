@@ -30,6 +30,7 @@ def build_avatar(folder: Path, strands: int, points: int = 16, seed: int = 0) ->
     from physhead_mi.avatar.folder import HairLayer, update_avatar_json, write_hair_layer
     from physhead_mi.flame.model import load_flame
     from physhead_mi.hair.groom import GroomConfig, generate_groom
+    from physhead_mi.sim.colliders import groom_sdf
     from physhead_mi.io.output import OutputDir
     from physhead_mi.optim.head import HeadLayer
 
@@ -37,7 +38,8 @@ def build_avatar(folder: Path, strands: int, points: int = 16, seed: int = 0) ->
     head = HeadLayer(model, sh_degree=0, opacity=0.3, color=(0.6, 0.42, 0.33))
     with OutputDir(folder / "head") as o:
         head.save(o.dir / "binding.npz")
-    rest = np.asarray(generate_groom(model, GroomConfig(count=strands, points=points, length=0.15), seed))
+    rest = np.asarray(generate_groom(model, GroomConfig(count=strands, points=points, length=0.15), seed,
+                                     sdf=groom_sdf(model)))
     rng = np.random.default_rng(seed)
     sh = np.repeat(rng.normal(-1.2, 0.2, size=(strands, 1, 1, 3)), points - 1, axis=1).reshape(-1, 1, 3)
     with OutputDir(folder / "hair") as o:

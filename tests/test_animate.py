@@ -14,13 +14,15 @@ def make_avatar(folder, strands=24, points=6, seed=0):
     """A tiny avatar folder: one Gaussian per triangle, a procedural groom with random colours."""
     from physhead_mi.flame.model import load_flame
     from physhead_mi.hair.groom import GroomConfig, generate_groom
+    from physhead_mi.sim.colliders import groom_sdf
     from physhead_mi.optim.head import HeadLayer
 
     model = load_flame(None, n_shape=N_SHAPE, n_expr=N_EXPR)
     head = HeadLayer(model, sh_degree=0, opacity=0.6, color=(0.6, 0.4, 0.3))
     with OutputDir(folder / "head") as o:
         head.save(o.dir / "binding.npz")
-    rest = generate_groom(model, GroomConfig(count=strands, points=points, length=0.12), seed)
+    rest = generate_groom(model, GroomConfig(count=strands, points=points, length=0.12), seed,
+                          sdf=groom_sdf(model))
     rng = np.random.default_rng(seed)
     sh = rng.normal(scale=0.5, size=(strands * (points - 1), 1, 3))
     with OutputDir(folder / "hair") as o:

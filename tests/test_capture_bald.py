@@ -29,7 +29,7 @@ TINY = """<scene version="3.0.0">
 
 def tiny_capture(folder: Path, hair: str = "groom", frames: int = 2) -> Path:
     """2 views x ``frames`` timesteps, 32², 4 spp (bald / held-out 16), 50 rigid strands."""
-    from physhead_mi.data.scene_file import parse_capture_string
+    from physhead_mi.data.capture_scene import parse_capture_string
     from physhead_mi.data.synthetic import generate_capture
 
     cfg = parse_capture_string(TINY, hair=hair, frames=frames)

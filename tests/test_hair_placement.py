@@ -13,9 +13,10 @@ from physhead_mi.hair.placement import (Similarity, StrandPlacementError, check_
 def head_and_groom():
     from physhead_mi.flame.model import load_flame
     from physhead_mi.hair.groom import GroomConfig, generate_groom
+    from physhead_mi.sim.colliders import groom_sdf
 
     model = load_flame(None)
-    strands = generate_groom(model, GroomConfig(count=400, points=8, length=0.1), 3)
+    strands = generate_groom(model, GroomConfig(count=400, points=8, length=0.1), 3, sdf=groom_sdf(model))
     return model, np.asarray(strands, np.float64)
 
 

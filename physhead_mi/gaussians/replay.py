@@ -156,7 +156,7 @@ class ReplayState:
     dacc: list = None           # forward-mode tangents
     active: mi.Bool = None
 
-    DRJIT_STRUCT = {"k": mi.UInt32, "T": mi.Float, "acc": list, "dacc": list, "active": mi.Bool}
+    DRJIT_STRUCT = dict.fromkeys(("k", "T", "acc", "dacc", "active"), object)  # no variant at import
 
 
 def _reduce_mode():
