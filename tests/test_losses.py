@@ -187,3 +187,23 @@ def test08_shape_errors(rng):
     w = rng.random((8, 8)).astype(np.float32)
     assert value(L.l1(x, mi.TensorXf(b.astype(np.float32)), mi.TensorXf(w[..., None]))) == \
         value(L.l1(x, mi.TensorXf(b.astype(np.float32)), mi.TensorXf(w)))
+
+
+@pytest.mark.parametrize("name", ["ssim", "dssim"])
+def test09_forward_mode_matches_reverse_mode(rng, name):
+    """The window's custom derivative, forward mode: <∇L, δ> from dr.forward equals the
+    reverse-mode gradient dotted with δ (both through the adjoint tables)."""
+    a, b = images(rng, 13, 12, 3)
+    w = rng.random(a.shape[:2])
+    delta = rng.standard_normal(a.shape)
+    x = T64(a)
+    dr.enable_grad(x)
+    loss = getattr(L, name)(x, T64(b), T64(w))
+    dr.backward(loss)
+    rev = float((np.asarray(dr.grad(x)) * delta).sum())
+    x = T64(a)
+    dr.enable_grad(x)
+    loss = getattr(L, name)(x, T64(b), T64(w))
+    dr.set_grad(x, T64(delta))
+    fwd = value(dr.forward_to(loss))
+    assert abs(rev) > 1e-3 and abs(fwd - rev) < 1e-12 * max(1.0, abs(rev)) * 100

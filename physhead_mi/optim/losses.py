@@ -138,7 +138,7 @@ def _reflect(i: np.ndarray, n: int) -> np.ndarray:
     return np.where(i < n, i, 2 * n - 1 - i)
 
 
-@lru_cache(maxsize=32)
+@lru_cache(maxsize=8)
 def _tap_indices(h: int, w: int, c: int, axis: int) -> tuple:
     """Per tap, the flat source index of every element of an ``[h, w, c]`` array blurred along
     ``axis`` (0: rows move, 1: columns move), as NumPy uint32 arrays."""
@@ -153,28 +153,90 @@ def _tap_indices(h: int, w: int, c: int, axis: int) -> tuple:
     return tuple(out)
 
 
-def _blur(flat, shape: tuple[int, int, int]):
-    """Separable Gaussian blur of a flat ``[H, W, C]`` array (the SSIM window)."""
-    Float = type(flat)
-    UInt = dr.uint32_array_t(Float)
-    g = gaussian_window()
-    for axis in (1, 0):
-        taps = _tap_indices(*shape, axis)
-        acc = Float(0)
-        for weight, idx in zip(g, taps):
-            acc = dr.fma(dr.gather(Float, flat, UInt(idx)), float(weight), acc)
-        flat = acc
-    return flat
+@lru_cache(maxsize=8)
+def _transposed_taps(h: int, w: int, c: int, axis: int) -> tuple:
+    """The adjoint of the blur along ``axis`` as gathers: ``(index [K', N], weight [K', N])``
+    with ``grad_in[s] = Σ_j weight[j, s] · grad_out[index[j, s]]`` (zero-weight padding; K' = 11
+    for images of at least 11 px, more where reflections fold several taps onto one pixel)."""
+    taps = _tap_indices(h, w, c, axis)
+    n = h * w * c
+    src = np.concatenate(taps).astype(np.int64)
+    dst = np.tile(np.arange(n), len(taps))
+    wt = np.repeat(gaussian_window(), n)
+    order = np.argsort(src, kind="stable")
+    src, dst, wt = src[order], dst[order], wt[order]
+    counts = np.bincount(src, minlength=n)
+    rank = np.arange(src.size) - np.concatenate([[0], np.cumsum(counts)[:-1]])[src]
+    index = np.zeros((counts.max(), n), np.uint32)
+    weight = np.zeros((counts.max(), n), np.float64)
+    index[rank, src], weight[rank, src] = dst, wt
+    return index, weight
+
+
+_DEVICE_TABLES: dict = {}
+
+
+def _tables(Float, shape: tuple, axis: int, adjoint: bool) -> list:
+    """The gather tables of one blur pass as Dr.Jit arrays (cached: uploading them per call
+    costs more than the blur): ``[(index, weight)]``, weight a Python float (forward) or an
+    array (adjoint)."""
+    key = (Float, shape, axis, adjoint)
+    if key not in _DEVICE_TABLES:
+        UInt = dr.uint32_array_t(Float)
+        if adjoint:
+            index, weight = _transposed_taps(*shape, axis)
+            t = [(UInt(i), Float(w)) for i, w in zip(index, weight)]
+        else:
+            t = [(UInt(i), float(w)) for i, w in zip(_tap_indices(*shape, axis), gaussian_window())]
+        dr.eval(t)
+        if len(_DEVICE_TABLES) >= 16:
+            _DEVICE_TABLES.pop(next(iter(_DEVICE_TABLES)))
+        _DEVICE_TABLES[key] = t
+    return _DEVICE_TABLES[key]
+
+
+def _blur_pass(flats: tuple, shape: tuple, axis: int, adjoint: bool = False) -> tuple:
+    """One pass of the window (or its adjoint) over several signals at once: each table entry
+    is read once for all of them (one kernel per pass)."""
+    Float = type(flats[0])
+    acc = [Float(0)] * len(flats)
+    for idx, weight in _tables(Float, shape, axis, adjoint):
+        acc = [dr.fma(dr.gather(Float, f, idx), weight, a) for f, a in zip(flats, acc)]
+    return tuple(acc)
+
+
+class _Blur(dr.CustomOp):
+    """The separable SSIM window over a tuple of signals as one differentiable operation whose
+    adjoint is a gather too (the default adjoint of a gather is an atomic scatter-add: the
+    backward pass was 5x slower at 256²)."""
+
+    def eval(self, xs, shape):
+        self.shape = shape
+        return _blur_pass(_blur_pass(xs, shape, 1), shape, 0)
+
+    def forward(self):
+        g = self.grad_in("xs")
+        self.set_grad_out(_blur_pass(_blur_pass(tuple(g), self.shape, 1), self.shape, 0))
+
+    def backward(self):
+        g = tuple(self.grad_out())
+        self.set_grad_in("xs", _blur_pass(_blur_pass(g, self.shape, 0, True), self.shape, 1, True))
+
+    def name(self):
+        return "ssim_window"
+
+
+def _blur(flats: tuple, shape: tuple[int, int, int]) -> tuple:
+    """Separable Gaussian blur of flat ``[H, W, C]`` arrays (the SSIM window)."""
+    return dr.custom(_Blur, tuple(flats), tuple(shape))
 
 
 def ssim_map(x, y):
     """The SSIM map ``[H, W, C]`` (flat, the type of ``x.array``) of images ``x``, ``y``."""
     shape = tuple(x.shape)
     a, b = x.array, y.array
-    mx, my = _blur(a, shape), _blur(b, shape)
-    vx = _blur(a * a, shape) - mx * mx
-    vy = _blur(b * b, shape) - my * my
-    vxy = _blur(a * b, shape) - mx * my
+    mx, my, mxx, myy, mxy = _blur((a, b, a * a, b * b, a * b), shape)
+    vx, vy, vxy = mxx - mx * mx, myy - my * my, mxy - mx * my
     num = (2 * mx * my + SSIM_C1) * (2 * vxy + SSIM_C2)
     den = (mx * mx + my * my + SSIM_C1) * (vx + vy + SSIM_C2)
     return num / den
