@@ -207,3 +207,19 @@ def test09_forward_mode_matches_reverse_mode(rng, name):
     dr.set_grad(x, T64(delta))
     fwd = value(dr.forward_to(loss))
     assert abs(rev) > 1e-3 and abs(fwd - rev) < 1e-12 * max(1.0, abs(rev)) * 100
+
+
+def test10_srgb_transfer(rng):
+    lin = np.concatenate([rng.random(200), [0.0, 0.0031308, 1.0, -0.2]])
+    want = np.where(lin <= 0.0031308, 12.92 * np.maximum(lin, 0), 1.055 * np.abs(lin) ** (1 / 2.4) - 0.055)
+    x = T64(lin.reshape(-1, 1, 1))
+    dr.enable_grad(x)
+    y = L.linear_to_srgb(x)
+    assert np.abs(np.asarray(y).ravel() - want).max() < 1e-12
+    dr.backward(dr.sum(y.array))
+    g = np.asarray(dr.grad(x)).ravel()[:200]
+    eps = 1e-7
+    hi = 1.055 * (lin[:200] + eps) ** (1 / 2.4) - 0.055
+    lo = 1.055 * (lin[:200] - eps) ** (1 / 2.4) - 0.055
+    fd = np.where(lin[:200] <= 0.0031308 + eps, 12.92, (hi - lo) / (2 * eps))
+    assert np.abs(g - fd).max() < 1e-5 * np.abs(fd).max()

@@ -38,6 +38,6 @@ def run(args) -> int:
         return 2
     val = "; ".join(f"{s} PSNR {v['psnr']:.2f} dB, SSIM {v['ssim']:.4f}" for s, v in r.validation.items())
     print(f"fit done: {r.steps} steps{f' (resumed at {r.resumed_from})' if r.resumed_from else ''} "
-          f"in {r.seconds:.1f} s; loss {r.first_loss:.4g} -> {r.final_loss:.4g}"
+          f"in {r.seconds:.1f} s; loss {r.first_loss or float('nan'):.4g} -> {r.final_loss or float('nan'):.4g}"
           f"{'; ' + val if val else ''}; wrote {args.out}")
     return 0

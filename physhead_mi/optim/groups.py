@@ -130,12 +130,6 @@ class GroupOptimizer:
         """One Adam step on the gradients accumulated since the last step."""
         self.adam.step()
 
-    def assign(self, key: str, value) -> None:
-        """Replace a value keeping its moments (same shape), e.g. after clamping."""
-        if tuple(dr.shape(value)) != tuple(dr.shape(self.adam[key])):
-            raise OptimizerStateError(f"{key}: assign() needs the same shape; use reindex()")
-        self.adam[key] = value
-
     def reindex(self, key: str, value, source, row: int) -> None:
         """Set ``key`` to ``value`` (a new count of rows of ``row`` values each) and gather its
         moments by ``source`` [rows_new] (old row of each new row)."""

@@ -65,8 +65,8 @@ class FitInterrupted(PhysheadError):
 @dataclass
 class FitResult:
     steps: int                     # steps completed (= iterations)
-    first_loss: float              # loss of the first step of this run (or of the resumed run)
-    final_loss: float              # mean loss of the last min(10, steps) steps
+    first_loss: float | None       # loss of the fit's first logged step (before any resume)
+    final_loss: float | None       # mean loss of the last 10 logged steps
     validation: dict = field(default_factory=dict)   # split -> {"psnr", "ssim", "views"}
     seconds: float = 0.0
     resumed_from: int = 0
@@ -296,7 +296,6 @@ def fit(cfg: FitConfig, out_dir, *, resume: bool = False, progress: bool = True,
                 f"with -D iterations={start} or more")
     log = MetricsLog(out_dir / "metrics.jsonl", keep_until=start)
     write_json_atomic(out_dir / "config.json", cfg.to_json())
-    losses_run: list[float] = []
     t_start, ema, s_step = time.perf_counter(), None, 0.0
     bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations,
                disable=not progress, desc=f"fit {cfg.stage}", unit="step")
@@ -307,7 +306,6 @@ def fit(cfg: FitConfig, out_dir, *, resume: bool = False, progress: bool = True,
             dt = time.perf_counter() - t0
             s_step = dt if step == start else 0.8 * s_step + 0.2 * dt
             ema = terms["loss"] if ema is None else 0.6 * ema + 0.4 * terms["loss"]
-            losses_run.append(terms["loss"])
             done = step + 1
             if done % cfg.log_every == 0 or done == cfg.iterations:
                 log.write({"step": done, **terms, "lr": opt.learning_rates(), "s_per_step": dt})
@@ -322,10 +320,10 @@ def fit(cfg: FitConfig, out_dir, *, resume: bool = False, progress: bool = True,
                 bar.close()
                 raise FitInterrupted(done, save_checkpoint(stage, opt, cfg, out_dir, done))
     bar.close()
-    return _finish(stage, opt, cfg, out_dir, held_out, log, losses_run, start, t_start)
+    return _finish(stage, opt, cfg, out_dir, held_out, log, start, t_start)
 
 
-def _finish(stage, opt, cfg, out_dir: Path, held_out, log: MetricsLog, losses_run, start, t_start):
+def _finish(stage, opt, cfg, out_dir: Path, held_out, log: MetricsLog, start, t_start):
     """The end of a run: last checkpoint, validation, the stage's result, summary, curve."""
     if start < cfg.iterations or checkpoint.latest(out_dir) is None:
         save_checkpoint(stage, opt, cfg, out_dir, cfg.iterations)
@@ -336,8 +334,8 @@ def _finish(stage, opt, cfg, out_dir: Path, held_out, log: MetricsLog, losses_ru
     records = log.records()
     train_losses = [r["loss"] for r in records if "loss" in r]
     result = FitResult(steps=cfg.iterations,
-                       first_loss=losses_run[0] if losses_run else float("nan"),
-                       final_loss=float(np.mean(train_losses[-10:])) if train_losses else float("nan"),
+                       first_loss=train_losses[0] if train_losses else None,
+                       final_loss=float(np.mean(train_losses[-10:])) if train_losses else None,
                        validation=validation, seconds=time.perf_counter() - t_start,
                        resumed_from=start, summary=summary)
     write_json_atomic(out_dir / "metrics.json", {
