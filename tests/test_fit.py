@@ -92,8 +92,13 @@ def test02_views_downsampled_by_area(known):
     assert v.camera.fx == f.camera.fx / 2 and v.camera.width == 16
     with pytest.raises(FitDataError, match="larger than the capture"):
         load_view(f, 64, "fg_mask_path")
-    with pytest.raises(FitDataError, match="no 'hair_mask_path'"):
+    with pytest.raises(FitDataError, match="has no 'hair_mask_path'; the loss needs it"):
         load_view(f, 16, "hair_mask_path")
+    with pytest.raises(FitDataError, match="has no 'bald_file_path'"):
+        load_view(f, 16, "none", image_key="bald_file_path")
+    # a stage's own target replaces the capture's image and mask
+    own = load_view(f, 16, "fg_mask_path", target=lambda fr: (np.ones((32, 32, 3)), None))
+    assert own.mask is None and np.array_equal(own.image_np, np.ones((16, 16, 3), np.float32))
 
 
 def test03_colors_fit_recovers_known_colours(known, tmp_path):

@@ -42,6 +42,7 @@ from .groups import Schedule
 
 REQUIRED_DEFAULTS = ("iterations", "res", "spp", "seed")
 MASK_KEYS = ("none", "fg_mask_path", "hair_mask_path", "face_mask_path")
+IMAGE_KEYS = ("file_path", "bald_file_path")
 
 
 class FitSceneError(SceneError, PhysheadError):
@@ -69,6 +70,8 @@ class FitConfig:
     """``<fit type="...">``: what to fit, at which resolution, for how long, what to log."""
     capture: str = field(default="", metadata=meta("capture folder (read_capture)"))
     split: str = field(default="train", metadata=meta("split fitted", choices=("train", "val", "test")))
+    image: str = field(default="file_path", metadata=meta("image of a frame fitted",
+                                                           choices=IMAGE_KEYS))
     cameras: str = field(default="", metadata=meta("camera indices fitted, '0, 2' (empty: all)"))
     timesteps: str = field(default="", metadata=meta("timestep indices fitted (empty: all)"))
     iterations: int = field(default=100, metadata=meta("optimiser steps", 1))

@@ -15,6 +15,9 @@ A stage class (see ``physhead_mi/optim/colors.py`` for a complete one) has:
   optimises, with their initial values;
 - ``render(opt, view, spp, seed) -> mi.TensorXf [H, W, 3]``: linear RGB of ``view`` from the
   current values ``opt[key]`` (differentiable with respect to them);
+- optional ``target(frame) -> (image [H, W, 3], mask [H, W] or None)`` (NumPy, linear, the
+  capture's size) where the stage makes its own targets (default: the frame's ``image`` file
+  and the ``<loss>`` mask, :func:`.views.capture_target`);
 - optional ``regularizers(opt, step) -> {name: one-element tensor}`` (already weighted, added
   to the loss), ``after_step(opt, step)`` (clamping, densification through
   ``opt.reindex``), ``state() -> (arrays, json)`` / ``load_state(arrays, json)`` for anything
@@ -261,11 +264,12 @@ def _setup(cfg: FitConfig):
     capture = read_capture(cfg.capture)
     stage = stage_class(cfg.stage)(cfg, capture)
     cams, ts = cfg.index_list("cameras"), cfg.index_list("timesteps")
-    train = load_views(capture, cfg.split, cfg.res, cfg.loss.mask, cams, ts)
+    target = getattr(stage, "target", None)
+    train = load_views(capture, cfg.split, cfg.res, cfg.loss.mask, cams, ts, cfg.image, target)
     if not train:
         raise FitDataError(f"{capture.root}: no {cfg.split!r} frames for cameras "
                            f"{cams or 'all'}, timesteps {ts or 'all'}")
-    held_out = {s: load_views(capture, s, cfg.res, cfg.loss.mask)
+    held_out = {s: load_views(capture, s, cfg.res, cfg.loss.mask, (), (), cfg.image, target)
                 for s in cfg.val_split_list() if s != cfg.split}
     held_out = {s: v for s, v in held_out.items() if v}
     values, group_of = stage.variables()

@@ -56,19 +56,37 @@ def _resize(a: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(a, size, interpolation=cv2.INTER_AREA)
 
 
-def load_view(frame: FrameRecord, res: int, mask_key: str) -> View:
-    """The :class:`View` of ``frame`` at ``res`` px wide with mask ``mask_key`` (or ``"none"``)."""
-    import mitsuba as mi
+def capture_target(frame: FrameRecord, image_key: str, mask_key: str):
+    """The default target of a frame at the capture's size: ``(image [H, W, 3] linear, mask
+    [H, W] or None)`` — the file ``image_key`` (``file_path`` or ``bald_file_path``) and the
+    mask ``mask_key`` (``"none"``: no mask)."""
+    from ..data.dataset import read_rgb
 
-    size = fit_size(frame.camera, res)
-    image = _resize(frame.load_image(linear=True), size).astype(np.float32)
+    where = (f"{frame.split} frame {frame.index} (timestep {frame.timestep_index}, camera "
+             f"{frame.camera_index})")
+    path = frame.image_path if image_key == "file_path" else getattr(frame, image_key)
+    if path is None:
+        raise FitDataError(f"{where} has no {image_key!r}; the fit's image={image_key!r} needs it")
     mask = None
     if mask_key != "none":
         if getattr(frame, mask_key) is None:
-            raise FitDataError(f"{frame.split} frame {frame.index} (timestep "
-                               f"{frame.timestep_index}, camera {frame.camera_index}) has no "
-                               f"{mask_key!r}; the loss needs it (<loss> mask='none' fits every pixel)")
-        mask = np.clip(_resize(frame.load_mask(mask_key), size), 0, 1).astype(np.float32)
+            raise FitDataError(f"{where} has no {mask_key!r}; the loss needs it "
+                               f"(<loss> mask='none' fits every pixel)")
+        mask = frame.load_mask(mask_key)
+    return read_rgb(path, linear=True), mask
+
+
+def load_view(frame: FrameRecord, res: int, mask_key: str, image_key: str = "file_path",
+              target=None) -> View:
+    """The :class:`View` of ``frame`` at ``res`` px wide. ``target(frame) -> (image, mask)``
+    (NumPy, the capture's size) replaces :func:`capture_target` where a stage makes its own."""
+    import mitsuba as mi
+
+    size = fit_size(frame.camera, res)
+    image, mask = target(frame) if target is not None else capture_target(frame, image_key, mask_key)
+    image = _resize(np.asarray(image, np.float32), size).astype(np.float32)
+    if mask is not None:
+        mask = np.clip(_resize(np.asarray(mask, np.float32), size), 0, 1).astype(np.float32)
     return View(frame=frame, camera=frame.camera.scaled(*size), image=mi.TensorXf(image),
                 mask=None if mask is None else mi.TensorXf(mask), image_np=image, mask_np=mask)
 
@@ -83,7 +101,8 @@ def select_frames(capture: Capture, split: str, cameras: list[int], timesteps: l
     return out
 
 
-def load_views(capture: Capture, split: str, res: int, mask_key: str,
-               cameras: list[int] = (), timesteps: list[int] = ()) -> list[View]:
-    return [load_view(f, res, mask_key) for f in select_frames(capture, split, list(cameras),
-                                                               list(timesteps))]
+def load_views(capture: Capture, split: str, res: int, mask_key: str, cameras=(), timesteps=(),
+               image_key: str = "file_path", target=None) -> list[View]:
+    """The views of ``split`` (cameras / timesteps as :func:`select_frames`)."""
+    return [load_view(f, res, mask_key, image_key, target)
+            for f in select_frames(capture, split, list(cameras), list(timesteps))]
