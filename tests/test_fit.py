@@ -18,6 +18,7 @@ from physhead_mi.io.output import read_manifest
 from physhead_mi.optim import checkpoint
 from physhead_mi.optim.colors import write_gaussian_capture
 from physhead_mi.optim.config import FitSceneError, load_fit_scene, parse_fit_string
+from physhead_mi.optim.groups import lr_at
 from physhead_mi.optim.loop import FitInterrupted, fit_scene
 from physhead_mi.optim.views import FitDataError, load_view
 
@@ -119,6 +120,11 @@ def test03_colors_fit_recovers_known_colours(known, tmp_path):
     records = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r_["step"] for r_ in records if "loss" in r_] == list(range(1, 81))
     assert [r_["step"] for r_ in records if "validation" in r_] == [50, 80]
+    # the logged rate of step s (1-based) is the group's schedule at index s - 1
+    sched = load_fit_scene(SCENE, **defines(known, iterations=80)).groups["features"]
+    lrs = [r_["lr"]["features"] for r_ in records if "lr" in r_]
+    assert lrs[0] == lr_at(sched, 0, 80) == pytest.approx(0.1, rel=1e-12)
+    assert lrs[-1] == lr_at(sched, 79, 80) and abs(lrs[-1] - 0.01) < 5e-4
     assert open(out / "loss.png", "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
