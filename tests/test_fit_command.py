@@ -21,6 +21,8 @@ def test01_command_line(known, tmp_path, capsys):
     assert main(["fit", SCENE, "-D", "capture=/nonexistent", "-D", "gaussians=x.ply",
                  "--out", str(tmp_path / "bad"), "--quiet"]) == 2
     assert "capture folder not found" in capsys.readouterr().err
+    assert main(["fit", SCENE, "--out", str(tmp_path / "bad"), "--quiet"]) == 2
+    assert "names no capture; pass -D capture=DIR" in capsys.readouterr().err
 
 
 def test02_ctrl_c_writes_a_checkpoint_and_exits_cleanly(known, tmp_path):

@@ -48,7 +48,7 @@ from ..data.dataset import read_capture
 from ..errors import PhysheadError
 from ..io.output import write_json_atomic
 from . import checkpoint, losses
-from .config import FitConfig
+from .config import FitConfig, FitSceneError
 from .groups import GroupOptimizer
 from .registry import stage_class
 from .views import FitDataError, View, load_views
@@ -261,6 +261,9 @@ def _threads(n: int):
 
 
 def _setup(cfg: FitConfig):
+    if not cfg.capture:
+        raise FitSceneError(f"{cfg.scene_file or 'scene'}: <fit> names no capture; pass "
+                            f"-D capture=DIR (a folder read_capture reads)")
     capture = read_capture(cfg.capture)
     stage = stage_class(cfg.stage)(cfg, capture)
     cams, ts = cfg.index_list("cameras"), cfg.index_list("timesteps")
