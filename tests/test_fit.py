@@ -18,6 +18,7 @@ from physhead_mi.io.output import read_manifest
 from physhead_mi.optim import checkpoint
 from physhead_mi.optim.colors import write_gaussian_capture
 from physhead_mi.optim.config import FitSceneError, load_fit_scene, parse_fit_string
+from physhead_mi.optim.groups import lr_at
 from physhead_mi.optim.loop import FitInterrupted, fit_scene
 from physhead_mi.optim.views import FitDataError, load_view
 
@@ -92,8 +93,13 @@ def test02_views_downsampled_by_area(known):
     assert v.camera.fx == f.camera.fx / 2 and v.camera.width == 16
     with pytest.raises(FitDataError, match="larger than the capture"):
         load_view(f, 64, "fg_mask_path")
-    with pytest.raises(FitDataError, match="no 'hair_mask_path'"):
+    with pytest.raises(FitDataError, match="has no 'hair_mask_path'; the loss needs it"):
         load_view(f, 16, "hair_mask_path")
+    with pytest.raises(FitDataError, match="has no 'bald_file_path'"):
+        load_view(f, 16, "none", image_key="bald_file_path")
+    # a stage's own target replaces the capture's image and mask
+    own = load_view(f, 16, "fg_mask_path", target=lambda fr: (np.ones((32, 32, 3)), None))
+    assert own.mask is None and np.array_equal(own.image_np, np.ones((16, 16, 3), np.float32))
 
 
 def test03_colors_fit_recovers_known_colours(known, tmp_path):
@@ -114,6 +120,11 @@ def test03_colors_fit_recovers_known_colours(known, tmp_path):
     records = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r_["step"] for r_ in records if "loss" in r_] == list(range(1, 81))
     assert [r_["step"] for r_ in records if "validation" in r_] == [50, 80]
+    # the logged rate of step s (1-based) is the group's schedule at index s - 1
+    sched = load_fit_scene(SCENE, **defines(known, iterations=80)).groups["features"]
+    lrs = [r_["lr"]["features"] for r_ in records if "lr" in r_]
+    assert lrs[0] == lr_at(sched, 0, 80) == pytest.approx(0.1, rel=1e-12)
+    assert lrs[-1] == lr_at(sched, 79, 80) and abs(lrs[-1] - 0.01) < 5e-4
     assert open(out / "loss.png", "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
