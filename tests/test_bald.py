@@ -137,7 +137,7 @@ def test06_texture_fit_recovers_a_known_texture():
                               target=(0.0, 0.0, 0.0)), (0.0,))
     views = [FitView(f"v{i}", c, render(proxy, c, 16), np.ones((32, 32), np.float32), {}, "rest")
              for i, c in enumerate(cams)]
-    cfg_cf = TextureConfig(resolution=R, method="closed_form", iterations=0)
+    cfg_cf = TextureConfig(resolution=R, method="closed_form", iterations=0, sigma=0.0)
     cf = fit(proxy, views, cfg_cf, lambda T, s: T)
     cfg = TextureConfig(resolution=R, method="adam", iterations=30, lr=0.05, init="grey",
                         smoothness=0.0, views_per_step=0, spp=4)

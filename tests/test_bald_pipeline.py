@@ -65,7 +65,7 @@ def test02_capture_with_hair_writes_every_frame_texture_views_and_metrics(caps):
 
     for f in (hair / "images").glob("*.png"):
         a, b = _rgb8(f), _rgb8(out / "bald" / f.name)
-        region = dilate(cv2.imread(str(hair / "hair_masks" / f.name), cv2.IMREAD_UNCHANGED), 2)
+        region = dilate(cv2.imread(str(hair / "hair_masks" / f.name), cv2.IMREAD_UNCHANGED), 1)
         assert np.array_equal(a[~region], b[~region])
         assert region.sum() > 0 and np.abs(a[region].astype(int) - b[region]).max() > 10
     # pooled hidden PSNR agrees with the per-frame ones (weights = hidden pixels)

@@ -51,12 +51,13 @@ class TextureConfig:
     lr: float = field(default=0.01, metadata=meta("Adam learning rate", 0.0, 10.0))
     loss: str = field(default="l2", metadata=meta("data term", choices=("l1", "l2")))
     smoothness: float = field(default=1e-3, metadata=meta("weight of the texel-gradient term", 0.0, 1e6))
+    sigma: float = field(default=2.0, metadata=meta("closed form: Gaussian (texels) of the normalised convolution of the splat sums (0: none)", 0.0, 64.0))
     init: str = field(default="closed_form", metadata=meta("start", choices=("closed_form", "grey")))
     views_per_step: int = field(default=4, metadata=meta("views rendered per Adam step (0: all)", 0, 10_000))
     res: int = field(default=0, metadata=meta("fit render width in pixels (0: the capture's)", 0, 16384))
     spp: int = field(default=1, metadata=meta("samples per pixel of each fit render", 1, 4096))
     seed: int = 0
-    skin_dilate: int = field(default=2, metadata=meta("px the hair mask grows before skin is taken", 0, 64))
+    skin_dilate: int = field(default=0, metadata=meta("px the hair mask grows before skin is taken", 0, 64))
     erode: int = field(default=1, metadata=meta("px the mesh coverage shrinks (silhouette pixels)", 0, 64))
     static_views: bool = True        # fit on the 360 degree static capture (if any) ...
     first_frame: bool = True         # ... and on the first timestep's training views
@@ -74,7 +75,7 @@ class SelectionConfig:
 class BlendConfig:
     """Proxy render + Poisson blend per frame and camera."""
 
-    dilate: int = field(default=2, metadata=meta("px the hair mask grows into the solved region", 0, 64))
+    dilate: int = field(default=1, metadata=meta("px the hair mask grows into the solved region", 0, 64))
     spp: int = field(default=16, metadata=meta("samples per pixel of the proxy render", 1, 4096))
     mask_samples: int = field(default=4, metadata=meta("coverage rays per pixel and axis", 1, 16))
 

@@ -116,7 +116,10 @@ def fit_views(cfg: BaldConfig, cap, out: Path, remover, proxy, log):
 
 def blend_frame(cfg: BaldConfig, proxy, rec, flame, hair, fg, image, bg_black) -> np.ndarray:
     """Proxy render at the frame's pose, Poisson-blended into the hair region (linear RGB)."""
-    proxy.pose(flame)
+    key = (str(rec.flame_param_path), rec.timestep_index)
+    if proxy.pose_key != key:  # the cameras of one timestep share the pose (and the BVH)
+        proxy.pose(flame)
+        proxy.pose_key = key
     cam = rec.camera
     prox = render(proxy, cam, cfg.blend.spp, seed=rec.timestep_index * 1000 + rec.camera_index)
     cov = coverage(proxy, cam, cfg.blend.mask_samples)[..., None]
@@ -125,11 +128,20 @@ def blend_frame(cfg: BaldConfig, proxy, rec, flame, hair, fg, image, bg_black) -
         return image
     if bg_black is not None:
         bg = np.zeros_like(image)
-    else:  # what lies behind the head and hair: harmonic fill of the background around them
-        around = dilate(np.maximum(fg, cov[..., 0]), 1)
-        bg = poisson_blend(image, np.zeros_like(image), around)
+    else:  # what lies behind the head and hair: the background around them, inpainted inwards
+        bg = background_fill(image, dilate(np.maximum(fg, cov[..., 0]), 1))
     guide = prox + (1.0 - cov) * bg
     return np.clip(poisson_blend(image, guide, region), 0.0, None)
+
+
+def background_fill(image: np.ndarray, covered: np.ndarray, radius: float = 5.0) -> np.ndarray:
+    """The background behind ``covered [H, W]`` bool, from the pixels around it (OpenCV's Telea
+    inpainting per channel, float32); outside ``covered`` the image itself."""
+    import cv2
+
+    m = covered.astype(np.uint8)
+    return np.stack([cv2.inpaint(np.ascontiguousarray(image[..., c], np.float32), m, radius,
+                                 cv2.INPAINT_TELEA) for c in range(image.shape[2])], -1)
 
 
 def _srgb8(x):
@@ -211,7 +223,8 @@ def run_bald(cfg: BaldConfig, out, log=print) -> dict:
     t_blend = time.perf_counter()
     bg_black = _background_colour(cap)
     scored, where_missing = [], []
-    for rec in cap.frames():
+    proxy.pose_key = None
+    for rec in sorted(cap.frames(), key=lambda r: (r.timestep_index, r.camera_index)):
         name = _name(rec)
         hf = hair_mask_file(cfg, rec, out, "")
         image = rec.load_image()
@@ -234,6 +247,7 @@ def run_bald(cfg: BaldConfig, out, log=print) -> dict:
                 bfg = coverage(proxy, rec.camera, cfg.blend.mask_samples)
                 where_missing.append(name)
             scored.append((f"{rec.split}/{name}", out8, gt8, bfg * hair))
+    scored.sort(key=lambda f: f[0])
     metrics = {"provider": remover.name}
     metrics.update(evaluate(scored) if scored else {"psnr_hidden": None, "psnr_full": None,
                                                     "ssim_full": None, "per_frame": []})

@@ -25,6 +25,8 @@ class HeadProxy:
     scene: object
     params: object                 # mi.traverse(scene)
     resolution: int
+    forward: object = None         # a C++ integrator for plain renders (no AD): path, max_depth 1
+    pose_key: object = None        # what pose() was last called for (callers may skip re-posing)
 
     def pose(self, flame: dict) -> None:
         """Set the FLAME parameters (GaussianAvatars keys, no leading axis) and re-pose."""
@@ -64,7 +66,8 @@ def build_proxy(resolution: int, *, model: str = "bundled", n_shape: int = -1, n
         head["params"] = str(flame_file)
     scene = mi.load_dict({"type": "scene", "integrator": {"type": "prb", "max_depth": 1},
                           "head": head})
-    return HeadProxy(scene, mi.traverse(scene), resolution)
+    forward = mi.load_dict({"type": "path", "max_depth": 1})
+    return HeadProxy(scene, mi.traverse(scene), resolution, forward)
 
 
 def pixel_positions(width: int, height: int, k: int):
@@ -111,7 +114,8 @@ def render(proxy: HeadProxy, camera, spp: int = 16, seed: int = 0) -> np.ndarray
     from ..data.cameras import camera_to_sensor
 
     sensor = camera_to_sensor(camera, spp=spp, sampler="ldsampler" if _pow4(spp) else "independent")
-    return np.array(mi.render(proxy.scene, sensor=sensor, spp=spp, seed=seed))[..., :3]
+    return np.array(mi.render(proxy.scene, sensor=sensor, spp=spp, seed=seed,
+                              integrator=proxy.forward))[..., :3]
 
 
 def _pow4(n: int) -> bool:

@@ -67,14 +67,22 @@ def view_sums(proxy: HeadProxy, view: FitView, resolution: int):
     return splat(uv[keep], view.image.reshape(-1, 3)[keep], w[keep], resolution)
 
 
-def closed_form(sums: list, resolution: int, eps: float = 1e-6):
-    """``(texture [R, R, 3], seen [R, R])`` from per-view sums (weighted mean per texel)."""
-    S = sum(s for s, _ in sums)
-    W = sum(w for _, w in sums)
+def closed_form(sums: list, resolution: int, eps: float = 1e-6, sigma: float = 0.0):
+    """``(texture [R, R, 3], seen [R, R])`` from per-view sums: the weighted mean per texel; with
+    ``sigma`` > 0 (texels) the sums are Gaussian-filtered first (normalised convolution), which
+    averages the capture's noise over neighbouring texels."""
+    R = resolution
+    S = sum(s for s, _ in sums).reshape(R, R, -1)
+    W = sum(w for _, w in sums).reshape(R, R)
     seen = W > eps
+    if sigma > 0:
+        from scipy.ndimage import gaussian_filter
+
+        S = np.stack([gaussian_filter(S[..., c], sigma, mode="wrap") for c in range(S.shape[-1])], -1)
+        W = gaussian_filter(W, sigma, mode="wrap")
     T = np.zeros_like(S)
-    T[seen] = S[seen] / W[seen, None]
-    return T.reshape(resolution, resolution, 3).astype(np.float32), seen.reshape(resolution, resolution)
+    T[seen] = S[seen] / np.maximum(W[seen], 1e-12)[:, None]
+    return T.astype(np.float32), seen
 
 
 # ---- differentiable fit ----------------------------------------------------------------------
@@ -144,7 +152,7 @@ def fit(proxy: HeadProxy, views: list, cfg, fill, log=None) -> FitResult:
     t0 = time.perf_counter()
     R = cfg.resolution
     sums = [view_sums(proxy, v, R) for v in views]
-    T, seen = closed_form(sums, R)
+    T, seen = closed_form(sums, R, sigma=cfg.sigma)
     if not seen.any():
         from .config import BaldError
 

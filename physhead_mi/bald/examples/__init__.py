@@ -1,0 +1,1 @@
+"""Example external programs for the ``command`` remover (run as separate processes)."""
