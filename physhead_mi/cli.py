@@ -17,6 +17,7 @@ import argparse
 import importlib
 import signal
 import sys
+import threading
 import traceback
 
 from .errors import PhysheadError
@@ -88,10 +89,30 @@ def _on_sigterm(signum, frame):
     raise _Terminated()
 
 
+def _interrupt_in_chain(e: BaseException) -> KeyboardInterrupt | None:
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def _report_interrupt(where: str, e: KeyboardInterrupt, debug: bool) -> int:
+    term = isinstance(e, _Terminated)
+    if debug:
+        traceback.print_exc()
+    print(f"{where}: {'terminated' if term else 'interrupted'}; nothing complete was left "
+          "behind (an output folder being written stays as <out>.partial)", file=sys.stderr)
+    return 128 + signal.SIGTERM if term else EXIT_INTERRUPTED
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     where = f"physhead-mi {args.command}"
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    on_main = threading.current_thread() is threading.main_thread()   # signals: main thread only
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if on_main else None
     try:
         # doctor checks the variant itself, so that it can report instead of fail
         if getattr(args._module, "NEEDS_VARIANT", True):
@@ -100,13 +121,11 @@ def main(argv: list[str] | None = None) -> int:
             set_variant(args.variant)
         return int(args._module.run(args) or 0)
     except KeyboardInterrupt as e:
-        term = isinstance(e, _Terminated)
-        if args.debug:
-            traceback.print_exc()
-        print(f"{where}: {'terminated' if term else 'interrupted'}; nothing complete was left "
-              "behind (an output folder being written stays as <out>.partial)", file=sys.stderr)
-        return 128 + signal.SIGTERM if term else EXIT_INTERRUPTED
+        return _report_interrupt(where, e, args.debug)
     except Exception as e:
+        stop = _interrupt_in_chain(e)   # Dr.Jit re-raises a Ctrl-C in a render as RuntimeError
+        if stop is not None:
+            return _report_interrupt(where, stop, args.debug)
         if not isinstance(e, refusal_types()):
             raise
         if args.debug:
@@ -117,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{where}: {message}", file=sys.stderr)
         return EXIT_REFUSED
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if on_main:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,21 @@
-"""``physhead-mi capture SCENE --out DIR``: render a synthetic multi-view capture."""
+"""``physhead-mi capture SCENE --out DIR``: render a synthetic multi-view capture.
+
+Limits and errors: every resolution and the samples per pixel are checked before anything is
+rendered (:func:`physhead_mi.limits.check_render_size`); the capture is written through
+:class:`physhead_mi.io.output.OutputDir` — into ``DIR.partial`` and renamed onto ``DIR`` only when
+complete, with ``.physhead_output.json`` (every file and its size) written last. A non-empty
+``DIR`` is refused unless ``--overwrite`` (the old capture is replaced only once the new one is
+complete). Ctrl-C / SIGTERM leave ``DIR`` as it was and the partial one as ``DIR.partial``
+(which :func:`physhead_mi.data.dataset.read_capture` refuses). Errors: exit code 2, one line.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import time
+
+from ..io.output import OutputDir, add_output_arguments
+from ..limits import check_render_size
 
 HELP = "render a synthetic multi-view capture (GaussianAvatars/NeRSemble layout) from a scene file"
 
@@ -23,6 +35,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE",
                         help="set a scene parameter $KEY")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_output_arguments(parser)
 
 
 def _positive(name: str, v):
@@ -68,6 +81,15 @@ def apply_overrides(cfg, args):
     return cfg
 
 
+def check_limits(cfg, scene) -> None:
+    """Every image size of the capture (and its samples per pixel) is renderable here."""
+    rigs = [("rig", cfg.rig)] + ([("static rig", cfg.static_rig)] if cfg.static else [])
+    for name, rig in rigs:
+        # the masks trace mask_samples² rays per pixel, the colour image spp samples
+        spp = max(cfg.render.spp, cfg.render.mask_samples ** 2)
+        check_render_size(rig.width, rig.height, spp, what=f"{scene} ({name})")
+
+
 def _defines(args) -> dict:
     from ..mitsuba_scene import parse_defines
 
@@ -84,13 +106,18 @@ def run(args) -> int:
     from ..data.synthetic import generate_capture
 
     cfg = apply_overrides(load_capture_scene(args.scene, **_defines(args)), args)
+    check_limits(cfg, args.scene)
+    out = OutputDir(args.out, overwrite=args.overwrite, command="capture")  # refuses before rendering
     views = cfg.rig.n_views * cfg.motion.frames + (cfg.static_rig.n_views * len(cfg.static_elevations_deg)
                                                    if cfg.static else 0)
     print(f"capture {args.scene}: {cfg.rig.n_views} views x {cfg.motion.frames} frames"
           f"{f' + {views - cfg.rig.n_views * cfg.motion.frames} static' if cfg.static else ''}, "
           f"{cfg.rig.width}x{cfg.rig.height}, {cfg.render.spp} spp -> {args.out}", flush=True)
     t0 = time.perf_counter()
-    manifest = generate_capture(cfg, args.out, progress=not args.quiet)
+    with out:
+        manifest = generate_capture(cfg, out.dir, progress=not args.quiet)
+        out.manifest({"scene": str(args.scene), "views": cfg.rig.n_views, "frames": cfg.motion.frames,
+                      "resolution": [cfg.rig.width, cfg.rig.height], "spp": cfg.render.spp})
     dt = time.perf_counter() - t0
     for note in manifest["fallbacks"]:
         print(f"note    {note}")

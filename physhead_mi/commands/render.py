@@ -1,11 +1,20 @@
-"""``physhead-mi render SCENE``: render any Mitsuba scene file with this project's plugins."""
+"""``physhead-mi render SCENE``: render any Mitsuba scene file with this project's plugins.
+
+Limits and errors: the film size and samples per pixel are checked before rendering
+(:func:`physhead_mi.limits.check_render_size`: ≥ 1, below 2³², within memory); the images are
+written to temporary files beside their targets and renamed only once all of them are written,
+so an interrupted or failed render leaves the previous outputs, never a mix.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 
 import mitsuba as mi
+
+from ..limits import RenderLimitError, check_render_size
 
 HELP = "render a Mitsuba scene file (with physhead-mi plugins) to EXR and/or PNG"
 
@@ -21,6 +30,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="sampler seed")
 
 
+def _temporary(path: str) -> str:
+    head, tail = os.path.split(os.path.abspath(path))
+    stem, ext = os.path.splitext(tail)
+    return os.path.join(head, f".{stem}.partial-{os.getpid()}{ext}")
+
+
 def run(args) -> int:
     import numpy as np
 
@@ -28,13 +43,14 @@ def run(args) -> int:
     from ..mitsuba_scene import load_scene, parse_defines
 
     if args.spp is not None and args.spp < 1:
-        raise ValueError(f"--spp must be >= 1, got {args.spp}")
+        raise RenderLimitError(f"--spp {args.spp}: samples per pixel must be >= 1")
     t0 = time.perf_counter()
     scene = load_scene(args.scene, **parse_defines(args.defines))
     t1 = time.perf_counter()
     sensor = scene.sensors()[0]
     res = sensor.film().size()
     spp = args.spp or sensor.sampler().sample_count()
+    check_render_size(int(res[0]), int(res[1]), int(spp), what=f"{args.scene}")
     print(f"render  {args.scene}: {res[0]}x{res[1]}, {spp} spp, variant {mi.variant()} "
           f"(loaded in {t1 - t0:.2f} s)", flush=True)
     image = mi.render(scene, spp=spp, seed=args.seed)
@@ -44,12 +60,21 @@ def run(args) -> int:
           f"Msamples/s)")
     outs = args.out or [os.path.join("out", os.path.splitext(os.path.basename(args.scene))[0] + e)
                         for e in (".exr", ".png")]
-    for path in outs:
-        if os.path.splitext(path)[1].lower() == ".exr":
-            # the film's bitmap keeps every channel (AOVs too) under its name
-            os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-            sensor.film().bitmap(raw=False).write(path)
-        else:
-            write_image(path, arr[..., :3])
-        print(f"wrote   {path}")
+    temps = {}
+    try:
+        for path in outs:
+            tmp = temps[path] = _temporary(path)
+            os.makedirs(os.path.dirname(tmp), exist_ok=True)
+            if os.path.splitext(path)[1].lower() == ".exr":
+                # the film's bitmap keeps every channel (AOVs too) under its name
+                sensor.film().bitmap(raw=False).write(tmp)
+            else:
+                write_image(tmp, arr[..., :3])
+        for path, tmp in temps.items():   # all written: now replace the targets
+            os.replace(tmp, path)
+            print(f"wrote   {path}")
+    finally:
+        for tmp in temps.values():
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
     return 0

@@ -24,7 +24,7 @@ from ..errors import PhysheadError
 
 
 MAX_FILE_BYTES = 1 << 31     # official FLAME pickles are ~50 MB
-MAX_NODES = 1_000_000        # containers + arrays + placeholders after loading (FLAME: < 100)
+MAX_NODES = 100_000          # containers + arrays + placeholders after loading (FLAME: < 100)
 MAX_DEPTH = 100              # nesting of containers (FLAME: 3)
 
 
@@ -112,6 +112,13 @@ def _codecs_encode(obj, encoding="utf-8", errors="strict"):
     return codecs.encode(obj, encoding, errors)
 
 
+def _safe_bytes(*args):
+    """``bytes()`` as pickles of empty NumPy buffers use it; ``bytes(n)`` (n zeros) is refused."""
+    if args and not isinstance(args[0], (bytes, bytearray, str)):
+        raise UnsafePickleError(f"bytes() of a {type(args[0]).__name__} refused (only bytes/str)")
+    return bytes(*args)
+
+
 def _numpy_reconstruct():
     try:
         from numpy._core.multiarray import _reconstruct, scalar  # NumPy 2
@@ -144,6 +151,7 @@ def _allowed_globals() -> dict[tuple[str, str], Any]:
         out[(mod, "object")] = object
         out[(mod, "set")] = set
         out[(mod, "frozenset")] = frozenset
+        out[(mod, "bytes")] = lambda *args: _safe_bytes(*args)
     return out
 
 
@@ -186,21 +194,22 @@ class _Converter:
         self.keep: list = []          # keeps converted inputs alive, so ids stay unique
         self.nodes = 0
 
-    def __call__(self, obj, path: str = "", depth: int = 0) -> Any:
-        if not isinstance(obj, (_Placeholder, _ArrayState, dict, list, tuple, set, frozenset, np.ndarray)):
+    def __call__(self, obj, path=(), depth: int = 0) -> Any:
+        """``path``: the element's keys from the top, as a nested tuple (a string only when an
+        error names it: building it for every element would cost more than the conversion)."""
+        if not isinstance(obj, _CONTAINERS):
             return obj
         key = id(obj)
         if key in self.done:
             return self.done[key]
-        where = path or "the top-level object"
         if key in self.active:
-            raise PickleFileError(f"{self.source}: {where} contains itself (a reference cycle); "
-                                  "a model file holds plain data")
+            raise PickleFileError(f"{self.source}: {_where(path)} contains itself (a reference "
+                                  "cycle); a model file holds plain data")
         if depth > MAX_DEPTH:
-            raise PickleFileError(f"{self.source}: {where} is nested deeper than {MAX_DEPTH} levels")
+            raise PickleFileError(f"{self.source}: {_where(path)} is nested deeper than {MAX_DEPTH} levels")
         self.nodes += 1
         if self.nodes > MAX_NODES:
-            raise PickleFileError(f"{self.source}: more than {MAX_NODES} objects (at {where}); "
+            raise PickleFileError(f"{self.source}: more than {MAX_NODES} objects (at {_where(path)}); "
                                   "refused as no model file holds that many")
         self.active.add(key)
         try:
@@ -215,11 +224,11 @@ class _Converter:
         if isinstance(obj, _ArrayState):
             return self._array(obj, path, depth)
         if isinstance(obj, _Placeholder):
-            return _convert_placeholder(obj, self.source, path, self, depth)
+            return _convert_placeholder(obj, self.source, _where(path), self, depth)
         if isinstance(obj, dict):
-            return {k: self(v, f"{path}[{k!r}]", depth) for k, v in obj.items()}
+            return {k: self(v, (path, k), depth) for k, v in obj.items()}
         if isinstance(obj, (list, tuple, set, frozenset)):
-            return type(obj)(self(v, f"{path}[{i}]", depth) for i, v in enumerate(obj))
+            return type(obj)(self(v, (path, i), depth) for i, v in enumerate(obj))
         if obj.dtype == object:
             flat = [self(v, path, depth) for v in obj.ravel()]
             if obj.ndim == 0:
@@ -230,7 +239,7 @@ class _Converter:
         return obj
 
     def _array(self, obj: _ArrayState, path, depth):
-        where = f"{self.source}: array {path or '(top level)'}"
+        where = f"{self.source}: array {_where(path)}"
         try:
             _version, shape, dtype, fortran, raw = obj._state
             shape = tuple(int(s) for s in shape)
@@ -258,9 +267,21 @@ class _Converter:
         return np.frombuffer(bytearray(raw), dtype=dtype).reshape(shape, order=order)
 
 
-def _convert(obj, source: str, path: str = "") -> Any:
+_CONTAINERS = (_Placeholder, _ArrayState, dict, list, tuple, set, frozenset, np.ndarray)
+
+
+def _where(path) -> str:
+    """``((((), 'a'), 3), 'b')`` → ``['a'][3]['b']``."""
+    keys = []
+    while path:
+        path, k = path
+        keys.append(k)
+    return "".join(f"[{k!r}]" for k in reversed(keys)) or "the top-level object"
+
+
+def _convert(obj, source: str) -> Any:
     """Replace placeholders by arrays through dicts, lists and tuples (see :class:`_Converter`)."""
-    return _Converter(source)(obj, path)
+    return _Converter(source)(obj)
 
 
 def _convert_placeholder(obj: _Placeholder, source: str, path: str, convert: _Converter, depth: int):
@@ -270,7 +291,7 @@ def _convert_placeholder(obj: _Placeholder, source: str, path: str, convert: _Co
 
         try:
             shape = tuple(int(s) for s in state.get("_shape", state.get("shape")))
-            parts = tuple(np.asarray(convert(state[k], f"{path}.{k}", depth))
+            parts = tuple(np.asarray(convert(state[k], ((), f"{path}.{k}"), depth))
                           for k in ("data", "indices", "indptr"))
         except (KeyError, TypeError, ValueError) as e:
             raise PickleFileError(f"{source}: sparse matrix {path} lacks {e}") from None
@@ -281,7 +302,7 @@ def _convert_placeholder(obj: _Placeholder, source: str, path: str, convert: _Co
             raise PickleFileError(f"{source}: sparse matrix {path}: {e}") from None
     # chumpy: a plain Ch keeps its value in 'x'; other Ch subclasses are expressions
     if "x" in state:
-        return np.asarray(convert(state["x"], path, depth), dtype=np.float64)
+        return np.asarray(convert(state["x"], ((), path), depth), dtype=np.float64)
     raise PickleFileError(
         f"{source}: {path} is a chumpy expression ({obj.module}.{obj.name}) without a stored "
         f"value; re-save the model with plain arrays (e.g. as .npz)")

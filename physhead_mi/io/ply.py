@@ -13,9 +13,9 @@ Limits and errors (all :class:`PlyError`, naming the file and the element / prop
   is allocated (a header claiming 10¹² vertices is refused at once); a binary file's bytes after
   the last element must not exist;
 - a finite float value beyond ±:data:`MAX_ABS_VALUE` (1e30) is refused: no length, colour or
-  log-scale of these formats comes near it, while reading a file with the wrong byte order
-  (a big-endian header over little-endian data) gives such values — the message says which byte
-  order would have given sane values.
+  log-scale of these formats comes near it; and data whose floats are NaN/inf/huge/subnormal as
+  the header's byte order says but all sane in the other (a big-endian header over
+  little-endian data) is refused with a message that says so.
 """
 
 from __future__ import annotations
@@ -190,23 +190,33 @@ def _read_ascii(path, header, vi, el, remaining, noun):
     return out
 
 
+def _implausible(col: np.ndarray) -> np.ndarray:
+    """NaN/inf, beyond ±MAX_ABS_VALUE, or subnormal: what a float read in the wrong byte order
+    looks like (no length, colour or logit of these formats is below 1e-38 and non-zero)."""
+    a = np.abs(col.astype(np.float64))
+    return ~np.isfinite(a) | (a > MAX_ABS_VALUE) | ((a > 0) & (a < np.finfo(col.dtype).tiny))
+
+
 def _check_magnitudes(path, header, el, columns, table, noun):
-    for n, col in columns.items():
-        if col.dtype.kind != "f":
-            continue
+    """Refuse values beyond ±MAX_ABS_VALUE, and data whose byte order contradicts the header."""
+    floats = [n for n, col in columns.items() if col.dtype.kind == "f"]
+    if table is not None and header.format != "ascii" and floats:
+        bad = sum(int(_implausible(columns[n]).sum()) for n in floats)
+        if bad:
+            swapped = {n: table[n].byteswap() for n in floats}   # the other byte order's reading
+            if not any(_implausible(swapped[n]).any() for n in floats):
+                other = ("binary_big_endian" if header.format == "binary_little_endian"
+                         else "binary_little_endian")
+                raise PlyError(f"{path}: {bad} float values of element {el.name!r} are NaN, inf, "
+                               f"beyond ±{MAX_ABS_VALUE:g} or subnormal as {header.format}; read as "
+                               f"{other} every value would be sane: is the header's format line wrong?")
+    for n in floats:
+        col = columns[n]
         big = np.isfinite(col) & (np.abs(col) > MAX_ABS_VALUE)
-        if not big.any():
-            continue
-        i = int(np.argmax(big))
-        hint = ""
-        if table is not None and header.format != "ascii":
-            other = "binary_big_endian" if header.format == "binary_little_endian" else "binary_little_endian"
-            swapped = table[n].byteswap().view(table[n].dtype)
-            if (np.isfinite(swapped) & (np.abs(swapped) <= MAX_ABS_VALUE)).all():
-                hint = (f"; read as {other} every value would be sane: is the header's "
-                        f"'format {header.format}' line wrong?")
-        raise PlyError(f"{path}: property {n!r} of element {el.name!r} is {col[i]:.3g} at "
-                       f"index {i} (of the {noun}), beyond ±{MAX_ABS_VALUE:g}{hint}")
+        if big.any():
+            i = int(np.argmax(big))
+            raise PlyError(f"{path}: property {n!r} of element {el.name!r} is {col[i]:.3g} at "
+                           f"index {i} (of the {noun}), beyond ±{MAX_ABS_VALUE:g}")
 
 
 def write_ply_vertices(path, props: dict[str, np.ndarray], comments=()) -> None:
