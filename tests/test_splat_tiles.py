@@ -316,7 +316,8 @@ def test13_lists_are_cached_per_camera_until_the_gaussians_change(rng):
 def test14_peak_keys_bound_every_accepted_peak(rng):
     """peak_keys (the lists' sort keys) lower-bound the distance from the centre of the peak of
     every ray from it that the Gaussian accepts (peak inside its ellipsoid), are at least the
-    support-plane keys, and are nearly attained by a sphere: sqrt(D² − r²), not D − r."""
+    support-plane keys, and are nearly attained by a sphere: D − r²/D (its nearest peak is at
+    sqrt(D² − r²)), not D − r."""
     cam = tiles.pinhole_camera(sensor_of())
     c = np.asarray(cam.centre)
     mu, rot, h = random_ellipsoids(rng, 40)
@@ -332,4 +333,44 @@ def test14_peak_keys_bound_every_accepted_peak(rng):
     inside = np.linalg.norm(cw[:, None] + t[..., None] * w, axis=2) <= 1 + 1e-12
     assert inside.mean() > 0.9 and (t[inside] >= key[:, None].repeat(3000, 1)[inside] - 1e-12).all()
     k = tiles.peak_keys(cam, np.array([[0, 0, 1.0]]), np.eye(3)[None], np.full((1, 3), 0.1))
-    assert np.allclose(k, np.sqrt(1.0 - 0.01), atol=1e-12)
+    assert np.allclose(k, 1.0 - 0.01, atol=1e-12)
+
+
+def test15_moved_gaussians_keep_their_lists_within_the_margin(rng):
+    """Lists rebuilt after a move are binned ``margin`` wider: a Gaussian moved within it keeps
+    them (no rebuild) and the image is that of fresh lists; moved just past it (sideways, in
+    its bounding ellipsoid's frame: beyond H − h) the lists are rebuilt."""
+    from physhead_mi.data.cameras import Camera, look_at
+    from physhead_mi.gaussians.composite import CompositeConfig
+    from physhead_mi.gaussians.core import GaussianSet
+    from physhead_mi.gaussians.render import render_gaussians
+
+    n, m = 30, 0.05
+    r = rng.uniform(0.004, 0.01, n)
+    g0 = gset(np.stack([rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n),
+                        rng.uniform(-0.02, 0.02, n)], 1), np.repeat(r[:, None], 3, 1), None,
+              rng.uniform(0.3, 0.9, n), random_colours(rng, n))
+    cam = Camera(30.0, 30.0, 12.0, 12.0, 24, 24, look_at([0, 0, 0.5], [0, 0, 0]))
+    cfg = CompositeConfig(min_transmittance=0.0)
+    cache = tiles.TileListCache(margin=m)
+
+    def moved(j, dx):
+        g = GaussianSet(**{k: np.array(v) for k, v in vars(g0).items()})
+        g.means[j, 0] += dx
+        return g
+
+    def render(g, c):
+        return np.array(render_gaussians(g, cam, jitter=False, config=cfg, cache=c).image)
+
+    render(g0, cache)
+    render(moved(0, 1e-5), cache)          # a move: the exact first lists give way to wider
+    assert cache.built == 2
+    h = 3 * r[5]
+    H = h * (1 + m) + m * h  # the margin of Gaussian 5 (isotropic: its own max half-axis)
+    for dx, rebuilt in ((0.99 * (H - h), False), (1.01 * (H - h), True)):
+        built = cache.built
+        img = render(moved(5, dx), cache)
+        assert cache.built == built + rebuilt, (dx, cache.built)
+        fresh = render(moved(5, dx), tiles.TileListCache())
+        assert np.abs(img - fresh).max() <= 1e-6 and img.max() > 0.1
+        assert np.abs(fresh - render(g0, tiles.TileListCache())).max() > 1e-3  # it moved

@@ -27,6 +27,7 @@ radius (+1 pixel) on each side.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import os
@@ -154,16 +155,28 @@ def distance_keys(cam: PinholeCamera, mu, rot, h):
 def peak_keys(cam: PinholeCamera, mu, rot, h):
     """Lower bound ``[N]`` of the distance from the camera centre ``c`` of every **peak** a ray
     from ``c`` can accept (peak inside the ``h`` ellipsoid): the larger of
-    :func:`distance_keys` and the bound of the whitened frame. There (``x′ = diag(1/h) Rᵀ
-    (x − μ)``, the ellipsoid the unit ball) a ray's peak ``p′`` is the foot of the
-    perpendicular from the origin, so ``|p′ − c′|² = |c′|² − |p′|² ≥ |c′|² − 1``, and back in
-    the world ``|p − c| ≥ h_min · sqrt(|c′|² − 1)``. For a sphere of radius r at distance D
-    that is sqrt(D² − r²) ≈ D − r²/2D instead of D − r: the buffer composites a hit soon after
-    its peak instead of holding every hit of a surface layer pending (fewer restarts)."""
+    :func:`distance_keys` and the bound of the conjugate plane.
+
+    In the whitened frame (``x′ = diag(1/h) Rᵀ (x − μ)``, the ellipsoid the unit ball,
+    ``c′ = W (c − μ)``) a ray's peak ``p′`` is the foot of the perpendicular from the origin,
+    so ``p′·c′ = |p′|²``: ``p′`` lies within ``|p′|²/|c′|`` of the plane through μ
+    perpendicular to ``n = Wu`` (``u = (μ − c)/D``, ``D = |μ − c|``). Projecting on ``u``,
+    ``|p − c| ≥ D + (W⁻ᵀu)·p′ ≥ D − |g⊥| − D/|c′|²`` with ``g = diag(h) Rᵀ u`` (``|g|`` is
+    the support of :func:`distance_keys`) and ``g⊥`` its part perpendicular to ``n``. For a
+    sphere of radius r that is D − r²/D instead of D − r, continuous in the parameters: the
+    buffer composites a hit soon after its peak instead of holding every hit of a surface
+    layer pending (fewer restarts)."""
     rel = mu - np.asarray(cam.centre, np.float64)
-    cw = np.matmul(rel[:, None, :], rot)[:, 0] / h            # −c′ (its norm is what counts)
-    thales = h.min(axis=1) * np.sqrt(np.maximum(np.einsum("ni,ni->n", cw, cw) - 1.0, 0.0))
-    return np.maximum(distance_keys(cam, mu, rot, h), thales)
+    dist = np.linalg.norm(rel, axis=1)
+    u = rel / np.maximum(dist, 1e-30)[:, None]
+    ru = np.matmul(u[:, None, :], rot)[:, 0]               # Rᵀ u
+    g, n = ru * h, ru / h
+    nn = np.einsum("ni,ni->n", n, n)
+    g_perp = g - (np.einsum("ni,ni->n", g, n) / nn)[:, None] * n
+    c2 = dist * dist * nn                                  # |c′|²
+    with np.errstate(divide="ignore", invalid="ignore"):
+        plane = np.where(c2 > 1.0, dist - np.linalg.norm(g_perp, axis=1) - dist / c2, -np.inf)
+    return np.maximum(distance_keys(cam, mu, rot, h), plane)
 
 
 def _ellipse_rows(m, S, ya, yb):
@@ -204,16 +217,17 @@ MAX_PAIRS = 64_000_000  # list entries (≈ 512 MB while binning): beyond, the t
 
 
 def build_tile_lists(cam: PinholeCamera, mu, rot, h, tile_size=8,
-                     max_pairs: int = MAX_PAIRS) -> TileLists:
+                     max_pairs: int = MAX_PAIRS, keys=None) -> TileLists:
     """Bin ellipsoids (see :func:`silhouette_boxes`) into ``tile_size``-pixel tiles, each list
     sorted by :func:`peak_keys`. Arrays as in :func:`silhouette_boxes` (float64);
     ``tile_size``: pixels, an int (square tiles) or ``(width, height)``.
 
     Gaussians that cover much of the screen (a fresh optimisation, a camera inside the cloud)
     would need an entry in every tile: while the boxes hold more than ``max_pairs`` entries the
-    tile size doubles (the result's ``tile_size`` says which was used)."""
+    tile size doubles (the result's ``tile_size`` says which was used). ``keys``: sort keys
+    ``[N]`` to use instead (lower bounds of the peaks of what the lists will serve)."""
     mu, rot, h = (np.asarray(a, np.float64) for a in (mu, rot, h))
-    sil, key = _per_gaussian(cam, mu, rot, h)
+    sil, key = _per_gaussian(cam, mu, rot, h, keys)
     tw, th = (int(tile_size), int(tile_size)) if np.isscalar(tile_size) else \
         (int(tile_size[0]), int(tile_size[1]))
     while True:
@@ -238,11 +252,12 @@ def _map_chunks(work, chunks) -> list:
         return list(pool.map(work, chunks))
 
 
-def _per_gaussian(cam, mu, rot, h):
-    """:func:`silhouettes` and :func:`peak_keys`, in chunks on worker threads."""
+def _per_gaussian(cam, mu, rot, h, keys=None):
+    """:func:`silhouettes` and :func:`peak_keys` (or ``keys``), in chunks on worker threads."""
     parts = np.array_split(np.arange(len(mu)), _threads(len(mu)))
     out = _map_chunks(lambda i: (silhouettes(cam, mu[i], rot[i], h[i]),
-                                 peak_keys(cam, mu[i], rot[i], h[i])), parts)
+                                 peak_keys(cam, mu[i], rot[i], h[i]) if keys is None
+                                 else np.asarray(keys, np.float64)[i]), parts)
     sil = tuple(np.concatenate([o[0][k] for o in out]) for k in range(7))
     return sil, np.concatenate([o[1] for o in out])
 
@@ -378,14 +393,84 @@ def upload(cam: PinholeCamera, lists: TileLists, records, blocks: int):
                     mi.Float(np.append(lists.key, np.float32(np.inf))), records, blocks)
 
 
+def _current_bounds(pack):
+    """Per Gaussian of a ``splat.SplatPack``, in Dr.Jit: centre μ, local → world rotation R,
+    ``extent``-σ′ half-axes h (what the lists bin)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    n = dr.width(pack.opacity)
+    ext = mi.Float(pack.extents[0])
+    idx = dr.arange(mi.UInt32, n)
+    for off, e in zip(pack.offsets[1:], pack.extents[1:]):
+        ext = dr.select(idx >= off, e, ext)
+    rot = dr.quat_to_matrix(mi.Matrix3f, mi.Quaternion4f(*[dr.detach(c) for c in pack.q]))
+    h = mi.Vector3f(*[ext / dr.detach(c) for c in pack.inv_sf])
+    return mi.Point3f(*[dr.detach(c) for c in pack.mu]), rot, h
+
+
+@dataclass
+class _Bound:
+    """What built lists still serve: per Gaussian the bounding ellipsoid B they were binned
+    for (its centre and ``diag(1/H) Rᵀ``) and the sort key (a lower bound of its peaks)."""
+
+    mu: object       # mi.Point3f [N]
+    w: object        # mi.Matrix3f [N]: diag(1/H) R₀ᵀ
+    key: object      # mi.Float [N]
+
+
+def _still_served(bound: _Bound, pack, centre) -> bool:
+    """True when every Gaussian of ``pack`` lies inside its bounding ellipsoid and its peak
+    lower bound (:func:`peak_keys`, in float32, rounded down) is at least its list key: the
+    lists then composite it exactly as fresh ones would. Containment test: the Gaussian maps
+    to ``c + A·(unit ball)`` in B's unit frame (``c = W (μ − μ₀)``, ``A = W R diag(h)``), inside
+    the unit ball when ``|c| + σ_max(A) ≤ 1``, with ``σ_max ≤ sqrt(‖A‖₁ ‖A‖∞)`` (exact for a
+    diagonal A: an unchanged Gaussian passes)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    mu, rot, h = _current_bounds(pack)
+    a = bound.w @ rot
+    a = mi.Matrix3f(*[[a[i][j] * h[j] for j in range(3)] for i in range(3)])
+    row = [dr.abs(a[i][0]) + dr.abs(a[i][1]) + dr.abs(a[i][2]) for i in range(3)]
+    col = [dr.abs(a[0][j]) + dr.abs(a[1][j]) + dr.abs(a[2][j]) for j in range(3)]
+    sigma = dr.sqrt(dr.maximum(dr.maximum(row[0], row[1]), row[2]) *
+                    dr.maximum(dr.maximum(col[0], col[1]), col[2]))
+    inside = dr.norm(bound.w @ (mu - bound.mu)) + sigma <= 1.0 - 1e-5
+    rel = mu - mi.Point3f(*centre)
+    dist = dr.norm(rel)
+    ru = rot.T @ (rel / dist)
+    g, n = ru * h, ru / h
+    nn = dr.squared_norm(n)
+    g_perp = g - n * (dr.dot(g, n) / nn)
+    c2 = dist * dist * nn
+    plane = dr.select(c2 > 1.0, dist - dr.norm(g_perp) - dist / c2, -dr.inf)
+    key = dr.maximum(dist - dr.norm(g), plane) - 4e-6 * dist  # float32 error, rounded down
+    return bool(dr.all(inside & (key >= bound.key)))
+
+
+MARGIN = 0.02  # lists rebuilt because the Gaussians moved are binned this much wider ...
+KEY_SLACK = 0.25  # ... and keyed this fraction of it earlier (a hit pending longer costs less
+                  # than the full slack: a move toward the camera of a quarter of the margin)
+
+
 class TileListCache:
     """Tile lists per camera (the last ``TILE_CACHE`` cameras: views rendered in turn, within
-    ``TILE_CACHE_PAIRS`` entries), kept while the Gaussians do not change. The key holds the
-    Dr.Jit variable ids of the parameter arrays, kept alive by the cache so that an id cannot
-    be reused. ``built`` counts the builds; ``last`` is the TileLists of the last lookup."""
+    ``TILE_CACHE_PAIRS`` entries), kept while they still serve the Gaussians exactly.
 
-    def __init__(self):
-        self._entries = {}  # key -> (arrays kept alive, TileHits, TileLists)
+    A camera's first lists are binned for the Gaussians as they are. When the Gaussians have
+    changed (new arrays: an optimiser step, an animation frame), the lists are kept if every
+    Gaussian still lies inside the ellipsoid it was binned for and peaks no earlier than its
+    key (:func:`_still_served`); otherwise they are rebuilt ``margin`` wider: each Gaussian
+    binned for ``B = h·(1 + margin) + margin·max(h)`` half-axes, keyed by
+    ``max(support key of B, peak key − KEY_SLACK·margin·max(h))``, so that small moves keep them.
+    ``built`` counts the builds; ``last`` is the TileLists of the last lookup."""
+
+    def __init__(self, margin: float = MARGIN):
+        self.margin = float(margin)
+        # key -> [(ids, the arrays, kept alive so that an id cannot be reused), TileHits,
+        #         TileLists, _Bound, margin]
+        self._entries = {}
         self.built = 0
         self.last = None
 
@@ -400,23 +485,47 @@ class TileListCache:
         from . import splat
 
         alive = [a for v in views for a in (v.data, v.opacities)]
-        key = (cam.key(), tuple(tile),
-               tuple((a.index, dr.width(a)) for a in alive),
+        ids = (tuple((a.index, dr.width(a)) for a in alive), alive)
+        key = (cam.key(), tuple(tile), tuple(v.count for v in views),
                tuple((v.extent, v.footprint_filter, v.footprint_scale) for v in views))
-        hit = self._entries.pop(key, None)
-        if hit is not None:
-            self._entries[key] = hit  # most recently used last
-            self.last = hit[2]
-            return hit[1]
-        if any(k[2] != key[2] for k in self._entries):
-            self._entries.clear()  # the Gaussians changed: every camera's lists are stale
+        entry = self._entries.pop(key, None)
+        if entry is not None and entry[0][0] == ids[0]:  # the same arrays: nothing moved
+            self._entries[key] = entry  # most recently used last
+            self.last = entry[2]
+            return entry[1]
+        margin = 0.0
+        if entry is not None:
+            if _still_served(entry[3], pack, cam.centre):
+                hits = dataclasses.replace(entry[1], records=splat.eval_records(pack)[0])
+                self._entries[key] = [ids, hits, entry[2], entry[3], entry[4]]
+                self.last = entry[2]
+                return hits
+            margin = self.margin  # they moved beyond it: bin the next lists wider
         records, blocks = splat.eval_records(pack)
-        lists = build_tile_lists(cam, *pack_ellipsoids(pack), tile)
+        lists, bound = self._build(cam, tile, pack, margin)
         hits = upload(cam, lists, records, blocks)
-        self._entries[key] = (alive, hits, lists)
+        self._entries[key] = [ids, hits, lists, bound, margin]
         while len(self._entries) > 1 and (len(self._entries) > TILE_CACHE or sum(
                 e[2].pairs for e in self._entries.values()) > TILE_CACHE_PAIRS):
             self._entries.pop(next(iter(self._entries)))  # least recently used first
         self.built += 1
         self.last = lists
         return hits
+
+    @staticmethod
+    def _build(cam, tile, pack, margin):
+        import mitsuba as mi
+
+        mu, rot, h = pack_ellipsoids(pack)
+        keys = peak_keys(cam, mu, rot, h)
+        if margin > 0:
+            slack = margin * h.max(axis=1)
+            h = h * (1.0 + margin) + slack[:, None]
+            keys = np.maximum(distance_keys(cam, mu, rot, h), keys - KEY_SLACK * slack)
+        lists = build_tile_lists(cam, mu, rot, h, tile, keys=keys)
+        w = np.transpose(rot, (0, 2, 1)) / h[:, :, None]             # diag(1/H) Rᵀ
+        bound = _Bound(mi.Point3f(*[mi.Float(mu[:, k].astype(np.float32)) for k in range(3)]),
+                       mi.Matrix3f(*[[mi.Float(w[:, i, j].astype(np.float32)) for j in range(3)]
+                                     for i in range(3)]),
+                       mi.Float(keys.astype(np.float32)))
+        return lists, bound
