@@ -42,7 +42,7 @@ class Timing:
     warm: float
 
 
-def timed(fn, repeats: int = 2) -> tuple[np.ndarray, Timing]:
+def timed(fn, repeats: int = 2, mean: bool = False) -> tuple[np.ndarray, Timing]:
     import drjit as dr
 
     t0 = time.perf_counter()
@@ -55,7 +55,26 @@ def timed(fn, repeats: int = 2) -> tuple[np.ndarray, Timing]:
         out = np.array(fn())
         dr.sync_thread()
         warm.append(time.perf_counter() - t0)
-    return out, Timing(first, float(np.median(warm)) if warm else first)
+    if not warm:
+        return out, Timing(first, first)
+    return out, Timing(first, float(np.mean(warm) if mean else np.median(warm)))
+
+
+def cpu_header() -> str:
+    """The CPU model and whether it has AVX-512 (Dr.Jit's LLVM packet width follows it)."""
+    model, flags = "unknown CPU", set()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name") and model == "unknown CPU":
+                model = line.split(":", 1)[1].strip()
+            elif line.startswith("flags") and not flags:
+                flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    import os
+
+    return (f"CPU {model}, {os.cpu_count()} cores, avx512f: "
+            f"{'yes' if 'avx512f' in flags else 'no'} (avx2: {'yes' if 'avx2' in flags else 'no'})")
 
 
 def rmse(a, b) -> float:
@@ -274,6 +293,23 @@ def print_hair(r):
           f"{r['rmse']:9.5f} {r['rel']:7.3f} {r['coverage']:8.3f} {r['iters']:7.1f}", flush=True)
 
 
+MOVE_STEP = 1e-5  # m: centres moved per step (σ), an optimiser update of the positions
+
+
+def list_rebuild(n: int, res: int) -> Timing:
+    """Seconds to bin ``n`` surface Gaussians into the 2-px tile lists of a ``res``² camera."""
+    import mitsuba as mi
+
+    from physhead_mi.gaussians import splat, tiles
+    from physhead_mi.gaussians.render import gaussian_layer
+
+    pack = splat.build_pack([gaussian_layer(surface_gaussians(n))])
+    cam = tiles.pinhole_camera(mi.load_dict(sensor_dict(res, 1, [0, 0, 1.0], [0, 0, 0], 35.0)))
+    ell = tiles.pack_ellipsoids(pack)
+    _, t = timed(lambda: tiles.build_tile_lists(cam, *ell, (2, 2)).pairs, repeats=2)
+    return t
+
+
 def bench_step(n, res, spp):
     """Forward; render + backward with gradients on (data, opacities, sh_coeffs) and on sh_coeffs
     only, with the Gaussians fixed; the same with ``data`` changed before every step (what an
@@ -288,14 +324,20 @@ def bench_step(n, res, spp):
     base = dr.detach(mi.Float(params["g.data"]))
     moves = iter(range(1, 1 << 30))
 
-    def backward_with(keys, move=False):
+    rng = np.random.default_rng(5)
+    centres = np.zeros(dr.width(base), bool)
+    centres[0::10] = centres[1::10] = centres[2::10] = True
+    state = {"data": np.array(base)}
+
+    def backward_with(keys, move=False, repeats=2):
         for k in keys:
             dr.enable_grad(params[k])
         params.update()
 
         def step():
-            if move:  # a new array: what an optimiser step hands over
-                params["g.data"] = base * np.float32(1 + 1e-7 * next(moves))
+            if move:  # a new array: what an optimiser step hands over (centres, a random walk)
+                state["data"][centres] += rng.normal(0, MOVE_STEP, int(centres.sum()))
+                params["g.data"] = mi.Float(state["data"].astype(np.float32))
                 dr.enable_grad(params["g.data"])
                 params.update()
             img = mi.render(sc, params, integrator=integ, spp=spp, seed=3)
@@ -306,7 +348,7 @@ def bench_step(n, res, spp):
                 dr.clear_grad(params[k])
             return grads[-1]
 
-        _, t = timed(step)
+        _, t = timed(step, repeats, mean=move)
         for k in keys:
             dr.disable_grad(params[k])
         return t
@@ -315,8 +357,9 @@ def bench_step(n, res, spp):
     t_lists = list_time(sc, integ, spp) - tf.warm
     t_all = backward_with(["g.data", "g.opacities", "g.sh_coeffs"])
     t_sh = backward_with(["g.sh_coeffs"])
-    t_move = backward_with(["g.data", "g.opacities", "g.sh_coeffs"], move=True)
-    return tf, t_all, t_sh, t_move, t_lists
+    built = integ.lists_built
+    t_move = backward_with(["g.data", "g.opacities", "g.sh_coeffs"], move=True, repeats=8)
+    return tf, t_all, t_sh, t_move, t_lists, integ.lists_built - built
 
 
 # ------------------------------------------------------------------- head-density fitting step
@@ -327,12 +370,11 @@ def head_camera(vertices, res: int):
     lo, hi = vertices.min(0), vertices.max(0)
     centre = (lo + hi) / 2
     eye = centre + np.array([0.0, 0.0, 0.6])
-    f = res / 2 / (0.6 * np.tan(np.radians(1))) * (0.6 * np.tan(np.radians(1))) / \
-        (0.55 * float(np.max(hi - lo)) / 0.6)
+    f = res * 0.6 / (1.1 * float(np.max(hi - lo)))  # the head's largest side fills 1/1.1
     return Camera(f, f, res / 2, res / 2, res, res, look_at(eye, centre))
 
 
-def bench_head_step(res: int = 128, steps: int = 4):
+def bench_head_step(res: int = 128, steps: int = 4):  # noqa: C901 (one scenario, top to bottom)
     """One fitting step of the head layer at a real head's density: the bundled FLAME head,
     one Gaussian per triangle as GaussianAvatars initialises them (scale = triangle size,
     opacity 0.3), L1 in the mask of a target (the same head with other colours and opacity
@@ -408,6 +450,11 @@ def main(argv=None) -> int:
     ap.add_argument("--hair-ref-spp", type=int, default=256, help="spp of the hair reference")
     ap.add_argument("--hair-scales", default="0.25,0.5", help="footprint_scale values (pixels)")
     ap.add_argument("--step-size", type=int, default=100000, help="N of the fwd+bwd step (0: skip)")
+    ap.add_argument("--rebuild-size", type=int, default=1_000_000,
+                    help="N of the tile-list rebuild timing (0: skip)")
+    ap.add_argument("--head-res", type=int, default=128, help="head-density step res (0: skip)")
+    ap.add_argument("--only-targets", action="store_true",
+                    help="only the step (static vs moved), the rebuild and the head step")
     ap.add_argument("--plot", default=None, help="save error-vs-time plots to this PNG")
     ap.add_argument("--only-hair", action="store_true", help="run the thin-hair table alone")
     ap.add_argument("--variant", default=None)
@@ -422,6 +469,7 @@ def main(argv=None) -> int:
         sizes, res, spps, ref_spp = [5000], [96], [1, 4], 16
         hair, hair_res, step_n, step_res = (500, 10), 96, 5000, 96
         hair_spp_off, hair_spp_on, ref_hair = [1, 4, 16], [1, 4], 64
+        rebuild_n, head_res = 100_000, 64
     else:
         sizes = [int(s) for s in args.sizes.split(",") if s]
         res = [int(r) for r in args.res.split(",") if r]
@@ -429,11 +477,14 @@ def main(argv=None) -> int:
         hair = None if args.hair == "0" else tuple(int(v) for v in args.hair.split("x"))
         hair_res, step_n, step_res = 256, args.step_size, 256
         hair_spp_off, hair_spp_on, ref_hair = [1, 4, 16], [1, 4], args.hair_ref_spp
-
+        rebuild_n, head_res = args.rebuild_size, args.head_res
+    if args.only_targets:
+        sizes, hair = [], None
+    print(cpu_header())
     print(f"variant {mi.variant()}; times in seconds (first call compiles; warm = median of "
           f"repeats); RMSE against gaussian_splat at {ref_spp} spp")
     rows = []
-    if not args.only_hair:
+    if sizes and not args.only_hair:
         print("\n1. surface scene: ours vs volprim_rf_basic")
         print(f"{'N':>8} {'res':>5} {'spp':>4} {'method':<26} {'first':>8} {'warm':>8} "
               f"{'lists':>7} {'RMSE':>9} {'mean':>7} {'ref':>7} {'load':>7}")
@@ -498,19 +549,43 @@ def main(argv=None) -> int:
 
     if step_n and not args.only_hair:
         print(f"\n3. forward + backward per step, N={step_n}, {step_res}², 1 spp")
-        tf, t_all, t_sh, t_move, t_lists = bench_step(step_n, step_res, 1)
+        tf, t_all, t_sh, t_move, t_lists, moved_builds = bench_step(step_n, step_res, 1)
         print(f"   forward                    : first {tf.first:.3f}  warm {tf.warm:.3f}  "
               f"(+ {t_lists:.3f} when the tile lists are rebuilt)")
         for name, t in (("all (data, opac., SH)", t_all), ("SH only", t_sh)):
             print(f"   fwd+bwd, {name:<18}: first {t.first:.3f}  warm {t.warm:.3f}  (backward "
                   f"≈ {t.warm - tf.warm:.3f} = {(t.warm - tf.warm) / tf.warm:.2f}x forward)")
         fwd_moved = tf.warm + t_lists
-        print(f"   fwd+bwd, all, data moved each step: warm {t_move.warm:.3f}  (backward ≈ "
-              f"{t_move.warm - fwd_moved:.3f} = {(t_move.warm - fwd_moved) / fwd_moved:.2f}x the "
-              f"forward with its lists rebuilt)")
+        print(f"   fwd+bwd, all, data moved each step: mean of 8 {t_move.warm:.3f}  (centres a "
+              f"random walk of {MOVE_STEP:g} m per step; {moved_builds} list builds in 9 steps; "
+              f"the forward with its lists rebuilt: {fwd_moved:.3f})")
         ratio = (t_all.warm - tf.warm) / tf.warm
         print(f"   target backward <= 3x forward: {'met' if ratio <= 3 else 'NOT met'} "
               f"({ratio:.2f}x static)")
+        mr = t_move.warm / t_all.warm
+        print(f"   target moved step <= 1.2x the static step (N={step_n}): "
+              f"{'met' if mr <= 1.2 else 'NOT met'} ({mr:.2f}x)")
+
+    if rebuild_n and not args.only_hair:
+        t = list_rebuild(rebuild_n, 256)
+        print(f"\n4. tile-list rebuild, {rebuild_n} surface Gaussians, 256², 2-px tiles: first "
+              f"{t.first:.3f}  warm {t.warm:.3f}")
+        print(f"   target rebuild at 1M <= 0.3 s: "
+              f"{'met' if t.warm <= 0.3 and rebuild_n >= 1_000_000 else 'NOT met'} "
+              f"({t.warm:.3f} s, N={rebuild_n})")
+
+    if head_res and not args.only_hair:
+        tf, ts, st = bench_head_step(head_res)
+        print(f"\n5. head-density fitting step: bundled FLAME head, {st['gaussians']} Gaussians "
+              f"(one per triangle, scale = triangle size, opacity 0.3), {head_res}², 1 spp, "
+              f"L1 in the mask, mi.ad.Adam, through render_gaussians")
+        print(f"   forward (bound Gaussians + render): first {tf.first:.3f}  warm {tf.warm:.3f}")
+        print(f"   step (forward + backward + Adam)  : first {ts.first:.3f}  warm {ts.warm:.3f} "
+              f"(mean of 4; {st['builds']} list builds in {st['steps'] + 3} renders)")
+        print(f"   candidates per ray {st['candidates']:.1f} (95th percentile {st['p95']:.0f}), "
+              f"restarts per ray {st['restarts']:.3f}")
+        print(f"   target step <= 0.25 s: {'met' if ts.warm <= 0.25 else 'NOT met'} "
+              f"({ts.warm:.3f} s)")
 
     if args.plot:
         plot(rows, hair_rows, args.plot)
