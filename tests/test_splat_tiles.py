@@ -339,7 +339,8 @@ def test14_peak_keys_bound_every_accepted_peak(rng):
 def test15_moved_gaussians_keep_their_lists_within_the_margin(rng):
     """Lists rebuilt after a move are binned ``margin`` wider: a Gaussian moved within it keeps
     them (no rebuild) and the image is that of fresh lists; moved just past it (sideways, in
-    its bounding ellipsoid's frame: beyond H − h) the lists are rebuilt."""
+    its bounding ellipsoid's frame: beyond H − h) it alone is re-binned into them; the image is
+    that of fresh lists either way."""
     from physhead_mi.data.cameras import Camera, look_at
     from physhead_mi.gaussians.composite import CompositeConfig
     from physhead_mi.gaussians.core import GaussianSet
@@ -368,9 +369,20 @@ def test15_moved_gaussians_keep_their_lists_within_the_margin(rng):
     h = 3 * r[5]
     H = h * (1 + m) + m * h  # the margin of Gaussian 5 (isotropic: its own max half-axis)
     for dx, rebuilt in ((0.99 * (H - h), False), (1.01 * (H - h), True)):
-        built = cache.built
+        rebinned = cache.rebinned
         img = render(moved(5, dx), cache)
-        assert cache.built == built + rebuilt, (dx, cache.built)
+        assert cache.built == 2 and cache.rebinned == rebinned + rebuilt, (dx, cache.rebinned)
         fresh = render(moved(5, dx), tiles.TileListCache())
         assert np.abs(img - fresh).max() <= 1e-6 and img.max() > 0.1
         assert np.abs(fresh - render(g0, tiles.TileListCache())).max() > 1e-3  # it moved
+    # three Gaussians far past their margins, in random directions: re-binned, merged in order
+    g = moved(5, 1.01 * (H - h))  # where it was re-binned
+    far = rng.choice(np.delete(np.arange(n), 5), 3, replace=False)
+    g.means[far] += rng.normal(0, 0.01, (3, 3))
+    rebinned = cache.rebinned
+    img = render(g, cache)
+    assert cache.built == 2 and cache.rebinned == rebinned + 3
+    assert np.abs(img - render(g, tiles.TileListCache())).max() <= 1e-6
+    lists = cache.last
+    for t in range(lists.nx * lists.ny):
+        assert (np.diff(lists.key[lists.start[t]:lists.start[t + 1]]) >= 0).all()

@@ -419,8 +419,31 @@ class _Bound:
     key: object      # mi.Float [N]
 
 
-def _still_served(bound: _Bound, pack, centre) -> bool:
-    """True when every Gaussian of ``pack`` lies inside its bounding ellipsoid and its peak
+def _update_bound(bound, idx, mu, rot, h, keys) -> _Bound:
+    """A :class:`_Bound` for ellipsoids ``(mu, rot, h)`` keyed ``keys`` (NumPy, float64), or
+    ``bound`` with the rows ``idx`` replaced by them."""
+    import drjit as dr
+    import mitsuba as mi
+
+    w = np.transpose(rot, (0, 2, 1)) / h[:, :, None]             # diag(1/H) Rᵀ
+    cols = [mu[:, k] for k in range(3)] + [w[:, i, j] for i in range(3) for j in range(3)] + [keys]
+    if bound is None:
+        arr = [mi.Float(c.astype(np.float32)) for c in cols]
+    else:
+        old = [*[bound.mu[k] for k in range(3)], *[bound.w[i][j] for i in range(3)
+                                                   for j in range(3)], bound.key]
+        arr = []
+        for o, c in zip(old, cols):
+            a = mi.Float(o)  # a copy: the lists of other cameras keep theirs
+            dr.scatter(a, mi.Float(c.astype(np.float32)), mi.UInt32(idx.astype(np.uint32)))
+            arr.append(a)
+        dr.eval(arr)
+    return _Bound(mi.Point3f(*arr[:3]), mi.Matrix3f(*[[arr[3 + 3 * i + j] for j in range(3)]
+                                                      for i in range(3)]), arr[12])
+
+
+def _still_served(bound: _Bound, pack, centre):
+    """``mi.Bool [N]``: true where the Gaussian of ``pack`` lies inside its bounding ellipsoid and its peak
     lower bound (:func:`peak_keys`, in float32, rounded down) is at least its list key: the
     lists then composite it exactly as fresh ones would. Containment test: the Gaussian maps
     to ``c + A·(unit ball)`` in B's unit frame (``c = W (μ − μ₀)``, ``A = W R diag(h)``), inside
@@ -446,12 +469,42 @@ def _still_served(bound: _Bound, pack, centre) -> bool:
     c2 = dist * dist * nn
     plane = dr.select(c2 > 1.0, dist - dr.norm(g_perp) - dist / c2, -dr.inf)
     key = dr.maximum(dist - dr.norm(g), plane) - 4e-6 * dist  # float32 error, rounded down
-    return bool(dr.all(inside & (key >= bound.key)))
+    return inside & (key >= bound.key)
 
 
 MARGIN = 0.02  # lists rebuilt because the Gaussians moved are binned this much wider ...
 KEY_SLACK = 0.25  # ... and keyed this fraction of it earlier (a hit pending longer costs less
                   # than the full slack: a move toward the camera of a quarter of the margin)
+
+
+REBIN_FRACTION = 0.1  # beyond this fraction of Gaussians leaving their bounds: rebuild all
+
+
+def _sortable(key):
+    """float32 keys → uint32 with the same order (sign-flipped bit patterns)."""
+    bits = np.asarray(key, np.float32).view(np.uint32)
+    return np.where(bits >> 31, ~bits, bits | np.uint32(0x80000000)).astype(np.uint64)
+
+
+def _merge(lists: TileLists, out: np.ndarray, sub: TileLists, sub_index) -> TileLists:
+    """``lists`` without the entries of the Gaussians ``out`` (bool [N]) plus ``sub`` (lists of
+    the Gaussians ``sub_index`` alone, same grid), each tile still sorted by key: both sorted
+    by (tile, key), merged by one search."""
+    n_tiles = lists.nx * lists.ny
+    tile_of = np.repeat(np.arange(n_tiles, dtype=np.uint64), np.diff(lists.start.astype(np.int64)))
+    keep = ~out[lists.gaussian]
+    g_old, k_old = lists.gaussian[keep], lists.key[keep]
+    c_old = (tile_of[keep] << np.uint64(32)) | _sortable(k_old)
+    sub_tile = np.repeat(np.arange(n_tiles, dtype=np.uint64), np.diff(sub.start.astype(np.int64)))
+    c_new = (sub_tile << np.uint64(32)) | _sortable(sub.key)
+    order = np.argsort(c_new, kind="stable")
+    c_new = c_new[order]
+    pos = np.searchsorted(c_old, c_new, side="right")
+    g = np.insert(g_old, pos, np.asarray(sub_index, np.uint32)[sub.gaussian[order]])
+    k = np.insert(k_old, pos, sub.key[order])
+    tiles_all = np.insert(tile_of[keep], pos, sub_tile[order])
+    start = np.searchsorted(tiles_all, np.arange(n_tiles + 1, dtype=np.uint64)).astype(np.uint32)
+    return TileLists(lists.tile_w, lists.tile_h, lists.nx, lists.ny, start, g, k)
 
 
 class TileListCache:
@@ -464,7 +517,9 @@ class TileListCache:
     key (:func:`_still_served`); otherwise they are rebuilt ``margin`` wider: each Gaussian
     binned for ``B = h·(1 + margin) + margin·max(h)`` half-axes, keyed by
     ``max(support key of B, peak key − KEY_SLACK·margin·max(h))``, so that small moves keep them.
-    ``built`` counts the builds; ``last`` is the TileLists of the last lookup."""
+    Gaussians that left their bounds (up to ``REBIN_FRACTION`` of them) are re-binned alone and
+    merged into the lists; more, and all are rebuilt. ``built`` counts the full builds,
+    ``rebinned`` the Gaussians re-binned alone; ``last`` is the TileLists of the last lookup."""
 
     def __init__(self, margin: float = MARGIN):
         self.margin = float(margin)
@@ -472,6 +527,7 @@ class TileListCache:
         #         TileLists, _Bound, margin]
         self._entries = {}
         self.built = 0
+        self.rebinned = 0
         self.last = None
 
     def clear(self):
@@ -495,12 +551,16 @@ class TileListCache:
             return entry[1]
         margin = 0.0
         if entry is not None:
-            if _still_served(entry[3], pack, cam.centre):
+            served = _still_served(entry[3], pack, cam.centre)
+            if bool(dr.all(served)):
                 hits = dataclasses.replace(entry[1], records=splat.eval_records(pack)[0])
                 self._entries[key] = [ids, hits, entry[2], entry[3], entry[4]]
                 self.last = entry[2]
                 return hits
             margin = self.margin  # they moved beyond it: bin the next lists wider
+            out = ~np.array(served, bool)
+            if entry[4] > 0 and out.sum() <= REBIN_FRACTION * out.size:
+                return self._rebin(key, ids, entry, pack, out)
         records, blocks = splat.eval_records(pack)
         lists, bound = self._build(cam, tile, pack, margin)
         hits = upload(cam, lists, records, blocks)
@@ -512,20 +572,41 @@ class TileListCache:
         self.last = lists
         return hits
 
-    @staticmethod
-    def _build(cam, tile, pack, margin):
-        import mitsuba as mi
+    def _rebin(self, key, ids, entry, pack, out):
+        """Re-bin the Gaussians ``out`` (bool [N]) alone and merge them into the entry's lists."""
+        from . import splat
 
+        _, old_hits, lists, bound, margin = entry
+        idx = np.nonzero(out)[0]
         mu, rot, h = pack_ellipsoids(pack)
+        cam = old_hits.camera
+        big, keys = self._bounds(cam, mu[idx], rot[idx], h[idx], margin)
+        sil, sub_key = _per_gaussian(cam, mu[idx], big[0], big[1], keys)
+        sub = _bin(cam, sil, sub_key, lists.tile_w, lists.tile_h, 1 << 62)
+        merged = _merge(lists, out, sub, idx)
+        records, blocks = splat.eval_records(pack)
+        hits = upload(cam, merged, records, blocks)
+        bound = _update_bound(bound, idx, mu[idx], big[0], big[1], keys)
+        self._entries[key] = [ids, hits, merged, bound, margin]
+        self.rebinned += int(idx.size)
+        self.last = merged
+        return hits
+
+    @staticmethod
+    def _bounds(cam, mu, rot, h, margin):
+        """((rotations, half-axes) of the bounding ellipsoids, keys) for a build."""
         keys = peak_keys(cam, mu, rot, h)
         if margin > 0:
             slack = margin * h.max(axis=1)
             h = h * (1.0 + margin) + slack[:, None]
             keys = np.maximum(distance_keys(cam, mu, rot, h), keys - KEY_SLACK * slack)
+        return (rot, h), keys
+
+    @staticmethod
+    def _build(cam, tile, pack, margin):
+        import mitsuba as mi
+
+        mu, rot, h = pack_ellipsoids(pack)
+        (rot, h), keys = TileListCache._bounds(cam, mu, rot, h, margin)
         lists = build_tile_lists(cam, mu, rot, h, tile, keys=keys)
-        w = np.transpose(rot, (0, 2, 1)) / h[:, :, None]             # diag(1/H) Rᵀ
-        bound = _Bound(mi.Point3f(*[mi.Float(mu[:, k].astype(np.float32)) for k in range(3)]),
-                       mi.Matrix3f(*[[mi.Float(w[:, i, j].astype(np.float32)) for j in range(3)]
-                                     for i in range(3)]),
-                       mi.Float(keys.astype(np.float32)))
-        return lists, bound
+        return lists, _update_bound(None, None, mu, rot, h, keys)
