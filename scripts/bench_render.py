@@ -357,9 +357,10 @@ def bench_step(n, res, spp):
     t_lists = list_time(sc, integ, spp) - tf.warm
     t_all = backward_with(["g.data", "g.opacities", "g.sh_coeffs"])
     t_sh = backward_with(["g.sh_coeffs"])
-    built = integ.lists_built
+    built, rebinned = integ.lists_built, integ.tile_cache.rebinned
     t_move = backward_with(["g.data", "g.opacities", "g.sh_coeffs"], move=True, repeats=8)
-    return tf, t_all, t_sh, t_move, t_lists, integ.lists_built - built
+    return tf, t_all, t_sh, t_move, t_lists, (integ.lists_built - built,
+                                              integ.tile_cache.rebinned - rebinned)
 
 
 # ------------------------------------------------------------------- head-density fitting step
@@ -432,7 +433,8 @@ def bench_head_step(res: int = 128, steps: int = 4):  # noqa: C901 (one scenario
     stats = {"candidates": float(dr.sum(st["candidates"])[0]) / n_rays,
              "p95": float(np.percentile(np.array(st["candidates"]), 95)),
              "restarts": float(dr.sum(st["restarts"])[0]) / n_rays,
-             "builds": cache.built, "steps": state["step"], "gaussians": len(faces)}
+             "builds": cache.built, "rebinned": cache.rebinned, "steps": state["step"],
+             "gaussians": len(faces)}
     return tf, ts, stats
 
 
@@ -557,7 +559,8 @@ def main(argv=None) -> int:
                   f"≈ {t.warm - tf.warm:.3f} = {(t.warm - tf.warm) / tf.warm:.2f}x forward)")
         fwd_moved = tf.warm + t_lists
         print(f"   fwd+bwd, all, data moved each step: mean of 8 {t_move.warm:.3f}  (centres a "
-              f"random walk of {MOVE_STEP:g} m per step; {moved_builds} list builds in 9 steps; "
+              f"random walk of {MOVE_STEP:g} m per step; in 9 steps {moved_builds[0]} list builds, "
+              f"{moved_builds[1]} Gaussians re-binned; "
               f"the forward with its lists rebuilt: {fwd_moved:.3f})")
         ratio = (t_all.warm - tf.warm) / tf.warm
         print(f"   target backward <= 3x forward: {'met' if ratio <= 3 else 'NOT met'} "
@@ -581,7 +584,8 @@ def main(argv=None) -> int:
               f"L1 in the mask, mi.ad.Adam, through render_gaussians")
         print(f"   forward (bound Gaussians + render): first {tf.first:.3f}  warm {tf.warm:.3f}")
         print(f"   step (forward + backward + Adam)  : first {ts.first:.3f}  warm {ts.warm:.3f} "
-              f"(mean of 4; {st['builds']} list builds in {st['steps'] + 3} renders)")
+              f"(mean of 4; {st['builds']} list builds, {st['rebinned']} Gaussians re-binned in "
+              f"{st['steps'] + 3} renders)")
         print(f"   candidates per ray {st['candidates']:.1f} (95th percentile {st['p95']:.0f}), "
               f"restarts per ray {st['restarts']:.3f}")
         print(f"   target step <= 0.25 s: {'met' if ts.warm <= 0.25 else 'NOT met'} "
