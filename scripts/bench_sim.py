@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # sim_peers (the Numba
 FULL = ("gravity", "stretch", "bending", "shape", "damping", "drag", "wind", "collision", "body")
 
 
-def _effects(names, skip=True):
+def _effects(names, skip=True, direct=False):
     from physhead_mi.sim import effects as S
 
     cls = {"gravity": S.GravityConfig, "stretch": S.StretchConfig, "bending": S.BendingConfig,
@@ -43,6 +43,8 @@ def _effects(names, skip=True):
     out = {n: cls[n]() for n in names}
     if "collision" in out:
         out["collision"].skip = skip
+    if "stretch" in out:
+        out["stretch"].direct = direct
     return out
 
 
@@ -86,20 +88,21 @@ def _motion():
 
 
 def time_solver(model, names, col, frames, backend="drjit", substeps=4, iterations=3, extra=None, skip=True,
-                relaxation=None, width=0):
+                relaxation=None, width=0, direct=False):
     """(first ms, warm median ms, final positions) of ``frames`` frames; ``extra["min"]``: the
     fastest warm frame (a shared machine's load comes in bursts: the minimum is the steadier),
     and, when ``extra`` holds the key ``"ke"``, the mean kinetic energy over the frames there (J;
     read after each frame's timer);
     ``skip``: the collision effect's conditional contact rounds; ``relaxation``: the sweeps'
-    over-relaxation (None: the default); ``width``: the packet width (0: automatic)."""
+    over-relaxation (None: the default); ``width``: the packet width (0: automatic); ``direct``: the
+    direct tridiagonal stretch solve instead of the sweeps."""
     from physhead_mi.sim.solver import SolverConfig
     from physhead_mi.sim.solver import SolverStrandXPBD
 
     cfg = SolverConfig(substeps=substeps, iterations=iterations, packet_width=width)
     if relaxation is not None:
         cfg.relaxation = relaxation
-    solver = SolverStrandXPBD(model, _effects(names, skip), cfg, col, backend=backend)
+    solver = SolverStrandXPBD(model, _effects(names, skip, direct), cfg, col, backend=backend)
     control = _motion()
     st, spare = solver.state(), solver.state()
     ts, ke = [], []
@@ -363,36 +366,51 @@ def time_pipeline(col, dense, idx, guides, prop, frames=24):
     return warm
 
 
+#: section 4's settings: (substeps, iterations, ω, direct stretch solve)
+ACCURACY_GRID = [(1, 4, 1.4, False), (2, 2, 1.4, False), (2, 4, 1.4, False), (4, 2, 1.4, False),
+                 (4, 3, 1.0, False), (4, 3, 1.4, False), (4, 4, 1.4, False), (8, 4, 1.4, False), (16, 8, 1.4, False),
+                 (2, 2, 1.4, True), (4, 1, 1.4, True), (4, 2, 1.4, True), (4, 3, 1.4, True), (8, 2, 1.4, True)]
+ACCURACY_GRID_LARGE = [(2, 2, 1.4, False), (4, 3, 1.4, False), (8, 4, 1.4, False),
+                       (2, 2, 1.4, True), (4, 2, 1.4, True), (4, 3, 1.4, True)]
+ACCURACY_GRID_QUICK = [(1, 4, 1.4, False), (4, 3, 1.4, False), (8, 8, 1.4, False), (4, 2, 1.4, True)]
+
+
 def section_accuracy(args, col, dense, out):
+    """Error against cost at 100 (--quick) or 300 guides and all strands: each setting against a
+    64 × 16 reference (ω 1) — NumPy float64 up to 1000 strands, Dr.Jit float32 above (NumPy's
+    64 × 16 frame at 60k would take minutes) — with the Gauss-Seidel stretch sweeps (the default)
+    and the direct tridiagonal stretch solve side by side."""
     from physhead_mi.hair.guides import select_guides
     from physhead_mi.sim.model import build_model
 
     frames = 12 if args.quick else 24
-    print(f"\n## 4. error against cost (100 guides, {frames} frames shake + wind; reference NumPy float64 64 × 16)")
-    _, guides = select_guides(dense, 100)
-    model = build_model(guides)
-    ref_extra = {"ke": None}
-    _, _, ref = time_solver(model, FULL, col, frames, backend="numpy", substeps=64, iterations=16, extra=ref_extra,
-                            relaxation=1.0)
-    grid = [(1, 4, 1.4), (4, 3, 1.4), (4, 4, 1.0), (8, 8, 1.4), (16, 8, 1.4)] if args.quick else \
-        [(1, 1, 1.4), (1, 4, 1.4), (2, 2, 1.4), (2, 4, 1.4), (3, 4, 1.4), (4, 2, 1.4), (4, 3, 1.0), (4, 3, 1.4),
-         (4, 4, 1.0), (4, 4, 1.4), (8, 4, 1.4), (8, 8, 1.4), (16, 8, 1.4), (32, 16, 1.0)]
-    print("(ω: the sweeps' over-relaxation, 1 = plain Gauss-Seidel; the reference runs ω 1; the default is 4 × 3, "
-          "ω 1.4)")
-    print("(KE ratio: mean kinetic energy over the frames against the reference's; less numerical damping "
-          "per frame with fewer substeps)")
-    print(f"{'substeps':>8} {'iters':>5} {'ω':>4} | {'ms/frame':>8} | {'RMS err (m)':>11} {'max err (m)':>11} | "
-          f"{'KE ratio':>8}")
-    pts = []
-    for S, it, om in grid:
-        extra = {"ke": None}
-        _, ms, x = time_solver(model, FULL, col, frames, substeps=S, iterations=it, extra=extra, relaxation=om)
-        err = np.linalg.norm(x - ref, axis=2)
-        rms = float(np.sqrt(np.mean(err ** 2)))
-        ke = extra["ke"] / ref_extra["ke"]
-        pts.append((S, it, ms, rms))
-        print(f"{S:>8} {it:>5} {om:>4.1f} | {ms:>8.2f} | {rms:>11.2e} {err.max():>11.2e} | {ke:>8.2f}")
-    out["accuracy"] = pts
+    sizes = [100] if args.quick else [300, len(dense)]
+    out["accuracy"] = []
+    for m in sizes:
+        guides = dense if m >= len(dense) else select_guides(dense, m)[1]
+        model = build_model(_ordered(guides))
+        big = m > 1000
+        print(f"\n## 4. error against cost ({m} {'strands (all)' if big else 'guides'}, {frames} frames shake + wind; "
+              f"reference {'Dr.Jit float32' if big else 'NumPy float64'} 64 × 16, ω 1)")
+        ref_extra = {"ke": None}
+        _, _, ref = time_solver(model, FULL, col, frames, backend="drjit" if big else "numpy", substeps=64,
+                                iterations=16, extra=ref_extra, relaxation=1.0)
+        grid = ACCURACY_GRID_QUICK if args.quick else ACCURACY_GRID_LARGE if big else ACCURACY_GRID
+        print("(ω: the sweeps' over-relaxation of stretch (Gauss-Seidel only) and bending; stretch: Gauss-Seidel "
+              "sweeps (the default 4 × 3, ω 1.4) or the direct tridiagonal solve per strand and sweep)")
+        print("(KE ratio: mean kinetic energy over the frames against the reference's; ms: warm median (min))")
+        print(f"{'stretch':>7} {'substeps':>8} {'iters':>5} {'ω':>4} | {'ms/frame':>8} {'(min)':>7} | {'RMS err (m)':>11} "
+              f"{'max err (m)':>11} | {'KE ratio':>8}")
+        for S, it, om, direct in grid:
+            extra = {"ke": None}
+            _, ms, x = time_solver(model, FULL, col, frames, substeps=S, iterations=it, extra=extra, relaxation=om,
+                                   direct=direct)
+            err = np.linalg.norm(x - ref, axis=2)
+            rms = float(np.sqrt(np.mean(err ** 2)))
+            ke = extra["ke"] / ref_extra["ke"]
+            out["accuracy"].append((m, S, it, om, direct, ms, rms))
+            print(f"{'direct' if direct else 'GS':>7} {S:>8} {it:>5} {om:>4.1f} | {ms:>8.2f} {extra['min']:>7.2f} | "
+                  f"{rms:>11.2e} {err.max():>11.2e} | {ke:>8.2f}")
 
 
 def section_guides_vs_all(args, col, dense, out):
@@ -526,7 +544,8 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="small sizes (well under a minute of simulation)")
     p.add_argument("--plot", default=None, help="save the error-vs-cost plot to this PNG")
     p.add_argument("--variant", default=None, help="Mitsuba variant (default llvm_ad_rgb)")
-    p.add_argument("--only", choices=["sizes"], default=None, help="run only section 1 (ms per frame by size)")
+    p.add_argument("--only", choices=["sizes", "accuracy"], default=None,
+                   help="run only section 1 (ms per frame by size) or section 4 (error against cost)")
     args = p.parse_args(argv)
     import physhead_mi
 
@@ -537,6 +556,10 @@ def main(argv=None):
     if args.only == "sizes":
         section_sizes(args, out)
         report_targets(out)
+        return
+    if args.only == "accuracy":
+        _, col, dense = _setup(3000 if args.quick else 60000, args.quick)
+        section_accuracy(args, col, dense, out)
         return
     section_first_call(args, out)
     head, col, dense = section_sizes(args, out)
@@ -553,12 +576,15 @@ def main(argv=None):
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        pts = out["accuracy"]
+        pts = [q for q in out["accuracy"] if q[0] == out["accuracy"][0][0]]
         fig, ax = plt.subplots(figsize=(5, 4))
-        ax.loglog([q[2] for q in pts], [q[3] for q in pts], "o-")
-        for S, it, ms, e in pts:
-            ax.annotate(f"{S}×{it}", (ms, e), fontsize=7)
-        ax.set_xlabel("ms per frame (100 guides, Dr.Jit)")
+        for direct in (False, True):
+            sel = [q for q in pts if q[4] == direct]
+            ax.loglog([q[5] for q in sel], [q[6] for q in sel], "o" if direct else "s", label="direct" if direct else "GS")
+            for m, S, it, om, _, ms, e in sel:
+                ax.annotate(f"{S}×{it}", (ms, e), fontsize=7)
+        ax.legend()
+        ax.set_xlabel(f"ms per frame ({pts[0][0]} strands, Dr.Jit)")
         ax.set_ylabel("RMS position error (m) vs 64×16 reference")
         ax.set_title("strand simulator: error against cost")
         fig.tight_layout()

@@ -289,3 +289,45 @@ def test09_a_long_last_contact_move_is_checked_once_more(monkeypatch):
     assert np.abs(seg / case[0].seg_length - 1).max() < 1e-9
     xj, _ = _one_frame(case, "drjit")
     assert np.abs(xj - x).max() < 1e-5
+
+
+@pytest.mark.parametrize("split", [2, 3])
+def test11_sub_box_lower_bounds_bound_the_trilinear_sdf(sphere_sdf, split):
+    """Per sub-box of a cell (split³ per cell), the bound is ≤ the interpolated SDF at every point
+    of the sub-box and attained at one of its corners; split 1 is the cell's smallest node."""
+    g = sphere_sdf
+    lower = S.grid_lower_bounds(g.values, split)
+    assert lower.size == g.values.size * split ** 3
+    assert np.array_equal(S.grid_lower_bounds(g.values, 1), S.grid_lower_bounds(g.values))
+    shape = np.array(g.values.shape)
+    rng = np.random.default_rng(3)
+    q = g.origin + rng.uniform(-0.02, 1.02, size=(20000, 3)) * (shape - 1) * g.spacing
+    d, _ = g.sample(q)
+    u = np.clip((q - g.origin) / g.spacing, 0.0, shape - 1.000001)
+    i = np.floor(u).astype(int)
+    s = np.floor((u - i) * split).astype(int)
+    box = (((i[:, 0] * shape[1] + i[:, 1]) * shape[2] + i[:, 2]) * split + s[:, 0]) * split ** 2 + s[:, 1] * split + s[:, 2]
+    assert (d >= lower[box] - 1e-12).all()
+    corner_d = [g.sample(g.origin + (i + (s + np.array([a, b, e])) / split) * g.spacing)[0]
+                for a in (0, 1) for b in (0, 1) for e in (0, 1)]
+    inside = (u < shape - 1.000001).all(axis=1) & (u > 0).all(axis=1)
+    assert np.allclose(np.min(corner_d, axis=0)[inside], lower[box][inside], rtol=0, atol=1e-12)
+    coarse = S.grid_lower_bounds(g.values)[box // split ** 3]
+    assert (lower[box] >= coarse - 1e-12).all() and (lower[box] > coarse + 1e-4).mean() > 0.2  # tighter
+
+
+def test12_sub_box_skip_changes_nothing(sphere_sdf, monkeypatch):
+    """The contact skip with sub-box bounds (split 2): the conditional rounds give every round's
+    result (NumPy float64), and Dr.Jit's packet-skipping kernel matches NumPy."""
+    from physhead_mi.sim import solver as solver_module
+
+    monkeypatch.setattr(solver_module, "LOWER_BOUND_SPLIT", 2)
+    model = _scene_model(True)
+    col = Colliders(grid=sphere_sdf)
+    x1, v1 = _run(model, col, True, "numpy")
+    x0, v0 = _run(model, col, False, "numpy")
+    assert np.abs(x1 - x0).max() < 1e-9 and np.abs(v1 - v0).max() < 1e-7
+    xj, _ = _run(model, col, True, "drjit", frames=3)
+    xn, _ = _run(model, col, True, "numpy", frames=3)
+    diff = np.linalg.norm(xj - xn, axis=2)
+    assert np.median(diff) < 1e-6 and diff.max() < 1e-4

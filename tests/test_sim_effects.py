@@ -228,3 +228,67 @@ def test08_bending_compliance_static_extension(iterations, omega):
     expected = _static_extension(c, iterations, omega, DT / substeps, RATE)
     assert np.abs(ext - expected).max() < 1e-9 * expected
     assert np.abs(x[:, 2, [0, 2]] - rest[:, 2, [0, 2]]).max() < 1e-12  # straight down, along g
+
+
+# ---------------------------------------------------------------- the direct stretch solve
+
+
+def _chain(m=5, n=9, seed=4):
+    rng = np.random.default_rng(seed)
+    steps = rng.normal(size=(m, n - 1, 3)) * 0.004 + np.array([0.0, -0.01, 0.0])
+    rest = np.concatenate([np.zeros((m, 1, 3)), np.cumsum(steps, axis=1)], axis=1)
+    return rest, rest + rng.normal(size=rest.shape) * 0.002 * (np.arange(n) > 0)[None, :, None]
+
+
+@pytest.mark.parametrize("compliance", [0.0, 1e-4])
+def test09_direct_stretch_solves_the_tridiagonal_xpbd_system(compliance):
+    """One direct solve equals the dense solve of (J W Jᵀ + α̃) Δλ = −C − α̃λ (NumPy, per strand),
+    and repeated solves converge quadratically to C + α̃λ = 0."""
+    from physhead_mi.sim.constraints import project_stretch_direct
+    from physhead_mi.sim.step import Arrays, FrameConfig
+
+    rest, x = _chain()
+    m, n, _ = x.shape
+    seg = np.linalg.norm(np.diff(rest, axis=1), axis=2)
+    w = [0.0] + [1.0] * (n - 1)
+    cfg = FrameConfig(n=n, substeps=1, iterations=1, terms=("stretch",),
+                      stretch=StretchConfig(compliance=compliance, direct=True))
+    arr = Arrays(rest=[], seg=list(seg.T), bend=[], arc=[], w=w)
+    h = 1 / 96
+    alpha = compliance / h ** 2
+    p = [x[:, j].T.copy() for j in range(n)]
+    lam = [None if compliance == 0 else np.zeros(m) for _ in range(n - 1)]
+    project_stretch_direct(NumpyBackend(), cfg, arr, p, lam, h)
+    got = np.stack(p, axis=1).transpose(2, 1, 0)  # [m, n, 3]
+    for i in range(m):  # the dense reference, strand by strand
+        d = np.diff(x[i], axis=0)
+        L = np.linalg.norm(d, axis=1)
+        u = d / L[:, None]
+        J = np.zeros((n - 1, 3 * n))
+        for j in range(n - 1):
+            J[j, 3 * j:3 * j + 3], J[j, 3 * j + 3:3 * j + 6] = -u[j], u[j]
+        Wd = np.repeat(np.asarray(w), 3)
+        A = (J * Wd) @ J.T + alpha * np.eye(n - 1)
+        dl = np.linalg.solve(A, -(L - seg[i]))
+        expected = x[i] + (Wd * (J.T @ dl)).reshape(n, 3)
+        assert np.abs(got[i] - expected).max() < 1e-14
+    residual = []
+    for _ in range(5):
+        project_stretch_direct(NumpyBackend(), cfg, arr, p, lam, h)
+        length = np.linalg.norm(np.diff(np.stack(p, axis=1), axis=1), axis=0)  # [n-1, m]
+        r = length - seg.T + (0.0 if compliance == 0 else alpha * np.stack(lam))
+        residual.append(np.abs(r).max())
+    assert residual[0] < 1e-2 * np.abs(np.linalg.norm(np.diff(x, axis=1), axis=2) - seg).max()
+    assert residual[1] < 1e3 * residual[0] ** 2 and residual[2] < 1e-11 and residual[-1] < 1e-15  # Newton
+
+
+def test10_direct_stretch_static_extension_is_the_compliance_relation():
+    """With the direct solve a single sweep already gives the converged static law g'·c."""
+    c, seg, substeps = 2e-4, 0.01, 4
+    rest = _pendants(n=2, seg=seg)
+    effects = {"gravity": GravityConfig(), "stretch": StretchConfig(compliance=c, lra=False, direct=True),
+               "damping": DampingConfig(rate=RATE)}
+    st = _frames(_solver(rest, effects, substeps=substeps, iterations=1), 72)
+    x = st.positions()
+    ext = np.linalg.norm(x[:, 1] - x[:, 0], axis=1) - seg
+    assert np.abs(ext / (G * c * math.exp(-RATE * DT / substeps)) - 1).max() < 1e-8

@@ -61,7 +61,7 @@ def test02_values_defaults_and_substitution():
 
 @pytest.mark.parametrize("edit, pattern", [
     ('<effect type="gravity"/>', r'small.xml, line 15, <effect type=\'magnet\'>: unknown effect type \'magnet\'; allowed: .*\'gravity\''),
-    ('<effect type="stretch"/>', r"line 16.*unknown parameter 'stiffnes' of <effect type='stretch'>; allowed: compliance, ftl, lra"),
+    ('<effect type="stretch"/>', r"line 16.*unknown parameter 'stiffnes' of <effect type='stretch'>; allowed: compliance, direct, ftl, lra"),
     ('<float name="speed" value="3"/>', r"line 19.*speed=500.0 is out of range \[0.0, 200.0\]"),
     ('<integer name="substeps" value="2"/>', r"line 5.*parameter 'substeps' must be given as <integer>, not <float>"),
     ('<head type="sphere">', r"unknown head type 'cube'; allowed: 'flame', 'sphere'"),

@@ -10,7 +10,7 @@ import math
 
 from .backends import is_const, norm_inv, to_world
 
-__all__ = ["distance", "stretch_order", "bend_order", "project_stretch", "project_lra", "project_bending",
+__all__ = ["distance", "stretch_order", "bend_order", "project_stretch", "project_stretch_direct", "project_lra", "project_bending",
            "shape_targets", "project_shape", "rescale"]
 
 
@@ -62,6 +62,64 @@ def project_stretch(B, cfg, arr, p, lam, h):
     alpha = cfg.stretch.compliance / (h * h)
     for j in stretch_order(cfg.n):
         lam[j] = distance(B, p, j, j + 1, arr.seg[j], arr.w[j], arr.w[j + 1], alpha, lam[j], cfg.relaxation)
+
+
+def project_stretch_direct(B, cfg, arr, p, lam, h):
+    """The segment-length constraints of every strand solved together, exactly for their
+    linearisation (Deul et al. 2018, "Direct position-based solver for stiff rods", for a chain):
+    with unit directions n_j and C_j = |p_{j+1} − p_j| − L_j, the XPBD system
+    (J W Jᵀ + α̃) Δλ = −C − α̃λ is tridiagonal — diagonal w_j + w_{j+1} + α̃, off-diagonal
+    −w_{j+1} n_j·n_{j+1} — and solved in O(n) per strand (Thomas: one forward elimination root →
+    tip, one back substitution), then Δp_j = w_j (n_{j−1} Δλ_{j−1} − n_j Δλ_j). No over-relaxation
+    (the solve is exact for the linearisation); a segment with both ends pinned is left alone.
+    ``lam``: the multipliers (None entries for compliance 0)."""
+    cfg.trace_log.append("stretch")
+    n, w = cfg.n, arr.w
+    if n < 2:
+        return
+    alpha = cfg.stretch.compliance / (h * h)
+    nrm, rhs, diag = [], [], []
+    for j in range(n - 1):
+        d = p[j + 1] - p[j]
+        length, inv = norm_inv(B, d)
+        nrm.append(d * inv)
+        r = arr.seg[j] - length if lam[j] is None else arr.seg[j] - length - alpha * lam[j]
+        wsum = w[j] + w[j + 1]
+        if is_const(w[j], 0.0) and is_const(w[j + 1], 0.0):
+            diag.append(1.0)
+            rhs.append(0.0 * length)
+        elif isinstance(wsum, float):
+            diag.append(wsum + alpha)
+            rhs.append(r)
+        else:
+            free = wsum > 0
+            diag.append(B.select(free, wsum + alpha, 1.0))
+            rhs.append(B.select(free, r, 0.0))
+    # off-diagonal A[j, j+1] = A[j+1, j] = −w_{j+1} n_j·n_{j+1}
+    off = [None if is_const(w[j + 1], 0.0) else -(w[j + 1] * B.dot(nrm[j], nrm[j + 1])) for j in range(n - 2)]
+    cp, bp = [], []
+    for j in range(n - 1):
+        lower = off[j - 1] if j > 0 else None
+        m = diag[j] if lower is None else diag[j] - lower * cp[j - 1]
+        inv_m = 1.0 / m
+        cp.append(None if j == n - 2 or off[j] is None else off[j] * inv_m)
+        bp.append(rhs[j] * inv_m if lower is None else (rhs[j] - lower * bp[j - 1]) * inv_m)
+    dl = [None] * (n - 1)
+    dl[n - 2] = bp[n - 2]
+    for j in range(n - 3, -1, -1):
+        dl[j] = bp[j] if cp[j] is None else bp[j] - cp[j] * dl[j + 1]
+    for j in range(n):
+        if is_const(w[j], 0.0):
+            continue
+        dp = None
+        if j > 0:
+            dp = nrm[j - 1] * dl[j - 1]
+        if j < n - 1:
+            dp = nrm[j] * (-dl[j]) if dp is None else dp - nrm[j] * dl[j]
+        p[j] = p[j] + (dp if is_const(w[j], 1.0) else dp * w[j])
+    for j in range(n - 1):
+        if lam[j] is not None:
+            lam[j] = lam[j] + dl[j]
 
 
 def project_lra(B, cfg, arr, p):

@@ -60,20 +60,36 @@ def grid_corners(values: np.ndarray) -> np.ndarray:
     return np.stack(corners, axis=-1).reshape(-1)
 
 
-def grid_lower_bounds(values: np.ndarray) -> np.ndarray:
-    """Per cell ``[nx·ny·nz]`` the smallest of its 8 corner values: the trilinear interpolant is a
-    convex combination of the corners, so no point of the cell has a smaller signed distance — the
-    follow-the-leader pass skips the contact work of a packet whose cells all lie farther away than
-    the contact thickness (:func:`_contact_mask`), with unchanged results."""
-    return grid_corners(values).reshape(-1, 8).min(axis=1)
+def grid_lower_bounds(values: np.ndarray, split: int = 1) -> np.ndarray:
+    """Per cell and per each of its ``split³`` sub-boxes (``[nx·ny·nz, split³]`` flat, sub-box
+    (a, b, e) at (a·split + b)·split + e) the smallest value of the trilinear interpolant there:
+    restricted to an axis-aligned box it is again trilinear, a convex combination of its values
+    at the box's 8 corners, so no point of the box has a smaller signed distance (split 1: the
+    smallest of the cell's corner nodes). The follow-the-leader pass skips the contact work of a
+    packet whose boxes all lie farther away than the contact thickness (:func:`_contact_mask`),
+    with unchanged results; a finer split bounds points near the surface tighter (a cell is
+    6 mm wide at the default 64 cells per head)."""
+    c = grid_corners(values).reshape(-1, 2, 2, 2)
+    if split == 1:
+        return c.reshape(-1, 8).min(axis=1)
+    t = np.arange(split + 1) / split
+    wx = np.stack([1 - t, t])  # [2 (corner), split + 1 (fine node)]
+    fine = np.einsum("cabe,ai,bj,ek->cijk", c, wx, wx, wx)  # the interpolant at the fine nodes of each cell
+    out = np.full((len(c), split, split, split), np.inf)
+    for a in (0, 1):
+        for b in (0, 1):
+            for e in (0, 1):
+                out = np.minimum(out, fine[:, a:a + split, b:b + split, e:e + split])
+    return out.reshape(-1)
 
 
-def grid_array(values: np.ndarray, packed: bool) -> np.ndarray:
+def grid_array(values: np.ndarray, packed: bool, split: int = 1) -> np.ndarray:
     """The flat SDF array the step reads: the cells' corners (:func:`grid_corners`; ``packed``) or
-    the nodes, then the cells' lower bounds (:func:`grid_lower_bounds`) at ``grid_lower_offset``."""
+    the nodes, then the lower bounds of the cells' sub-boxes (:func:`grid_lower_bounds`) at
+    ``grid_lower_offset``."""
     v = np.asarray(values)
     main = grid_corners(v) if packed else v.reshape(-1)
-    return np.concatenate([main, grid_lower_bounds(v)])
+    return np.concatenate([main, grid_lower_bounds(v, split)])
 
 
 def _grid_cell(B, cfg, q):
@@ -228,14 +244,20 @@ LOWER_BOUND_MARGIN = 1e-6
 
 def _contact_mask(B, cfg, arr, q):
     """``(mask, cell)``: the lanes whose head-frame point ``q`` may touch a head collider (None:
-    every lane) — its SDF cell's lower bound (:func:`grid_lower_bounds`) within the contact
+    every lane) — the lower bound of its SDF cell's sub-box (:func:`grid_lower_bounds`,
+    ``grid_lower_split``) within the contact
     thickness — and q's :func:`_grid_cell`. Spheres and capsules (cheap, and no bound is kept for
     them) and linearised rounds (whose first sample must reach the later rounds) turn the test
     off, as does ``contact_skip = False``."""
     if not cfg.collision.skip or cfg.spheres or cfg.capsules or cfg.collision.linear_rounds:
         return None, None
     cell = _grid_cell(B, cfg, q)
-    lower = B.gather(arr.grid, cell[0] + cfg.grid_lower_offset)
+    k = cfg.grid_lower_split
+    index = cell[0]
+    if k > 1:  # the sub-box of the cell (fractions in [0, 1): floor(f·k) ≤ k − 1)
+        sub = [B.to_int(B.floor(cell[1][a] * float(k))) for a in range(3)]
+        index = index * (k ** 3) + (sub[0] * k + sub[1]) * k + sub[2]
+    lower = B.gather(arr.grid, index + cfg.grid_lower_offset)
     return lower < cfg.collision.thickness + LOWER_BOUND_MARGIN, cell
 
 

@@ -92,9 +92,14 @@ def frame_config(effects: dict, solver: SolverConfig, n: int, colliders=None) ->
             kw["grid"] = (tuple(map(float, gr.origin)), float(gr.spacing), tuple(int(x) for x in gr.shape))
             kw["grid_packed"] = gr.values.size * 8 * 4 <= PACKED_GRID_BYTES
             kw["grid_lower_offset"] = gr.values.size * (8 if kw["grid_packed"] else 1)
+            kw["grid_lower_split"] = LOWER_BOUND_SPLIT
     return _step.FrameConfig(n=n, substeps=solver.substeps, iterations=solver.iterations, terms=terms,
                              relaxation=float(solver.relaxation), max_speed=float(solver.max_speed), **kw)
 
+
+#: the contact skip's SDF lower bounds are kept per LOWER_BOUND_SPLIT³ sub-boxes of every cell
+#: (contacts.grid_lower_bounds): a tighter bound near the surface, the same one gather per test
+LOWER_BOUND_SPLIT = 1
 
 #: largest SDF stored as 8 corners per cell (float32 bytes): one packet load per sample instead of
 #: 8 gathers; a larger grid (resolution ≳ 200) keeps its nodes only
@@ -321,7 +326,7 @@ class SolverStrandXPBD:
         grid = None
         if colliders is not None and colliders.grid is not None and "collision" in self.config.terms:
             # packed: one packet load per SDF sample; then the cells' lower bounds (contact skipping)
-            flat = grid_array(colliders.grid.values, self.config.grid_packed)
+            flat = grid_array(colliders.grid.values, self.config.grid_packed, self.config.grid_lower_split)
             grid = flat.copy() if self.backend == "numpy" else self._column(flat)
         if self.backend == "numpy":
             return _step.Arrays(

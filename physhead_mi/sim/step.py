@@ -19,7 +19,8 @@ import math
 from dataclasses import dataclass, field
 
 from .backends import is_const, norm, norm_inv, rotate, to_world
-from .constraints import project_bending, project_lra, project_shape, project_stretch, shape_targets
+from .constraints import (project_bending, project_lra, project_shape, project_stretch, project_stretch_direct,
+                          shape_targets)
 from .contacts import follow_the_leader, has_head_colliders, resolve_contacts
 from .effects import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig, DragConfig, GravityConfig,
                       ShapeConfig, StretchConfig, WindConfig)
@@ -87,6 +88,7 @@ class FrameConfig:
     grid: tuple | None = None     # (origin [3], spacing, shape [3])
     grid_packed: bool = True      # SDF values as grid_corners (8 per cell, one packet load)
     grid_lower_offset: int = 0    # where the cells' lower bounds start in the grid array
+    grid_lower_split: int = 1     # lower bounds per split³ sub-boxes of every cell (contacts.grid_lower_bounds)
     # internal to the step
     ftl_damping: float = 1.0      # DFTL velocity correction factor
     contact_on_sphere: bool = True  # FTL contacts projected onto the parent's length sphere
@@ -204,7 +206,7 @@ def _sweep(B, cfg, arr, p, lam_s, lam_b, lam_g, xs, Tp, Tc, h, ftl: bool, last: 
     """One Gauss-Seidel sweep over the declared constraints (in place on p and the multipliers)."""
     t = cfg.terms
     if "stretch" in t:
-        project_stretch(B, cfg, arr, p, lam_s, h)
+        (project_stretch_direct if cfg.stretch.direct else project_stretch)(B, cfg, arr, p, lam_s, h)
     if "bending" in t:
         project_bending(B, cfg, arr, p, lam_b, h)
     if "shape" in t:

@@ -383,6 +383,8 @@ class NumbaFrame:
     def __init__(self, solver, colliders=None):
         cfg, model = solver.config, solver.model
         col = cfg.collision
+        if cfg.stretch.direct:
+            raise NotImplementedError("NumbaFrame: the direct stretch solve is not ported (the sweeps are)")
         if col.every_iteration or col.linear_rounds:
             raise NotImplementedError("NumbaFrame: every_iteration / linear_rounds contacts are not ported")
         names = {"gravity": GRAVITY, "damping": DAMPING, "drag": DRAG, "wind": WIND, "stretch": STRETCH,
