@@ -239,3 +239,29 @@ class Reader:
             return cls(**kw)
         except (ValueError, TypeError) as e:
             self.fail(node, str(e))
+
+
+def read_scene_file(path, error: type[Exception]) -> str:
+    """The text of a scene file, or ``error`` naming it when there is no such file."""
+    import os
+
+    path = str(path)
+    if not os.path.isfile(path):
+        raise error(f"scene file not found: {path}")
+    with open(path, encoding="utf-8") as fh:
+        return fh.read()
+
+
+def scene_element(text: str, path: str, error: type[Exception], tag: str, defines: dict,
+                  **reader_options) -> tuple["Reader", Node, Node]:
+    """Parse a stage's scene text: a ``<scene>`` root holding exactly one ``<tag>`` element; its
+    ``<default>``s are read (``defines`` win). Returns ``(reader, root, element)``."""
+    root = parse_xml(text, path, error)
+    reader = Reader(path, error, **reader_options)
+    if root.tag != "scene":
+        reader.fail(root, f"the document must be a <scene> holding a <{tag}> element")
+    reader.read_defaults([d for d in root.children if d.tag == "default"], defines)
+    nodes = [c for c in root.children if c.tag == tag]
+    if len(nodes) != 1:
+        reader.fail(root, f"expected exactly one <{tag}> element, found {len(nodes)}")
+    return reader, root, nodes[0]

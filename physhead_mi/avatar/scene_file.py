@@ -29,13 +29,12 @@ the avatar's FLAME head and the FLAME sequence's skull motion.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..flame.sequence import ProceduralMotion
 from ..mitsuba_scene import SceneError
-from ..xmlsyntax import Node, Reader, meta, parse_xml
+from ..xmlsyntax import Node, Reader, meta, read_scene_file, scene_element
 
 _p = meta
 CAMERA_TYPES = ("orbit", "lookat", "capture")
@@ -94,15 +93,8 @@ def _typed(reader: Reader, node: Node, choices) -> str:
 
 
 def parse_animation_string(text: str, path: str = "<string>", **defines) -> AnimationScene:
-    reader = Reader(path, AnimationSceneError, name_pattern=r"[A-Za-z_]\w*")
-    root = parse_xml(text, path, AnimationSceneError)
-    if root.tag != "scene":
-        reader.fail(root, "the document must be a <scene>")
-    reader.read_defaults([c for c in root.children if c.tag == "default"], defines)
-    anims = [c for c in root.children if c.tag == "animation"]
-    if len(anims) != 1:
-        reader.fail(root, f"expected exactly one <animation> element, found {len(anims)}")
-    node = anims[0]
+    reader, root, node = scene_element(text, path, AnimationSceneError, "animation", defines,
+                                       name_pattern=r"[A-Za-z_]\w*")
     kw = reader.fill(node, AnimationScene, _VALUES, skip=("motion", "camera", "default"))
     scene = AnimationScene(path=path, **kw)
     base = Path(path).parent
@@ -150,8 +142,4 @@ def _resolve(base: Path, p: str, cwd: bool = False) -> Path:
 
 
 def load_animation_scene(path, **defines) -> AnimationScene:
-    path = str(path)
-    if not os.path.isfile(path):
-        raise AnimationSceneError(f"animation scene file not found: {path}")
-    with open(path, encoding="utf-8") as fh:
-        return parse_animation_string(fh.read(), path, **defines)
+    return parse_animation_string(read_scene_file(path, AnimationSceneError), str(path), **defines)

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 from ..errors import PhysheadError
 from ..scene import SceneError
-from ..xmlsyntax import Node, Reader, meta, parse_xml
+from ..xmlsyntax import Node, Reader, meta, read_scene_file, scene_element
 
 REMOVERS = ("texture", "oracle", "command")
 
@@ -130,16 +130,9 @@ def _command(reader: Reader, node: Node) -> CommandConfig:
 
 def parse_bald_string(text: str, path: str = "<string>", **defines) -> BaldConfig:
     """A :class:`BaldConfig` from scene text (``defines`` override ``<default>`` values)."""
-    root = parse_xml(text, path, BaldSceneError)
-    reader = Reader(path, BaldSceneError)
-    if root.tag != "scene":
-        reader.fail(root, "the document must be a <scene> holding a <bald> element")
-    reader.read_defaults([d for d in root.children if d.tag == "default"], defines)
-    nodes = [c for c in root.children if c.tag == "bald"]
-    if len(nodes) != 1:
-        reader.fail(root, f"expected exactly one <bald> element, found {len(nodes)}")
+    reader, _, node = scene_element(text, path, BaldSceneError, "bald", defines)
     kw: dict = {}
-    for child in nodes[0].children:
+    for child in node.children:
         if child.tag in reader.value_tags():
             name = child.attrs.get("name")
             if name not in _TOP:
@@ -171,8 +164,4 @@ def parse_bald_string(text: str, path: str = "<string>", **defines) -> BaldConfi
 
 def load_bald_scene(path, **defines) -> BaldConfig:
     """Read a bald scene file; raises :class:`BaldSceneError` naming file, line, element."""
-    path = str(path)
-    if not os.path.isfile(path):
-        raise BaldSceneError(f"scene file not found: {path}")
-    with open(path) as fh:
-        return parse_bald_string(fh.read(), path, **defines)
+    return parse_bald_string(read_scene_file(path, BaldSceneError), str(path), **defines)

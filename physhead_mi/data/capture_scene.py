@@ -30,7 +30,7 @@ import os
 from dataclasses import dataclass
 
 from ..mitsuba_scene import SceneError
-from ..xmlsyntax import Node, Reader, parse_xml
+from ..xmlsyntax import Node, Reader, read_scene_file, scene_element
 from .cameras import RigConfig
 from .lighting import EnvLightConfig
 from .synthetic import (CaptureConfig, HairSpec, HeadSpec, MotionConfig, RenderConfig,
@@ -64,15 +64,8 @@ def _top_level(reader: Reader, node: Node, cfg: dict) -> None:
 
 def parse_capture_string(text: str, path: str = "<string>", **defines) -> CaptureConfig:
     """A :class:`CaptureConfig` from scene text (``defines`` override ``<default>`` values)."""
-    root = parse_xml(text, path, CaptureSceneError)
-    reader = Reader(path, CaptureSceneError, rgb=True)  # <rgb> for colours; vectors of any length
-    if root.tag != "scene":
-        reader.fail(root, "the document must be a <scene> holding a <capture> element")
-    reader.read_defaults([d for d in root.children if d.tag == "default"], defines)
-    caps = [c for c in root.children if c.tag == "capture"]
-    if len(caps) != 1:
-        reader.fail(root, f"expected exactly one <capture> element, found {len(caps)}")
-    cap = caps[0]
+    # <rgb> for colours; vectors of any length
+    reader, root, cap = scene_element(text, path, CaptureSceneError, "capture", defines, rgb=True)
     if cap.attrs.get("type", "synthetic") != "synthetic":
         reader.fail(cap, f"unknown capture type {cap.attrs.get('type')!r}; allowed: 'synthetic'")
     kw: dict = {"area_lights": []}
@@ -99,8 +92,4 @@ def parse_capture_string(text: str, path: str = "<string>", **defines) -> Captur
 
 def load_capture_scene(path, **defines) -> CaptureConfig:
     """Read a capture scene file; raises :class:`CaptureSceneError` naming file, line, element."""
-    path = str(path)
-    if not os.path.isfile(path):
-        raise CaptureSceneError(f"scene file not found: {path}")
-    with open(path) as fh:
-        return parse_capture_string(fh.read(), path, **defines)
+    return parse_capture_string(read_scene_file(path, CaptureSceneError), str(path), **defines)

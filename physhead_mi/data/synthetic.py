@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..flame.sequence import interpolated_motion
 from .cameras import RigConfig, camera_to_sensor, ring_rig, sphere_cap_rig
 from .dataset import FrameRecord, write_capture_index, write_flame_npz
 from .lighting import EnvLightConfig, area_light, envmap_emitter, sky_envmap
@@ -212,23 +213,6 @@ def _groom_strands(cfg: CaptureConfig, head: HeadAsset) -> np.ndarray:
     return np.asarray(generate_groom(head.model, gcfg, cfg.seed, sdf=groom_sdf(head.model)), np.float64)
 
 
-def _interpolated_motion(transforms: list, dt: float):
-    """``time -> (R, t)`` through the per-timestep skull transforms (slerp, linear)."""
-    from scipy.spatial.transform import Rotation, Slerp
-
-    if len(transforms) == 1:
-        return lambda time: transforms[0]
-    times = np.arange(len(transforms)) * dt
-    slerp = Slerp(times, Rotation.from_matrix(np.stack([R for R, _ in transforms])))
-    ts = np.stack([t for _, t in transforms])
-
-    def motion(time: float):
-        u = float(np.clip(time, times[0], times[-1]))
-        t = np.array([np.interp(u, times, ts[:, k]) for k in range(3)])
-        return slerp([u]).as_matrix()[0], t
-    return motion
-
-
 def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: list, info: dict):
     """``(rest strands [m, n, 3] head frame, strands per timestep)``; ``(None, [None]*T)`` bald.
     ``info["simulation"]`` receives the simulation scene's settings when the simulator runs.
@@ -250,7 +234,7 @@ def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: 
         dense = _file_strands(cfg.hair) if cfg.hair.filename else None
         sim = Simulation(scene, backend=cfg.motion.sim_backend, dense=dense)
         sim.dt = 1.0 / cfg.motion.fps       # one simulator frame per capture timestep
-        sim.motion = _interpolated_motion(transforms, sim.dt)
+        sim.motion = interpolated_motion(transforms, sim.dt)
         rest = sim.rest()
         out = [rest @ transforms[0][0].T + transforms[0][1]]
         for dense_t, _ in sim.run(len(params) - 1):

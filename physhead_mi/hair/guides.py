@@ -9,17 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import check_finite
+
 __all__ = ["farthest_point_sampling", "select_guides"]
-
-
-def _finite(name: str, a) -> np.ndarray:
-    """``a`` as float64, or a ValueError naming the first NaN/inf entry."""
-    a = np.asarray(a, dtype=np.float64)
-    bad = ~np.isfinite(a)
-    if bad.any():
-        idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ValueError(f"{name}: non-finite value {a[idx]} at index {idx}; NaN/inf input is rejected")
-    return a
 
 
 def farthest_point_sampling(points: np.ndarray, count: int, start: int | None = None) -> np.ndarray:
@@ -27,7 +19,7 @@ def farthest_point_sampling(points: np.ndarray, count: int, start: int | None = 
 
     Deterministic: starts at ``start`` (default: the point nearest the centroid).
     """
-    points = _finite("points", points)
+    points = check_finite("points", points)
     M = len(points)
     if not 1 <= count <= M:
         raise ValueError(f"farthest_point_sampling: count must be in [1, {M}], got {count}")

@@ -10,7 +10,7 @@ Every command that writes a folder (``capture``, ``simulate``, ``bald``, ``fit``
 - A non-empty ``out`` is refused (:class:`OutputError`) unless ``overwrite`` (the old folder is
   replaced, only once the new one is complete) or ``resume`` (an interrupted run's
   ``<out>.partial`` — or a finished ``<out>`` — is continued).
-- On success the manifest ``.physhead_output.json`` (command, time, extra keys, every file with its
+- On success the manifest ``.physhead_output.json`` (command, extra keys, every file with its
   size) is written **last**, then the staging folder is renamed onto ``out``.
 - On an exception or Ctrl-C nothing is renamed: ``out`` keeps what it held before, and the staging
   folder stays as ``<out>.partial`` for ``resume``. It never looks complete: it has no manifest.
@@ -28,7 +28,6 @@ import json
 import os
 import shutil
 import tempfile
-import time
 from pathlib import Path
 
 from ..errors import PhysheadError
@@ -111,8 +110,8 @@ def _listing(folder: Path) -> dict[str, int]:
 
 
 def _write_manifest(folder: Path, command: str, extra: dict) -> None:
-    data = {"command": command, "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            **extra, "files": _listing(folder)}
+    # no time stamp: the same run gives the same bytes (captures and simulations repeat exactly)
+    data = {"command": command, **extra, "files": _listing(folder)}
     write_json_atomic(folder / MANIFEST, data)
 
 

@@ -37,7 +37,7 @@ from typing import Any
 
 from ..errors import PhysheadError
 from ..scene import SceneError
-from ..xmlsyntax import Node, Reader, meta, parse_xml
+from ..xmlsyntax import Node, Reader, meta, read_scene_file, scene_element
 from .groups import Schedule
 
 REQUIRED_DEFAULTS = ("iterations", "res", "spp", "seed")
@@ -139,21 +139,13 @@ def parse_fit_string(text: str, path: str = "<string>", **defines) -> FitConfig:
     """A :class:`FitConfig` from scene text (``defines`` override ``<default>`` values)."""
     from .registry import stage_class
 
-    root = parse_xml(text, path, FitSceneError)
-    reader = Reader(path, FitSceneError)
-    if root.tag != "scene":
-        reader.fail(root, "the document must be a <scene> holding a <fit> element")
+    reader, root, node = scene_element(text, path, FitSceneError, "fit", defines)
     declared = {d.attrs.get("name") for d in root.children if d.tag == "default"}
     missing = [k for k in REQUIRED_DEFAULTS if k not in declared]
     if missing:
         reader.fail(root, f"a fitting scene declares <default>s for {', '.join(REQUIRED_DEFAULTS)} "
                           f"(so that -D iterations=50 -D res=64 makes a quick run); missing: "
                           f"{', '.join(missing)}")
-    reader.read_defaults([d for d in root.children if d.tag == "default"], defines)
-    fits = [c for c in root.children if c.tag == "fit"]
-    if len(fits) != 1:
-        reader.fail(root, f"expected exactly one <fit> element, found {len(fits)}")
-    node = fits[0]
     try:
         stage = stage_class(node.attrs.get("type", ""))
     except KeyError as e:
@@ -183,8 +175,4 @@ _PARSER_FILLED = ("stage", "loss", "groups", "model", "scene_file", "defines")
 
 def load_fit_scene(path, **defines) -> FitConfig:
     """Read a fitting scene file; raises :class:`FitSceneError` naming file, line, element."""
-    path = str(path)
-    if not os.path.isfile(path):
-        raise FitSceneError(f"scene file not found: {path}")
-    with open(path) as fh:
-        return parse_fit_string(fh.read(), path, **defines)
+    return parse_fit_string(read_scene_file(path, FitSceneError), str(path), **defines)

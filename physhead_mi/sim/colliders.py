@@ -4,11 +4,11 @@ Everything here is NumPy (float64) and static: colliders are built once per scen
 evaluates the same signed distances in Dr.Jit (``solver.py``); :func:`signed_distance` here is
 the reference it is tested against and what ``stats`` use.
 
-The grid SDF of a triangle mesh: the unsigned distance at every grid node is the exact distance
-to the nearest of the ``candidates`` triangles whose centroids are closest (``scipy.cKDTree``;
-closest points by ``trimesh.triangles.closest_point``); the sign comes from the interpolated
-vertex normal at the closest point (inside = behind the surface), which also works for meshes
-with holes such as FLAME's neck and eyes. Near the surface — all a collider needs — this is the
+The grid SDF of a triangle mesh (:func:`physhead_mi.mesh_proximity.signed_distance`): the
+unsigned distance at every grid node is the exact distance to the nearest of the ``candidates``
+triangles whose centroids are closest; the sign comes from the interpolated vertex normal at the
+closest point (inside = behind the surface), which also works for meshes with holes such as
+FLAME's neck and eyes. Near the surface — all a collider needs — this is the
 exact distance; far from it the candidate search may overestimate it.
 """
 
@@ -17,6 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from ..mesh_proximity import signed_distance as mesh_signed_distance
 
 __all__ = ["SDFGrid", "Colliders", "bake_sdf", "fit_spheres", "signed_distance", "build_colliders"]
 
@@ -98,9 +100,6 @@ def close_holes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np
 def bake_sdf(vertices: np.ndarray, faces: np.ndarray, resolution: int = 64, margin: float = 0.03,
              candidates: int = 12) -> SDFGrid:
     """Signed distance grid of the mesh ``vertices [V, 3]``, ``faces [F, 3]`` (head frame, metres)."""
-    import trimesh
-    from scipy.spatial import cKDTree
-
     vertices = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
     if not np.isfinite(vertices).all():
@@ -112,24 +111,7 @@ def bake_sdf(vertices: np.ndarray, faces: np.ndarray, resolution: int = 64, marg
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
     vertices, faces = close_holes(vertices, faces)
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    tris = mesh.triangles
-    k = min(candidates, len(faces))
-    _, cand = cKDTree(tris.mean(axis=1)).query(grid, k=k)
-    cand = cand.reshape(len(grid), k)
-    best = np.full(len(grid), np.inf)
-    best_pt = np.zeros((len(grid), 3))
-    best_tri = np.zeros(len(grid), np.int64)
-    for c in range(k):  # k vectorised passes over all grid nodes
-        q = trimesh.triangles.closest_point(tris[cand[:, c]], grid)
-        d = np.linalg.norm(q - grid, axis=1)
-        better = d < best
-        best[better], best_pt[better], best_tri[better] = d[better], q[better], cand[better, c]
-    bary = trimesh.triangles.points_to_barycentric(tris[best_tri], best_pt)
-    vn = mesh.vertex_normals[faces[best_tri]]                     # [P, 3, 3]
-    normal = np.einsum("pk,pkc->pc", bary, vn)
-    side = np.einsum("pc,pc->p", grid - best_pt, normal)
-    values = np.where(side < 0, -best, best).reshape(*shape)
+    values = mesh_signed_distance(vertices, faces, grid, candidates).reshape(*shape)
     return SDFGrid(origin=lo, spacing=spacing, values=values)
 
 

@@ -13,21 +13,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import check_finite
+from ..gaussians.quaternion import rodrigues
 
 __all__ = ["Model", "State", "Control", "build_model", "check_finite", "spatial_order", "HAIR_LINEAR_DENSITY"]
 
 #: kg/m of a 70 µm hair (π·35e-6² m² · 1300 kg/m³)
 HAIR_LINEAR_DENSITY = 5.0e-6
-
-
-def check_finite(name: str, a) -> np.ndarray:
-    """``a`` as float64, or a ValueError naming the first NaN/inf entry."""
-    a = np.asarray(a, dtype=np.float64)
-    bad = ~np.isfinite(a)
-    if bad.any():
-        idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ValueError(f"{name}: non-finite value {a[idx]} at index {idx}; NaN/inf input is rejected")
-    return a
 
 
 @dataclass
@@ -216,22 +208,6 @@ def _axis_angle(R: np.ndarray) -> np.ndarray:
     return skew * scale
 
 
-def _rotvec_matrix(aa: np.ndarray) -> np.ndarray:
-    """Rotation vectors ``[K, 3]`` (radians) → matrices ``[K, 3, 3]`` (Rodrigues:
-    I + a·K + b·K², a = sin θ/θ, b = (1 − cos θ)/θ², their Taylor series below θ = 1e-4)."""
-    aa = np.asarray(aa, dtype=np.float64).reshape(-1, 3)
-    th2 = np.sum(aa * aa, axis=1)
-    th = np.sqrt(th2)
-    small = th < 1e-4
-    safe = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    x, y, z = aa.T
-    zero = np.zeros_like(x)
-    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=1).reshape(-1, 3, 3)
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
-
-
 def slerp_rotations(R0: np.ndarray, R1: np.ndarray, u: np.ndarray) -> np.ndarray:
     """``[K, 3, 3]``: R0 · exp(u · log(R0ᵀ R1)) for fractions ``u [K]`` (the slerp); fast path
     without SciPy when the frame's rotation is the identity (a still head)."""
@@ -239,7 +215,7 @@ def slerp_rotations(R0: np.ndarray, R1: np.ndarray, u: np.ndarray) -> np.ndarray
     if np.array_equal(rel, np.eye(3)):  # exact test (allclose with zero tolerances, 10× cheaper)
         return np.broadcast_to(R0, (len(u), 3, 3)).copy()
     w = _axis_angle(rel)
-    return R0[None] @ _rotvec_matrix(np.outer(u, w))
+    return R0[None] @ rodrigues(np.outer(u, w))
 
 
 @dataclass
