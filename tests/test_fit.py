@@ -202,3 +202,16 @@ def test06_eval_ssim_matches_the_loss(rng):
     assert abs(ssim(a, b, mask=w) - float(np.asarray(losses.ssim(T64(a), T64(b), T64(w)))[0])) < 1e-12
     with pytest.raises(ValueError, match="empty"):
         ssim(a, b, mask=np.zeros((24, 20)))
+
+
+def test07_second_ctrl_c_stops_at_once(known, tmp_path):
+    def twice(step, terms):
+        if step == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt):
+        fit_scene(SCENE, tmp_path / "run", defines=defines(known, iterations=8, spp=1, res=16),
+                  progress=False, on_step=twice)
+    assert checkpoint.latest(tmp_path / "run.partial") is None  # no checkpoint was written
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored

@@ -235,12 +235,19 @@ def plot_loss_curve(records: list[dict], path: Path, title: str) -> None:
 
 @contextlib.contextmanager
 def _sigint_flag():
-    """A flag set by SIGINT (Ctrl-C) while the block runs (main thread only)."""
+    """A flag set by SIGINT (Ctrl-C) while the block runs (main thread only); a second Ctrl-C
+    before the step ends raises ``KeyboardInterrupt`` at once (no checkpoint)."""
     flag = threading.Event()
     if threading.current_thread() is not threading.main_thread():
         yield flag
         return
-    previous = signal.signal(signal.SIGINT, lambda *_: flag.set())
+
+    def handler(*_):
+        if flag.is_set():
+            raise KeyboardInterrupt
+        flag.set()
+
+    previous = signal.signal(signal.SIGINT, handler)
     try:
         yield flag
     finally:
