@@ -386,3 +386,47 @@ def test15_moved_gaussians_keep_their_lists_within_the_margin(rng):
     lists = cache.last
     for t in range(lists.nx * lists.ny):
         assert (np.diff(lists.key[lists.start[t]:lists.start[t + 1]]) >= 0).all()
+
+
+def test16_served_gaussians_lie_inside_their_bounds_and_peak_after_their_keys(rng):
+    """The check that keeps lists after a move: for every Gaussian it passes, sampled points of
+    the moved (shifted, rescaled, turned) ellipsoid lie inside the one it was binned for, and
+    the peaks of rays from the centre that it accepts lie beyond its list key; the perturbations
+    are sized so that both verdicts occur."""
+    from physhead_mi.gaussians import splat
+    from physhead_mi.gaussians.quaternion import quat_multiply_numpy
+    from physhead_mi.gaussians.render import gaussian_layer
+
+    n, m = 400, 0.05
+    cam = tiles.pinhole_camera(sensor_of())
+    q0 = random_quats(rng, n)
+    s0 = np.exp(rng.uniform(np.log(1e-3), np.log(0.02), (n, 3)))
+    mu0 = np.stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.3, 0.3, n), rng.uniform(0.5, 2, n)], 1)
+    g0 = gset(mu0, s0, q0)
+    pack0 = splat.build_pack([gaussian_layer(g0)])
+    _, bound = tiles.TileListCache._build(cam, (2, 2), pack0, m)
+    size = s0.max(1, keepdims=True) * 3
+    turn = np.concatenate([np.ones((n, 1)), rng.normal(0, 1, (n, 3)) * rng.uniform(0, 0.02, (n, 1))], 1)
+    g1 = gset(mu0 + rng.normal(0, 1, (n, 3)) * size * rng.uniform(0, 0.02, (n, 1)),
+              s0 * np.exp(rng.normal(0, 0.01, (n, 3))),
+              quat_multiply_numpy(q0, turn / np.linalg.norm(turn, axis=1, keepdims=True)))
+    ok = np.array(tiles._still_served(bound, splat.build_pack([gaussian_layer(g1)]), cam.centre))
+    assert 0.2 < ok.mean() < 0.95
+    # containment, sampled: bounds of the build (float64, as binned)
+    mu, rot, h = tiles.pack_ellipsoids(pack0)
+    (rot_b, big), keys = tiles.TileListCache._bounds(cam, mu, rot, h, m)
+    mu1, rot1, h1 = tiles.pack_ellipsoids(splat.build_pack([gaussian_layer(g1)]))
+    pts = surface_points(rng, mu1, rot1, h1, 2000)                           # [N, M, 3]
+    local = np.einsum("nji,nmj->nmi", rot_b, pts - mu[:, None]) / big[:, None]
+    assert (np.linalg.norm(local, axis=2)[ok] <= 1 + 1e-6).all()
+    assert (np.linalg.norm(local, axis=2)[~ok].max(1) > 1).any()  # some failures are real
+    # keys: peaks of accepting rays from the centre (as in test14)
+    c = np.asarray(cam.centre)
+    d = pts - c
+    d /= np.linalg.norm(d, axis=2, keepdims=True)
+    w = np.einsum("nji,nmj->nmi", rot1, d) / h1[:, None]
+    cw = np.einsum("nji,nj->ni", rot1, c - mu1) / h1
+    t = -np.einsum("nmi,ni->nm", w, cw) / np.einsum("nmi,nmi->nm", w, w)
+    inside = np.linalg.norm(cw[:, None] + t[..., None] * w, axis=2) <= 1
+    key32 = np.array(bound.key)
+    assert (t[ok][inside[ok]] >= np.repeat(key32[ok, None], 2000, 1)[inside[ok]] - 1e-7).all()

@@ -417,21 +417,24 @@ class _Bound:
     mu: object       # mi.Point3f [N]
     w: object        # mi.Matrix3f [N]: diag(1/H) R₀ᵀ
     key: object      # mi.Float [N]
+    d: object        # mi.Vector3f [N]: h₀/H, the Gaussian as built in B's unit frame
 
 
-def _update_bound(bound, idx, mu, rot, h, keys) -> _Bound:
-    """A :class:`_Bound` for ellipsoids ``(mu, rot, h)`` keyed ``keys`` (NumPy, float64), or
-    ``bound`` with the rows ``idx`` replaced by them."""
+def _update_bound(bound, idx, mu, rot, h, keys, d) -> _Bound:
+    """A :class:`_Bound` for ellipsoids ``(mu, rot, h)`` keyed ``keys``, holding Gaussians of
+    half-axes ``d·h`` (NumPy, float64), or ``bound`` with the rows ``idx`` replaced by them."""
     import drjit as dr
     import mitsuba as mi
 
     w = np.transpose(rot, (0, 2, 1)) / h[:, :, None]             # diag(1/H) Rᵀ
-    cols = [mu[:, k] for k in range(3)] + [w[:, i, j] for i in range(3) for j in range(3)] + [keys]
+    cols = [mu[:, k] for k in range(3)] + [w[:, i, j] for i in range(3) for j in range(3)] + \
+        [keys] + [d[:, k] for k in range(3)]
     if bound is None:
         arr = [mi.Float(c.astype(np.float32)) for c in cols]
     else:
         old = [*[bound.mu[k] for k in range(3)], *[bound.w[i][j] for i in range(3)
-                                                   for j in range(3)], bound.key]
+                                                   for j in range(3)], bound.key,
+               *[bound.d[k] for k in range(3)]]
         arr = []
         for o, c in zip(old, cols):
             a = mi.Float(o)  # a copy: the lists of other cameras keep theirs
@@ -439,27 +442,35 @@ def _update_bound(bound, idx, mu, rot, h, keys) -> _Bound:
             arr.append(a)
         dr.eval(arr)
     return _Bound(mi.Point3f(*arr[:3]), mi.Matrix3f(*[[arr[3 + 3 * i + j] for j in range(3)]
-                                                      for i in range(3)]), arr[12])
+                                                      for i in range(3)]), arr[12],
+                  mi.Vector3f(*arr[13:16]))
 
 
 def _still_served(bound: _Bound, pack, centre):
     """``mi.Bool [N]``: true where the Gaussian of ``pack`` lies inside its bounding ellipsoid and its peak
     lower bound (:func:`peak_keys`, in float32, rounded down) is at least its list key: the
     lists then composite it exactly as fresh ones would. Containment test: the Gaussian maps
-    to ``c + A·(unit ball)`` in B's unit frame (``c = W (μ − μ₀)``, ``A = W R diag(h)``), inside
-    the unit ball when ``|c| + σ_max(A) ≤ 1``, with ``σ_max ≤ sqrt(‖A‖₁ ‖A‖∞)`` (exact for a
-    diagonal A: an unchanged Gaussian passes)."""
+    to ``c + A·(unit ball)`` in B's unit frame (``c = W (μ − μ₀)``, ``A = W R diag(h)``); as
+    built, ``A = D = diag(d)``. For ``|u| ≤ 1``, ``|c + Du|² ≤ Σ c_i²/(1 − d_i) + max d``
+    (convexity of x², weights ``1 − d_i`` and ``d_i``: a thin axis leaves room for its own
+    moves, not only that of the long ones), and ``|(A − D) u| ≤ sqrt(‖A − D‖₁ ‖A − D‖∞)``:
+    inside when their sum is ≤ 1."""
     import drjit as dr
     import mitsuba as mi
 
     mu, rot, h = _current_bounds(pack)
     a = bound.w @ rot
-    a = mi.Matrix3f(*[[a[i][j] * h[j] for j in range(3)] for i in range(3)])
-    row = [dr.abs(a[i][0]) + dr.abs(a[i][1]) + dr.abs(a[i][2]) for i in range(3)]
-    col = [dr.abs(a[0][j]) + dr.abs(a[1][j]) + dr.abs(a[2][j]) for j in range(3)]
+    dev = mi.Matrix3f(*[[a[i][j] * h[j] - (bound.d[i] if i == j else 0.0) for j in range(3)]
+                        for i in range(3)])
+    row = [dr.abs(dev[i][0]) + dr.abs(dev[i][1]) + dr.abs(dev[i][2]) for i in range(3)]
+    col = [dr.abs(dev[0][j]) + dr.abs(dev[1][j]) + dr.abs(dev[2][j]) for j in range(3)]
     sigma = dr.sqrt(dr.maximum(dr.maximum(row[0], row[1]), row[2]) *
                     dr.maximum(dr.maximum(col[0], col[1]), col[2]))
-    inside = dr.norm(bound.w @ (mu - bound.mu)) + sigma <= 1.0 - 1e-5
+    c = bound.w @ (mu - bound.mu)
+    room = dr.maximum(1.0 - bound.d, 1e-30)
+    d_max = dr.maximum(dr.maximum(bound.d.x, bound.d.y), bound.d.z)
+    spread = c.x * c.x / room.x + c.y * c.y / room.y + c.z * c.z / room.z + d_max
+    inside = dr.sqrt(spread) + sigma <= 1.0 - 1e-5
     rel = mu - mi.Point3f(*centre)
     dist = dr.norm(rel)
     ru = rot.T @ (rel / dist)
@@ -581,12 +592,13 @@ class TileListCache:
         mu, rot, h = pack_ellipsoids(pack)
         cam = old_hits.camera
         big, keys = self._bounds(cam, mu[idx], rot[idx], h[idx], margin)
+        d = h[idx] / big[1]
         sil, sub_key = _per_gaussian(cam, mu[idx], big[0], big[1], keys)
         sub = _bin(cam, sil, sub_key, lists.tile_w, lists.tile_h, 1 << 62)
         merged = _merge(lists, out, sub, idx)
         records, blocks = splat.eval_records(pack)
         hits = upload(cam, merged, records, blocks)
-        bound = _update_bound(bound, idx, mu[idx], big[0], big[1], keys)
+        bound = _update_bound(bound, idx, mu[idx], big[0], big[1], keys, d)
         self._entries[key] = [ids, hits, merged, bound, margin]
         self.rebinned += int(idx.size)
         self.last = merged
@@ -607,6 +619,6 @@ class TileListCache:
         import mitsuba as mi
 
         mu, rot, h = pack_ellipsoids(pack)
-        (rot, h), keys = TileListCache._bounds(cam, mu, rot, h, margin)
-        lists = build_tile_lists(cam, mu, rot, h, tile, keys=keys)
-        return lists, _update_bound(None, None, mu, rot, h, keys)
+        (rot, big), keys = TileListCache._bounds(cam, mu, rot, h, margin)
+        lists = build_tile_lists(cam, mu, rot, big, tile, keys=keys)
+        return lists, _update_bound(None, None, mu, rot, big, keys, h / big)
