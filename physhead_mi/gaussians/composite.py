@@ -75,12 +75,6 @@ class LoopState:
     flush: mi.Bool = None       # BVH: this pass found its last candidate, the buffer empties
     active: mi.Bool = None
 
-    DRJIT_STRUCT = {"t_off": mi.Float, "cur": mi.UInt32, "end": mi.UInt32, "prev_g": mi.UInt32,
-                    "T": mi.Float, "acc": list, "slot_t": list, "slot_g": list, "slot_a": list,
-                    "slot_i": list, "t_last": mi.Float, "g_last": mi.UInt32,
-                    "t_drop": mi.Float, "g_drop": mi.UInt32, "i_min": mi.UInt32,
-                    "n_iter": mi.UInt32, "n_overflow": mi.UInt32, "n_hits": mi.UInt32,
-                    "n_comp": mi.UInt32, "flush": mi.Bool, "active": mi.Bool}
 
 
 @dataclass

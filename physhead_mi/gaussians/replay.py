@@ -156,7 +156,6 @@ class ReplayState:
     dacc: list = None           # forward-mode tangents
     active: mi.Bool = None
 
-    DRJIT_STRUCT = {"k": mi.UInt32, "T": mi.Float, "acc": list, "dacc": list, "active": mi.Bool}
 
 
 def _reduce_mode():
