@@ -75,11 +75,6 @@ class LoopState:
     flush: mi.Bool = None       # BVH: this pass found its last candidate, the buffer empties
     active: mi.Bool = None
 
-    # the fields' values are Dr.Jit arrays; the types are not needed to traverse them, and naming
-    # mi.Float here would need a variant at import time (tests/test_import_rules.py)
-    DRJIT_STRUCT = dict.fromkeys(("t_off", "cur", "end", "prev_g", "T", "acc", "slot_t", "slot_g",
-                                  "slot_a", "slot_i", "t_last", "g_last", "t_drop", "g_drop", "i_min",
-                                  "n_iter", "n_overflow", "n_hits", "n_comp", "flush", "active"), object)
 
 
 @dataclass
