@@ -3,6 +3,7 @@ CLI, read back with the reader; masks against the images, geometry against the c
 roots against the skull motion, determinism, scene-file errors."""
 
 import hashlib
+import json
 from pathlib import Path
 
 import cv2
@@ -12,6 +13,7 @@ import pytest
 from physhead_mi.cli import main as cli_main
 from physhead_mi.data.dataset import read_capture
 from physhead_mi.data.capture_scene import CaptureSceneError, load_capture_scene, parse_capture_string
+from physhead_mi.io.output import MANIFEST
 
 TINY = """<scene version="3.0.0">
     <default name="frames" value="2"/>
@@ -199,6 +201,10 @@ def test05_same_seed_gives_identical_files(tiny):
                 for p in sorted(root.rglob("*")) if p.is_file()}
 
     a, b = digests(out), digests(again)
+    # the output manifest records when the run finished: the same except for that time
+    ma, mb = (json.loads((r / MANIFEST).read_text()) for r in (out, again))
+    assert {**ma, "finished": None} == {**mb, "finished": None} and MANIFEST in a
+    del a[MANIFEST], b[MANIFEST]
     assert len(a) > 40 and a.keys() == b.keys()
     assert sum(k.endswith(".exr") for k in a) == 13  # 6 views x (image, bald) + the envmap
     assert [k for k in a if a[k] != b[k]] == []

@@ -190,6 +190,12 @@ def _cli(*argv):
     return f
 
 
+def _load_landmarks(d):
+    from physhead_mi.flame.model import load_landmark_embedding
+
+    load_landmark_embedding(d / "lmk.npy", n_faces=10)
+
+
 def _flame_params(d):
     from physhead_mi.flame.params import FlameParams
 
@@ -226,6 +232,7 @@ CASES = {
     "flame_negative_skinning_weights": ("reader", _load_flame("m.npz")),
     "flame_npz_member_header_1e12": ("reader", _load_flame("m.npz")),
     "flame_params_shape_1e30": ("reader", _flame_params),
+    "landmark_npy_header_1e12": ("reader", _load_landmarks),
     # captures
     "capture_path_with_dotdot": ("reader", _read_capture()),
     "capture_absolute_path": ("reader", _read_capture()),
@@ -379,6 +386,8 @@ def make(case: str, d: Path) -> None:
     elif case == "flame_npz_member_header_1e12":
         with zipfile.ZipFile(d / "m.npz", "w") as z:
             z.writestr("v_template.npy", _npy_header((10**12, 3), "<f8") + b"\0" * 96)
+    elif case == "landmark_npy_header_1e12":
+        (d / "lmk.npy").write_bytes(_npy_header((10**12, 3), "<f8") + b"\0" * 96)
     elif case == "capture_path_with_dotdot" or case == "capture_outside_paths_allowed_when_told":
         _transforms(d, [{"file_path": "../../etc/passwd"}])
     elif case == "capture_absolute_path":
@@ -505,6 +514,8 @@ def test13_flame_indices_weights_and_member_sizes(tmp_path, budget):
             r"member 'v_template': header declares shape \(1000000000000, 3\)")
     refused(case("flame_params_shape_1e30", tmp_path, budget), "FlameParamsError",
             r"shape\[0\] = 1e\+30 is outside ±100")
+    refused(case("landmark_npy_header_1e12", tmp_path, budget), "PickleFileError",
+            r"lmk\.npy: header declares shape \(1000000000000, 3\)")
 
 
 def _evil_pickles(marker: Path) -> dict[str, bytes]:

@@ -341,15 +341,25 @@ def load_object_npy(path) -> Any:
     Reads the ``.npy`` header with NumPy, then the object payload with the restricted unpickler
     (``np.load(allow_pickle=True)`` would execute whatever the file names).
     """
-    with open(path, "rb") as fh:
-        version = np.lib.format.read_magic(fh)
-        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                       else np.lib.format.read_array_header_2_0)
-        _, _, dtype = read_header(fh)
-        if dtype != object:
-            fh.seek(0)
-            return np.load(fh, allow_pickle=False)
-        payload = fh.read()
+    from ..io.npz import NpzError, read_npy
+
+    try:
+        size = Path(path).stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise PickleFileError(f"{path}: {size} bytes, above the limit of {MAX_FILE_BYTES}")
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            _, _, dtype = read_header(fh)
+            payload = fh.read() if dtype == object else None
+    except (ValueError, OSError, EOFError) as e:
+        raise PickleFileError(f"{path}: not a readable .npy ({e})") from None
+    if payload is None:   # plain numbers: the size-checked reader
+        try:
+            return read_npy(path)
+        except NpzError as e:
+            raise PickleFileError(str(e)) from None
     arr = load_pickle(payload, source=str(path))
     if isinstance(arr, np.ndarray) and arr.dtype == object and arr.ndim == 0:
         return arr.item()
