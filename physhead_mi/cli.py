@@ -27,8 +27,11 @@ from .llvm import LLVMNotFoundError
 SUBCOMMANDS = {
     "doctor": "physhead_mi.commands.doctor",
     "render": "physhead_mi.commands.render",
-    "simulate": "physhead_mi.sim.command",
+    "simulate": "physhead_mi.commands.simulate",
     "capture": "physhead_mi.commands.capture",
+    "bald": "physhead_mi.commands.bald",
+    "fit": "physhead_mi.commands.fit",
+    "animate": "physhead_mi.commands.animate",
 }
 
 EXIT_REFUSED = 2      # a bad file, scene, option or output folder (one line on stderr)

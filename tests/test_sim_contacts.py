@@ -1,8 +1,8 @@
 """Contact work skipped where it cannot matter, and the strand order that makes skipping pay.
 
 The follow-the-leader pass runs each contact round in a conditional over the lanes that may
-touch a collider (``step._ftl_contacts``): the first round where the particle's SDF cell has a
-corner within the contact thickness (``step.grid_lower_bounds``), a later round where the round
+touch a collider (``contacts._ftl_contacts``): the first round where the particle's SDF cell has a
+corner within the contact thickness (``contacts.grid_lower_bounds``), a later round where the round
 before found a contact, the body plane where the point lies below it. Skipping must not change
 the result: these tests hold the bound against the interpolant it bounds, and a run with the
 conditionals against one that resolves every round on every lane.
@@ -11,13 +11,16 @@ conditionals against one that resolves every round on every lane.
 import numpy as np
 import pytest
 
-from physhead_mi.sim import step as S
+from physhead_mi.sim import contacts as S
+from physhead_mi.sim.backends import NumpyBackend
+from physhead_mi.sim.step import Arrays
 from physhead_mi.sim.colliders import Colliders, bake_sdf, signed_distance
 from physhead_mi.sim.head import head_motion, sphere_head
 from physhead_mi.sim.model import Control, build_model, spatial_order
-from physhead_mi.sim.scene import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig, GravityConfig,
-                                   MotionConfig, SolverConfig, StretchConfig)
-from physhead_mi.sim.solver import SolverStrandXPBD
+from physhead_mi.sim.effects import (BendingConfig, BodyConfig, CollisionConfig, DampingConfig, GravityConfig,
+                                     StretchConfig)
+from physhead_mi.sim.scene_file import MotionConfig
+from physhead_mi.sim.solver import SolverConfig, SolverStrandXPBD
 
 
 @pytest.fixture(scope="module")
@@ -60,15 +63,15 @@ def test02_contact_mask_is_conservative(sphere_sdf):
     col = Colliders(grid=sphere_sdf)
     cfg = frame_config({"stretch": StretchConfig(), "collision": CollisionConfig(thickness=1e-3)},
                        SolverConfig(), 8, col)
-    arr = S.Arrays(rest=[], seg=[], bend=[], arc=[], w=[], grid=S.grid_array(sphere_sdf.values, cfg.grid_packed))
+    arr = Arrays(rest=[], seg=[], bend=[], arc=[], w=[], grid=S.grid_array(sphere_sdf.values, cfg.grid_packed))
     rng = np.random.default_rng(1)
     dirs = rng.normal(size=(30000, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     q = dirs * rng.uniform(0.07, 0.13, size=(30000, 1))  # around the surface (radius 0.09)
-    mask, (base, _) = S._contact_mask(S.NumpyBackend, cfg, arr, q.T)
+    mask, (base, _) = S._contact_mask(NumpyBackend, cfg, arr, q.T)
     d, _ = sphere_sdf.sample(q)
-    assert (d[~mask] >= cfg.thickness).all()
-    assert mask[d < cfg.thickness].all()
+    assert (d[~mask] >= cfg.collision.thickness).all()
+    assert mask[d < cfg.collision.thickness].all()
     assert 0.2 < (~mask).mean() < 0.9  # points far from the surface are left out
 
 
@@ -134,7 +137,7 @@ def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch, mixe
     model = _scene_model(mixed)
     col = Colliders(grid=sphere_sdf)
     seen = {"off": 0, "on": 0}
-    cond = S.NumpyBackend.cond
+    cond = NumpyBackend.cond
 
     def counting(mask, state, body):
         m = np.asarray(mask)
@@ -142,7 +145,7 @@ def test03_skipping_contact_rounds_changes_nothing(sphere_sdf, monkeypatch, mixe
         seen["on"] += int(m.sum())
         return cond(mask, state, body)
 
-    monkeypatch.setattr(S.NumpyBackend, "cond", staticmethod(counting))
+    monkeypatch.setattr(NumpyBackend, "cond", staticmethod(counting))
     x1, v1 = _run(model, col, True, "numpy")
     assert seen["off"] > seen["on"] > 0
     x0, v0 = _run(model, col, False, "numpy")
@@ -186,7 +189,7 @@ def test06_simulation_returns_strands_in_the_groom_order():
     """Every strand simulated (in Morton order inside): a still head and no forces leave each
     strand where the groom put it, in the groom's order."""
     from physhead_mi.sim.run import Simulation
-    from physhead_mi.sim.scene import parse_sim_string
+    from physhead_mi.sim.scene_file import parse_sim_string
 
     sc = parse_sim_string("""<simulation type="xpbd">
         <head type="sphere"><float name="radius" value="0.09"/></head>
@@ -244,7 +247,7 @@ def cavity_case():
     """Strands rooted inside a spherical cavity (radius 2 cm, a concave wall: a plane tangent to
     it lies in the wall away from its point), each pointing 5–25° off the radius into the wall;
     one contact round, one substep: the projections onto sphere ∩ contact plane land in the wall
-    (the case ``step.STEEP_MOVE`` checks). Returns (model, colliders, effects, solver config)."""
+    (the case ``contacts.STEEP_MOVE`` checks). Returns (model, colliders, effects, solver config)."""
     from physhead_mi.sim.colliders import SDFGrid
 
     R, L, m, n = 0.02, 0.01, 32, 4
@@ -286,3 +289,45 @@ def test09_a_long_last_contact_move_is_checked_once_more(monkeypatch):
     assert np.abs(seg / case[0].seg_length - 1).max() < 1e-9
     xj, _ = _one_frame(case, "drjit")
     assert np.abs(xj - x).max() < 1e-5
+
+
+@pytest.mark.parametrize("split", [2, 3])
+def test11_sub_box_lower_bounds_bound_the_trilinear_sdf(sphere_sdf, split):
+    """Per sub-box of a cell (split³ per cell), the bound is ≤ the interpolated SDF at every point
+    of the sub-box and attained at one of its corners; split 1 is the cell's smallest node."""
+    g = sphere_sdf
+    lower = S.grid_lower_bounds(g.values, split)
+    assert lower.size == g.values.size * split ** 3
+    assert np.array_equal(S.grid_lower_bounds(g.values, 1), S.grid_lower_bounds(g.values))
+    shape = np.array(g.values.shape)
+    rng = np.random.default_rng(3)
+    q = g.origin + rng.uniform(-0.02, 1.02, size=(20000, 3)) * (shape - 1) * g.spacing
+    d, _ = g.sample(q)
+    u = np.clip((q - g.origin) / g.spacing, 0.0, shape - 1.000001)
+    i = np.floor(u).astype(int)
+    s = np.floor((u - i) * split).astype(int)
+    box = (((i[:, 0] * shape[1] + i[:, 1]) * shape[2] + i[:, 2]) * split + s[:, 0]) * split ** 2 + s[:, 1] * split + s[:, 2]
+    assert (d >= lower[box] - 1e-12).all()
+    corner_d = [g.sample(g.origin + (i + (s + np.array([a, b, e])) / split) * g.spacing)[0]
+                for a in (0, 1) for b in (0, 1) for e in (0, 1)]
+    inside = (u < shape - 1.000001).all(axis=1) & (u > 0).all(axis=1)
+    assert np.allclose(np.min(corner_d, axis=0)[inside], lower[box][inside], rtol=0, atol=1e-12)
+    coarse = S.grid_lower_bounds(g.values)[box // split ** 3]
+    assert (lower[box] >= coarse - 1e-12).all() and (lower[box] > coarse + 1e-4).mean() > 0.2  # tighter
+
+
+def test12_sub_box_skip_changes_nothing(sphere_sdf, monkeypatch):
+    """The contact skip with sub-box bounds (split 2): the conditional rounds give every round's
+    result (NumPy float64), and Dr.Jit's packet-skipping kernel matches NumPy."""
+    from physhead_mi.sim import solver as solver_module
+
+    monkeypatch.setattr(solver_module, "LOWER_BOUND_SPLIT", 2)
+    model = _scene_model(True)
+    col = Colliders(grid=sphere_sdf)
+    x1, v1 = _run(model, col, True, "numpy")
+    x0, v0 = _run(model, col, False, "numpy")
+    assert np.abs(x1 - x0).max() < 1e-9 and np.abs(v1 - v0).max() < 1e-7
+    xj, _ = _run(model, col, True, "drjit", frames=3)
+    xn, _ = _run(model, col, True, "numpy", frames=3)
+    diff = np.linalg.norm(xj - xn, axis=2)
+    assert np.median(diff) < 1e-6 and diff.max() < 1e-4

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from physhead_mi.sim.scene import (EFFECTS, SimSceneError, load_sim_scene, parse_sim_string,
-                                   strip_simulation)
+from physhead_mi.sim.effects import EFFECTS
+from physhead_mi.sim.scene_file import SimSceneError, load_sim_scene, parse_sim_string, strip_simulation
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -61,7 +61,7 @@ def test02_values_defaults_and_substitution():
 
 @pytest.mark.parametrize("edit, pattern", [
     ('<effect type="gravity"/>', r'small.xml, line 15, <effect type=\'magnet\'>: unknown effect type \'magnet\'; allowed: .*\'gravity\''),
-    ('<effect type="stretch"/>', r"line 16.*unknown parameter 'stiffnes' of <effect type='stretch'>; allowed: compliance, ftl, lra"),
+    ('<effect type="stretch"/>', r"line 16.*unknown parameter 'stiffnes' of <effect type='stretch'>; allowed: compliance, direct, ftl, lra"),
     ('<float name="speed" value="3"/>', r"line 19.*speed=500.0 is out of range \[0.0, 200.0\]"),
     ('<integer name="substeps" value="2"/>', r"line 5.*parameter 'substeps' must be given as <integer>, not <float>"),
     ('<head type="sphere">', r"unknown head type 'cube'; allowed: 'flame', 'sphere'"),
@@ -139,7 +139,7 @@ def test09_flame_parameter_motion_follows_head_transform(tmp_path):
     from scipy.spatial.transform import Rotation
 
     from physhead_mi.sim.head import head_motion, load_head
-    from physhead_mi.sim.scene import HeadConfig, MotionConfig
+    from physhead_mi.sim.scene_file import HeadConfig, MotionConfig
 
     T = 4
     rot = np.zeros((T, 3))

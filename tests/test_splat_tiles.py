@@ -51,14 +51,10 @@ def sensor_rays(sensor, pos):
 
 def trace_sensor(scene, integrator, pos):
     """Primal sample() on the sensor's own rays, as render() runs it (tile lists on)."""
-    integrator._remember(scene, 0)
     ray, o, d = sensor_rays(scene.sensors()[0], pos)
-
-    def run():
+    with integrator.sensor_pass(scene, 0):
         L, _, _, (state, *_) = integrator.sample(dr.ADMode.Primal, scene, None, ray)
-        return np.array(L).T, np.array([np.array(a) for a in state])
-
-    rgb, state = integrator._sensor_rays(run)
+        rgb, state = np.array(L).T, np.array([np.array(a) for a in state])
     return rgb, state, o, d
 
 
@@ -315,3 +311,78 @@ def test13_lists_are_cached_per_camera_until_the_gaussians_change(rng):
     params.update()
     moved = np.array(mi.render(sc, sensor=views[0], integrator=i, spp=1))
     assert i.lists_built == 3 and np.abs(moved - imgs[0]).max() > 1e-3  # rebuilt, and it moved
+
+
+def test14_peak_keys_bound_every_accepted_peak(rng):
+    """peak_keys (the lists' sort keys) lower-bound the distance from the centre of the peak of
+    every ray from it that the Gaussian accepts (peak inside its ellipsoid), are at least the
+    support-plane keys, and are nearly attained by a sphere: D − r²/D (its nearest peak is at
+    sqrt(D² − r²)), not D − r."""
+    cam = tiles.pinhole_camera(sensor_of())
+    c = np.asarray(cam.centre)
+    mu, rot, h = random_ellipsoids(rng, 40)
+    key = tiles.peak_keys(cam, mu, rot, h)
+    assert (key >= tiles.distance_keys(cam, mu, rot, h) - 1e-15).all()
+    pts = surface_points(rng, mu, rot, h, 3000)
+    pts = mu[:, None] + (pts - mu[:, None]) * rng.uniform(0, 1, (1, 3000, 1)) ** (1 / 3)
+    d = pts - c
+    d /= np.linalg.norm(d, axis=2, keepdims=True)                       # rays from c, [N, M, 3]
+    w = np.einsum("nji,nmj->nmi", rot, d) / h[:, None]                   # whitened direction
+    cw = np.einsum("nji,nj->ni", rot, c - mu) / h                        # whitened centre
+    t = -np.einsum("nmi,ni->nm", w, cw) / np.einsum("nmi,nmi->nm", w, w)  # peak along each ray
+    inside = np.linalg.norm(cw[:, None] + t[..., None] * w, axis=2) <= 1 + 1e-12
+    assert inside.mean() > 0.9 and (t[inside] >= key[:, None].repeat(3000, 1)[inside] - 1e-12).all()
+    k = tiles.peak_keys(cam, np.array([[0, 0, 1.0]]), np.eye(3)[None], np.full((1, 3), 0.1))
+    assert np.allclose(k, 1.0 - 0.01, atol=1e-12)
+
+
+def test15_moved_gaussians_keep_their_lists_within_the_margin(rng):
+    """Lists rebuilt after a move are binned ``margin`` wider: a Gaussian moved within it keeps
+    them (no rebuild) and the image is that of fresh lists; moved just past it (sideways, in
+    its bounding ellipsoid's frame: beyond H − h) it alone is re-binned into them; the image is
+    that of fresh lists either way."""
+    from physhead_mi.data.cameras import Camera, look_at
+    from physhead_mi.gaussians.composite import CompositeConfig
+    from physhead_mi.gaussians.core import GaussianSet
+    from physhead_mi.gaussians.render import render_gaussians
+
+    n, m = 30, 0.05
+    r = rng.uniform(0.004, 0.01, n)
+    g0 = gset(np.stack([rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n),
+                        rng.uniform(-0.02, 0.02, n)], 1), np.repeat(r[:, None], 3, 1), None,
+              rng.uniform(0.3, 0.9, n), random_colours(rng, n))
+    cam = Camera(30.0, 30.0, 12.0, 12.0, 24, 24, look_at([0, 0, 0.5], [0, 0, 0]))
+    cfg = CompositeConfig(min_transmittance=0.0)
+    cache = tiles.TileListCache(margin=m)
+
+    def moved(j, dx):
+        g = GaussianSet(**{k: np.array(v) for k, v in vars(g0).items()})
+        g.means[j, 0] += dx
+        return g
+
+    def render(g, c):
+        return np.array(render_gaussians(g, cam, jitter=False, config=cfg, cache=c).image)
+
+    render(g0, cache)
+    render(moved(0, 1e-5), cache)          # a move: the exact first lists give way to wider
+    assert cache.built == 2
+    h = 3 * r[5]
+    H = h * (1 + m) + m * h  # the margin of Gaussian 5 (isotropic: its own max half-axis)
+    for dx, rebuilt in ((0.99 * (H - h), False), (1.01 * (H - h), True)):
+        rebinned = cache.rebinned
+        img = render(moved(5, dx), cache)
+        assert cache.built == 2 and cache.rebinned == rebinned + rebuilt, (dx, cache.rebinned)
+        fresh = render(moved(5, dx), tiles.TileListCache())
+        assert np.abs(img - fresh).max() <= 1e-6 and img.max() > 0.1
+        assert np.abs(fresh - render(g0, tiles.TileListCache())).max() > 1e-3  # it moved
+    # three Gaussians far past their margins, in random directions: re-binned, merged in order
+    g = moved(5, 1.01 * (H - h))  # where it was re-binned
+    far = rng.choice(np.delete(np.arange(n), 5), 3, replace=False)
+    g.means[far] += rng.normal(0, 0.01, (3, 3))
+    rebinned = cache.rebinned
+    img = render(g, cache)
+    assert cache.built == 2 and cache.rebinned == rebinned + 3
+    assert np.abs(img - render(g, tiles.TileListCache())).max() <= 1e-6
+    lists = cache.last
+    for t in range(lists.nx * lists.ny):
+        assert (np.diff(lists.key[lists.start[t]:lists.start[t + 1]]) >= 0).all()
