@@ -16,6 +16,7 @@ the file and the member; readers wrap it in their own domain error.
 
 from __future__ import annotations
 
+import math
 import zipfile
 from pathlib import Path
 
@@ -30,6 +31,23 @@ MAX_HEADER_BYTES = 1 << 16
 
 class NpzError(PhysheadError, ValueError):
     """An ``.npz`` (or one of its members) that cannot be read safely; names file and member."""
+
+
+def _checked_header(fh, where: str, data_bytes: int, limit: int):
+    """``(shape, fortran, dtype, count)`` of the array whose header starts at ``fh``, refused
+    unless its dtype holds no objects and ``count × itemsize`` is exactly the ``data_bytes`` that
+    follow the header (and at most ``limit``): checked before anything is allocated."""
+    shape, fortran, dtype = _read_header(fh, where)
+    if dtype.hasobject:
+        raise NpzError(f"{where} holds Python objects (a ragged list?), which would need pickle: "
+                       "refused for untrusted files")
+    count = math.prod(int(s) for s in shape)
+    nbytes = count * dtype.itemsize
+    have = data_bytes - fh.tell()
+    if nbytes != have or nbytes > limit:
+        raise NpzError(f"{where}: header declares shape {tuple(shape)} of {dtype} ({nbytes} bytes) "
+                       f"but holds {have} bytes of data" + (f" (limit {limit})" if nbytes > limit else ""))
+    return shape, fortran, dtype, count
 
 
 def _read_header(fh, where: str):
@@ -92,17 +110,9 @@ class NpzReader:
                            f"is beyond any real compression ratio (a zip bomb?); refused unread")
         try:
             with self._zip.open(info) as fh:
-                shape, fortran, dtype = _read_header(fh, where)
-                if dtype.hasobject:
-                    raise NpzError(f"{where} holds Python objects, which would need pickle: "
-                                   "refused for untrusted files")
-                n = int(np.prod(shape, dtype=np.float64)) if shape else 1
+                shape, fortran, dtype, n = _checked_header(fh, where, info.file_size,
+                                                           self.max_member_bytes)
                 nbytes = n * dtype.itemsize
-                header = fh.tell()
-                if header + nbytes != info.file_size:      # before allocating anything
-                    raise NpzError(f"{where}: header declares shape {tuple(shape)} of {dtype} "
-                                   f"({nbytes} bytes) but the member holds "
-                                   f"{info.file_size - header} bytes of data")
                 out = np.empty(n, dtype=dtype)
                 view = memoryview(out).cast("B") if nbytes else None
                 got = 0
@@ -131,16 +141,7 @@ def read_npy(path, *, max_bytes: int = MAX_MEMBER_BYTES) -> np.ndarray:
     try:
         size = path.stat().st_size
         with open(path, "rb") as fh:
-            shape, fortran, dtype = _read_header(fh, where)
-            if dtype.hasobject:
-                raise NpzError(f"{where} holds Python objects (a ragged list?), which would need "
-                               "pickle: refused for untrusted files")
-            n = int(np.prod(shape, dtype=np.float64)) if shape else 1
-            nbytes = n * dtype.itemsize
-            if fh.tell() + nbytes != size or nbytes > max_bytes:
-                raise NpzError(f"{where}: header declares shape {tuple(shape)} of {dtype} "
-                               f"({nbytes} bytes), the file holds {size - fh.tell()} bytes of data"
-                               + (f" (limit {max_bytes})" if nbytes > max_bytes else ""))
+            shape, fortran, dtype, n = _checked_header(fh, where, size, max_bytes)
             out = np.fromfile(fh, dtype=dtype, count=n)
     except OSError as e:
         raise NpzError(f"{where}: cannot read ({e.strerror or e})") from None
