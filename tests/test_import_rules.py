@@ -128,12 +128,6 @@ def _hair_imports_sim() -> list[str]:
     return bad
 
 
-_HAIR_SIM = _hair_imports_sim()
-
-
-@pytest.mark.xfail(bool(_HAIR_SIM), strict=False,
-                   reason="hair/groom.py still imports sim (bake_sdf, farthest_point_sampling): "
-                          "fixed on the simulator's branch (issue 13), passes once it is merged")
 def test04_hair_imports_nothing_from_sim():
     assert not _hair_imports_sim(), "physhead_mi/hair must not import physhead_mi.sim:\n" + \
         "\n".join(_hair_imports_sim())
@@ -158,11 +152,6 @@ def test05_no_two_modules_import_each_other():
     assert not cycles, f"modules importing each other: {cycles}"
 
 
-_PKG_CYCLES = _cycles(_package_graph())
-
-
-@pytest.mark.xfail(_PKG_CYCLES == [("physhead_mi.hair", "physhead_mi.sim")], strict=False,
-                   reason="hair <-> sim: fixed on the simulator's branch (issue 13)")
 def test06_no_package_cycle():
     cycles = _cycles(_package_graph())
     assert not cycles, f"subpackages importing each other: {cycles}"
