@@ -15,8 +15,8 @@ setup:
 DEMO ?= out/demo
 demo: setup
 	$(VENV)/bin/physhead-mi doctor
-	$(VENV)/bin/physhead-mi simulate scenes/sim/headshake.xml --frames 24 --out $(DEMO)/headshake
-	$(VENV)/bin/physhead-mi capture scenes/synthetic/default.xml --out $(DEMO)/capture --views 4 --frames 2 --res 128 --spp 16 --static-views 4 --strands 1000
+	$(VENV)/bin/physhead-mi simulate scenes/sim/headshake.xml --frames 24 --out $(DEMO)/headshake --overwrite
+	$(VENV)/bin/physhead-mi capture scenes/synthetic/default.xml --out $(DEMO)/capture --views 4 --frames 2 --res 128 --spp 16 --static-views 4 --strands 1000 --overwrite
 	$(VENV)/bin/physhead-mi render scenes/hair/strands_splat.xml -D strands=$(DEMO)/capture/strands/00001.npz -D res=128 --out $(DEMO)/hair_splat.exr --out $(DEMO)/hair_splat.png
 	@echo "demo: outputs under $(DEMO)/ (capture: $(DEMO)/capture/transforms_train.json, images/, bald/, *_masks/)"
 

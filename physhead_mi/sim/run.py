@@ -157,7 +157,11 @@ class Simulation:
             ms = (time.perf_counter() - t_start) * 1e3
             x, v = state.positions(), state.velocities()
             if not (np.isfinite(x).all() and np.isfinite(v).all()):
-                raise FloatingPointError(f"simulation became non-finite at frame {f} (please report the scene)")
+                bad = np.nonzero(~(np.isfinite(x).all(axis=(1, 2)) & np.isfinite(v).all(axis=(1, 2))))[0]
+                raise FloatingPointError(
+                    f"the simulation became non-finite at frame {f}: {len(bad)} of {len(x)} "
+                    f"simulated strands, the first {bad[:5].tolist()} (a force or stiffness too "
+                    f"large for the time step?)")
             stretch, pen, ke = strand_stats(self.model, x, v, self.colliders, c.rotation_end, c.translation_end)
             yield dense, FrameStats(f, (f + 1) * self.dt, stretch, pen, ke, ms)
 
