@@ -73,17 +73,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def refusal_types() -> tuple[type, ...]:
-    """The exception types reported as one line with exit code 2."""
-    types = [PhysheadError, *USER_ERRORS]
-    # errors of modules that predate the common base class (only when they are loaded at all)
-    for module, name in (("physhead_mi.gaussians.splat", "SplatSceneError"),):
-        cls = getattr(sys.modules.get(module), name, None)
-        if isinstance(cls, type) and not issubclass(cls, PhysheadError):
-            types.append(cls)
-    return tuple(types)
-
-
 class _Terminated(KeyboardInterrupt):
     """SIGTERM, raised where the main thread is (the same clean-up path as Ctrl-C)."""
 
@@ -129,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         stop = _interrupt_in_chain(e)   # Dr.Jit re-raises a Ctrl-C in a render as RuntimeError
         if stop is not None:
             return _report_interrupt(where, stop, args.debug)
-        if not isinstance(e, refusal_types()):
+        if not isinstance(e, (PhysheadError, *USER_ERRORS)):
             raise
         if args.debug:
             traceback.print_exc()

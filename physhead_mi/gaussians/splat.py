@@ -32,13 +32,14 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..errors import PhysheadError
 from .proxy import face_normals_local
 from .sh import eval_sh
 
 ALPHA_MAX = 0.99
 
 
-class SplatSceneError(ValueError):
+class SplatSceneError(PhysheadError, ValueError):
     """A scene the integrator cannot render (no Gaussian shapes, mixed colour spaces, …)."""
 
 
