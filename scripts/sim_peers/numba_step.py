@@ -14,7 +14,8 @@ backend to rounding (``tests/test_sim_peers.py``).
    * - supported
      - not supported (``NotImplementedError``: use the Dr.Jit / NumPy solver)
    * - every effect; SDF grid, sphere and capsule colliders; contacts in the follow-the-leader
-       pass (the default) or without it in the last sweep
+       pass (the default) or without it in the last sweep; the stretch constraints by sweeps (the
+       default) or by the direct tridiagonal solve (``StretchConfig.direct``)
      - ``every_iteration`` contacts, ``linear_rounds``, stretch compliance > 0 together with
        ``ftl`` (never assembled: ``ftl`` needs compliance 0)
 
@@ -43,7 +44,7 @@ from physhead_mi.sim.step import SIN_POLY
 __all__ = ["NumbaFrame"]
 
 # flags (bit mask) of the declared terms
-GRAVITY, DAMPING, DRAG, WIND, STRETCH, BENDING, SHAPE, COLLISION, BODY, FTL, LRA, SPHERE = (1 << k for k in range(12))
+GRAVITY, DAMPING, DRAG, WIND, STRETCH, BENDING, SHAPE, COLLISION, BODY, FTL, LRA, SPHERE, DIRECT = (1 << k for k in range(13))
 
 
 @njit(inline="always")
@@ -216,9 +217,48 @@ def _distance(p, i, j, rest, wi, wj, alpha, lam, k, xpbd, omega):
     p[j, 2] += d2 * s_j
 
 
+@njit(inline="always")
+def _stretch_direct(p, seg, w, alpha, lam, xpbd, nrm, tri):
+    """constraints.project_stretch_direct: the strand's segment constraints as one tridiagonal
+    XPBD system (Thomas); ``nrm [n, 3]``, ``tri [5, n]`` (diagonal, off-diagonal, rhs, c', b') scratch."""
+    n = p.shape[0]
+    for j in range(n - 1):
+        d0, d1, d2 = p[j + 1, 0] - p[j, 0], p[j + 1, 1] - p[j, 1], p[j + 1, 2] - p[j, 2]
+        l2 = d0 * d0 + d1 * d1 + d2 * d2
+        inv = _rsqrt(max(l2, 1e-24))
+        nrm[j, 0], nrm[j, 1], nrm[j, 2] = d0 * inv, d1 * inv, d2 * inv
+        r = seg[j] - l2 * inv - (alpha * lam[j] if xpbd else 0.0)
+        wsum = w[j] + w[j + 1]
+        tri[0, j] = wsum + alpha if wsum > 0 else 1.0
+        tri[2, j] = r if wsum > 0 else 0.0
+    for j in range(n - 2):
+        tri[1, j] = -w[j + 1] * (nrm[j, 0] * nrm[j + 1, 0] + nrm[j, 1] * nrm[j + 1, 1] + nrm[j, 2] * nrm[j + 1, 2])
+    for j in range(n - 1):  # forward elimination
+        mm = tri[0, j] if j == 0 else tri[0, j] - tri[1, j - 1] * tri[3, j - 1]
+        inv_m = 1.0 / mm
+        tri[3, j] = tri[1, j] * inv_m if j < n - 2 else 0.0
+        tri[4, j] = tri[2, j] * inv_m if j == 0 else (tri[2, j] - tri[1, j - 1] * tri[4, j - 1]) * inv_m
+    for j in range(n - 3, -1, -1):  # back substitution (tri[4] becomes Δλ)
+        tri[4, j] -= tri[3, j] * tri[4, j + 1]
+    for j in range(n):
+        if w[j] == 0.0:
+            continue
+        for a in range(3):
+            dp = 0.0
+            if j > 0:
+                dp += nrm[j - 1, a] * tri[4, j - 1]
+            if j < n - 1:
+                dp -= nrm[j, a] * tri[4, j]
+            p[j, a] += w[j] * dp
+    if xpbd:
+        for j in range(n - 1):
+            lam[j] += tri[4, j]
+
+
 @njit(parallel=True, fastmath=False, error_model="numpy", cache=True)
 def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations, flags, sc, gravity,
-           shape_comp, modes, spheres, capsules, grid, gi, gf, body, p_all, ps_all, lam_all, scr_all):
+           shape_comp, modes, spheres, capsules, grid, gi, gf, body, p_all, ps_all, lam_all, scr_all, nrm_all,
+           tri_all):
     """One frame of ``substeps`` substeps for every strand (in place on x, v [m, n, 3])."""
     m, n = x.shape[0], x.shape[1]
     h = dt / substeps
@@ -271,7 +311,9 @@ def _frame(x, v, rest, seg, bend, arc, w, colpin, rows, dt, substeps, iterations
             lam[:] = 0.0
             for it in range(iterations):
                 last = it == iterations - 1
-                if flags & STRETCH:
+                if (flags & STRETCH) and (flags & DIRECT):
+                    _stretch_direct(p, seg[i], w[i], s_comp / (h * h), lam[0], xpbd_s, nrm_all[i], tri_all[i])
+                elif flags & STRETCH:
                     alpha = s_comp / (h * h)
                     for k in range(n - 1):  # step.stretch_order: even segments, then odd
                         j = 2 * k if 2 * k < n - 1 else 2 * (k - n // 2) + 1
@@ -383,8 +425,6 @@ class NumbaFrame:
     def __init__(self, solver, colliders=None):
         cfg, model = solver.config, solver.model
         col = cfg.collision
-        if cfg.stretch.direct:
-            raise NotImplementedError("NumbaFrame: the direct stretch solve is not ported (the sweeps are)")
         if col.every_iteration or col.linear_rounds:
             raise NotImplementedError("NumbaFrame: every_iteration / linear_rounds contacts are not ported")
         names = {"gravity": GRAVITY, "damping": DAMPING, "drag": DRAG, "wind": WIND, "stretch": STRETCH,
@@ -397,6 +437,8 @@ class NumbaFrame:
             flags &= ~COLLISION
         if cfg.follow_the_leader:
             flags |= FTL
+        if "stretch" in cfg.terms and cfg.stretch.direct:
+            flags |= DIRECT
         if "stretch" in cfg.terms and cfg.stretch.lra:
             flags |= LRA
         if cfg.contact_on_sphere:
@@ -438,6 +480,8 @@ class NumbaFrame:
         self._ps = np.zeros((m, n, 3))
         self._lam = np.zeros((m, 5, n))   # stretch, bending, shape x / y / z multipliers
         self._scr = np.zeros((m, 7, 3))
+        self._nrm = np.zeros((m, n, 3))   # direct stretch solve: segment directions, tridiagonal rows
+        self._tri = np.zeros((m, 5, n))
 
     def state(self, positions=None, velocities=None):
         """``(x, v)`` ``[m, n, 3]`` float64 (default: the rest pose, at rest)."""
@@ -451,7 +495,7 @@ class NumbaFrame:
         _frame(x, v, self.rest, self.seg, self.bend, self.arc, self.w, self.colpin, rows, float(dt),
                self.cfg.substeps, self.cfg.iterations, self.flags, self.sc, self.gravity, self.shape_comp,
                self.modes, self.spheres, self.capsules, self.grid, self.gi, self.gf, self.body,
-               self._p, self._ps, self._lam, self._scr)
+               self._p, self._ps, self._lam, self._scr, self._nrm, self._tri)
         return x, v
 
     @staticmethod

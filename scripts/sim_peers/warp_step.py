@@ -22,7 +22,7 @@ try:
 except ImportError as e:  # pragma: no cover - the peer is optional
     raise ImportError("sim_peers.warp_step needs warp (pip install warp-lang)") from e
 
-from .numba_step import (BENDING, BODY, COLLISION, DAMPING, DRAG, FTL, GRAVITY, LRA, SHAPE, SPHERE,
+from .numba_step import (BENDING, BODY, COLLISION, DAMPING, DIRECT, DRAG, FTL, GRAVITY, LRA, SHAPE, SPHERE,
                          STRETCH, WIND, NumbaFrame)
 
 from physhead_mi.sim.step import SIN_POLY  # noqa: E402
@@ -38,6 +38,7 @@ _GRAVITY, _DAMPING, _DRAG, _WIND = wp.constant(GRAVITY), wp.constant(DAMPING), w
 _STRETCH, _BENDING, _SHAPE = wp.constant(STRETCH), wp.constant(BENDING), wp.constant(SHAPE)
 _COLLISION, _BODY, _FTL, _LRA, _SPHERE = (wp.constant(COLLISION), wp.constant(BODY), wp.constant(FTL),
                                           wp.constant(LRA), wp.constant(SPHERE))
+_DIRECT = wp.constant(DIRECT)
 
 
 _S0, _S1, _S2, _S3, _S4 = (wp.constant(float(c)) for c in SIN_POLY)
@@ -199,6 +200,57 @@ def _distance(p: wp.array2d(dtype=wp.vec3), i: int, a: int, b: int, rest: float,
     p[i, b] = p[i, b] + d * (wb * dl * inv)
 
 
+@wp.func
+def _stretch_direct(p: wp.array2d(dtype=wp.vec3), i: int, seg: wp.array2d(dtype=float), w: wp.array2d(dtype=float),
+                    alpha: float, lam: wp.array3d(dtype=float), xpbd: int, tri: wp.array3d(dtype=float),
+                    nrm: wp.array2d(dtype=wp.vec3)):
+    """numba_step._stretch_direct (Thomas on the strand's tridiagonal XPBD system); scratch
+    ``tri [m, 5, n]`` (diagonal, off-diagonal, rhs, c', b' → Δλ), ``nrm [m, n]``."""
+    n = p.shape[1]
+    for j in range(n - 1):
+        d = p[i, j + 1] - p[i, j]
+        l2 = wp.dot(d, d)
+        inv = _rsqrt(wp.max(l2, 1e-24))
+        nrm[i, j] = d * inv
+        r = seg[i, j] - l2 * inv
+        if xpbd != 0:
+            r = r - alpha * lam[i, 0, j]
+        wsum = w[i, j] + w[i, j + 1]
+        if wsum > 0.0:
+            tri[i, 0, j] = wsum + alpha
+            tri[i, 2, j] = r
+        else:
+            tri[i, 0, j] = 1.0
+            tri[i, 2, j] = 0.0
+    for j in range(n - 2):
+        tri[i, 1, j] = -w[i, j + 1] * wp.dot(nrm[i, j], nrm[i, j + 1])
+    for j in range(n - 1):
+        mm = tri[i, 0, j]
+        bb = tri[i, 2, j]
+        if j > 0:
+            mm = mm - tri[i, 1, j - 1] * tri[i, 3, j - 1]
+            bb = bb - tri[i, 1, j - 1] * tri[i, 4, j - 1]
+        inv_m = 1.0 / mm
+        tri[i, 3, j] = 0.0
+        if j < n - 2:
+            tri[i, 3, j] = tri[i, 1, j] * inv_m
+        tri[i, 4, j] = bb * inv_m
+    for k in range(n - 2):
+        j = n - 3 - k
+        tri[i, 4, j] = tri[i, 4, j] - tri[i, 3, j] * tri[i, 4, j + 1]
+    for j in range(n):
+        if w[i, j] != 0.0:
+            dp = wp.vec3(0.0, 0.0, 0.0)
+            if j > 0:
+                dp = dp + nrm[i, j - 1] * tri[i, 4, j - 1]
+            if j < n - 1:
+                dp = dp - nrm[i, j] * tri[i, 4, j]
+            p[i, j] = p[i, j] + dp * w[i, j]
+    if xpbd != 0:
+        for j in range(n - 1):
+            lam[i, 0, j] = lam[i, 0, j] + tri[i, 4, j]
+
+
 @wp.kernel
 def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.array2d(dtype=wp.vec3),
            seg: wp.array2d(dtype=float), bend: wp.array2d(dtype=float), arc: wp.array2d(dtype=float),
@@ -207,7 +259,8 @@ def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.
            shape_comp: wp.array(dtype=float), modes: wp.array2d(dtype=float), spheres: wp.array2d(dtype=float),
            capsules: wp.array2d(dtype=float), grid: wp.array3d(dtype=float), gi: wp.array(dtype=int),
            gf: wp.array(dtype=float), body: wp.array(dtype=float), p: wp.array2d(dtype=wp.vec3),
-           ps: wp.array2d(dtype=wp.vec3), lam: wp.array3d(dtype=float)):
+           ps: wp.array2d(dtype=wp.vec3), lam: wp.array3d(dtype=float), tri: wp.array3d(dtype=float),
+           nrm: wp.array2d(dtype=wp.vec3)):
     i = wp.tid()
     n = x.shape[1]
     h = dt / float(substeps)
@@ -262,7 +315,9 @@ def _frame(x: wp.array2d(dtype=wp.vec3), v: wp.array2d(dtype=wp.vec3), rest: wp.
             for j in range(n):
                 lam[i, r, j] = 0.0
         for it in range(iterations):
-            if (flags & _STRETCH) != 0:
+            if (flags & _STRETCH) != 0 and (flags & _DIRECT) != 0:
+                _stretch_direct(p, i, seg, w, s_comp / (h * h), lam, xpbd_s, tri, nrm)
+            elif (flags & _STRETCH) != 0:
                 alpha = s_comp / (h * h)
                 for parity in range(2):  # step.stretch_order: even segments, then odd
                     for j in range(n - 1):
@@ -394,6 +449,8 @@ class WarpFrame:
         self._p = wp.zeros((m, n), dtype=wp.vec3, device=device)
         self._ps = wp.zeros((m, n), dtype=wp.vec3, device=device)
         self._lam = wp.zeros((m, 5, n), dtype=float, device=device)
+        self._tri = wp.zeros((m, 5, n), dtype=float, device=device)  # the direct stretch solve's scratch
+        self._nrm = wp.zeros((m, n), dtype=wp.vec3, device=device)
 
     def state(self, positions=None, velocities=None):
         """``(x, v)`` Warp arrays ``[m, n]`` of vec3 (default: the rest pose, at rest)."""
@@ -409,7 +466,7 @@ class WarpFrame:
                   inputs=[x, v, self.rest, self.seg, self.bend, self.arc, self.w, self.colpin, rows, float(dt),
                           self.cfg.substeps, self.cfg.iterations, self.flags, self.sc, self.gravity, self.shape_comp,
                           self.modes, self.spheres, self.capsules, self.grid, self.gi, self.gf, self.body,
-                          self._p, self._ps, self._lam])
+                          self._p, self._ps, self._lam, self._tri, self._nrm])
         wp.synchronize_device(self.device)
         return x, v
 
