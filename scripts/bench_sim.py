@@ -481,7 +481,7 @@ def section_first_call(args, out):
 
 
 def report_targets(out):
-    print("\n## targets (issue 4)")
+    print("\n## targets (issues 4 and 20; judge them on the CPU named in the header)")
     s = out.get("sizes", {})
     prop, rebuild = out.get("prop"), out.get("rebuild")
 
@@ -508,6 +508,9 @@ def report_targets(out):
                      f"{width or 'auto'} (error: section 4), frames/s", 1e3 / ms, 30.0, "≥")
     else:
         print("- all 60k strands: not run (--quick)")
+    for m, S, it, om, direct, ms, rms in out.get("accuracy", []):
+        if (S, it, om, direct) == (4, 3, 1.4, False):
+            line(f"issue 20: RMS error against the 64 × 16 reference at the defaults, {m} strands, mm", rms * 1e3, 5.0)
     nb, wa = out.get("numba", {}), out.get("warp", {})
     if s:
         peers = [f"NumPy at all {len(s)} sizes"] + ([f"Numba at {len(nb)}"] if nb else ["Numba not installed"])
