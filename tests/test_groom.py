@@ -81,3 +81,22 @@ def test_groom_without_a_signed_distance_is_refused_on_a_mesh_head():
     with pytest.raises(TypeError, match="sdf="):
         generate_groom(h, GroomConfig(count=10, points=4), seed=0)
     assert groom_sdf(sphere_head(radius=0.09)) is None
+
+
+def test_hair_imports_nothing_from_the_simulator():
+    """Formats and grooms know no physics: no module of physhead_mi/hair imports physhead_mi.sim
+    (read with ast, every import statement, also inside functions)."""
+    import ast
+    from pathlib import Path
+
+    hair = Path(__file__).resolve().parents[1] / "physhead_mi" / "hair"
+    offenders = []
+    for f in sorted(hair.glob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom):
+                mod = ("." * node.level) + (node.module or "")
+                if mod.startswith("..sim") or (node.module or "").startswith("physhead_mi.sim"):
+                    offenders.append(f"{f.name}: from {mod} import ...")
+            elif isinstance(node, ast.Import):
+                offenders += [f"{f.name}: import {a.name}" for a in node.names if a.name.startswith("physhead_mi.sim")]
+    assert len(list(hair.glob("*.py"))) > 5 and not offenders, offenders
