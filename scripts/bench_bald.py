@@ -99,16 +99,17 @@ def main(argv=None) -> int:
     capture = Path(args.capture) if args.capture else small_capture(work / "capture")
     print(cpu_header())
     print(f"capture: {capture}")
-    grid = ([(64, 0), (64, 20)] if args.quick else
-            [(128, 0), (128, 50), (128, 100), (256, 0), (256, 50), (512, 0), (512, 50), (512, 100)])
+    grid = ([(64, 0), (64, 10)] if args.quick else
+            [(128, 0), (128, 20), (256, 0), (256, 20), (512, 0), (512, 20), (1024, 0)])
     print("\ntable 1: texture remover, shared texture fit")
+    print("(Adam rows start from the closed form and add the iterations; lr and smoothness from the scene)")
     print(f"{'method':>12} {'texres':>6} {'iters':>5} {'fit s':>7} {'total s':>8} {'PSNR_hid':>9} {'PSNR_full':>9}")
     for texres, iters in grid:
         method = "closed_form" if iters == 0 else "adam"
         m = run(capture, work, method=method, texres=texres, iterations=iters)
         print(f"{method:>12} {texres:>6} {iters:>5} {m['seconds']['fit']:>7.1f} {m['wall']:>8.1f} "
               f"{m['psnr_hidden']:>9.2f} {m['psnr_full']:>9.2f}", flush=True)
-    texres = 64 if args.quick else 256
+    texres = 64 if args.quick else 512
     print(f"\ntable 2: removers (closed-form texture {texres}², Poisson blend)")
     print(f"{'remover':>28} {'PSNR_hid':>9} {'PSNR_full':>9} {'SSIM':>6} {'s':>6}")
     rows = [("texture", dict(remover="texture")), ("oracle", dict(remover="oracle")),

@@ -246,3 +246,37 @@ def test10_default_scene_and_quick_overrides(repo_root):
 def test11_scene_errors_name_the_element(text, match):
     with pytest.raises(BaldSceneError, match=match):
         parse_bald_string(text)
+
+
+def test12_cli_reports_a_missing_capture_and_a_full_output_folder(tmp_path, capsys, repo_root):
+    from physhead_mi.cli import main as cli_main
+
+    scene = str(repo_root / "scenes/bald/default.xml")
+    assert cli_main(["bald", scene, "-D", f"capture={tmp_path / 'nope'}", "--out", str(tmp_path / "o")]) == 2
+    assert f"capture folder not found: {tmp_path / 'nope'}" in capsys.readouterr().err
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "x").write_text("x")
+    assert cli_main(["bald", scene, "-D", "capture=C", "--out", str(full)]) == 2
+    assert "is not empty; pass --overwrite" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists() and (full / "x").read_text() == "x"
+
+
+def test13_background_behind_the_head_is_the_harmonic_fill_of_its_surroundings():
+    from physhead_mi.bald.pipeline import background_fill
+
+    y, x = np.mgrid[0:20, 0:24].astype(float)
+    ramp = np.stack([0.2 + 0.01 * x, 0.6 - 0.02 * y, 0.3 + 0.005 * (x + y)], -1)
+    image = ramp.copy()
+    covered = np.zeros((20, 24), bool)
+    covered[4:15, 6:20] = True
+    covered[0:3, 0:5] = True          # touching the border
+    image[covered] = 0.9              # a "head" in front of the background
+    out = background_fill(image, covered)
+    assert np.array_equal(out[~covered], image[~covered])
+    # interior: an affine background is harmonic, so it comes back exactly (not the 0.9 "head")
+    assert np.abs(out[4:15, 6:20] - ramp[4:15, 6:20]).max() < 1e-9
+    # at the border (Neumann there) the fill stays within what surrounds it
+    ring = ramp[0:4, 0:6]
+    assert np.all(out[0:3, 0:5] >= ring.min(axis=(0, 1)) - 1e-9)
+    assert np.all(out[0:3, 0:5] <= ring.max(axis=(0, 1)) + 1e-9)

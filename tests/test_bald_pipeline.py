@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from physhead_mi.bald.config import BaldError, parse_bald_string
+from physhead_mi.bald.config import BaldError, BlendConfig, parse_bald_string
 from physhead_mi.bald.pipeline import run_bald
 from test_capture_bald import tiny_capture
 
@@ -65,9 +65,21 @@ def test02_capture_with_hair_writes_every_frame_texture_views_and_metrics(caps):
 
     for f in (hair / "images").glob("*.png"):
         a, b = _rgb8(f), _rgb8(out / "bald" / f.name)
-        region = dilate(cv2.imread(str(hair / "hair_masks" / f.name), cv2.IMREAD_UNCHANGED), 1)
+        region = dilate(cv2.imread(str(hair / "hair_masks" / f.name), cv2.IMREAD_UNCHANGED),
+                        BlendConfig().dilate)
         assert np.array_equal(a[~region], b[~region])
         assert region.sum() > 0 and np.abs(a[region].astype(int) - b[region]).max() > 10
+    # the bald copies are closer to the ground truth than the input is (hair region and whole)
+    from physhead_mi.bald.pipeline import evaluate
+    from physhead_mi.data.dataset import read_capture
+
+    frames = []
+    for r in read_capture(hair).frames():
+        hidden = r.load_mask("bald_fg_mask_path") * r.load_mask("hair_mask_path")
+        frames.append((r.image_path.name, _rgb8(r.image_path)[..., ::-1],
+                       _rgb8(r.bald_file_path)[..., ::-1], hidden))
+    before = evaluate(frames)
+    assert m["psnr_hidden"] > before["psnr_hidden"] + 3 and m["psnr_full"] > before["psnr_full"] + 1
     # pooled hidden PSNR agrees with the per-frame ones (weights = hidden pixels)
     per = [p for p in m["per_frame"] if p["psnr_hidden"] is not None]
     mse = sum(p["hidden_pixels"] * 10 ** (-p["psnr_hidden"] / 10) for p in per) / \

@@ -75,7 +75,7 @@ class SelectionConfig:
 class BlendConfig:
     """Proxy render + Poisson blend per frame and camera."""
 
-    dilate: int = field(default=1, metadata=meta("px the hair mask grows into the solved region", 0, 64))
+    dilate: int = field(default=0, metadata=meta("px the hair mask grows into the solved region", 0, 64))
     spp: int = field(default=16, metadata=meta("samples per pixel of the proxy render", 1, 4096))
     mask_samples: int = field(default=4, metadata=meta("coverage rays per pixel and axis", 1, 16))
 

@@ -134,14 +134,10 @@ def blend_frame(cfg: BaldConfig, proxy, rec, flame, hair, fg, image, bg_black) -
     return np.clip(poisson_blend(image, guide, region), 0.0, None)
 
 
-def background_fill(image: np.ndarray, covered: np.ndarray, radius: float = 5.0) -> np.ndarray:
-    """The background behind ``covered [H, W]`` bool, from the pixels around it (OpenCV's Telea
-    inpainting per channel, float32); outside ``covered`` the image itself."""
-    import cv2
-
-    m = covered.astype(np.uint8)
-    return np.stack([cv2.inpaint(np.ascontiguousarray(image[..., c], np.float32), m, radius,
-                                 cv2.INPAINT_TELEA) for c in range(image.shape[2])], -1)
+def background_fill(image: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """The background behind ``covered [H, W]`` bool: the harmonic (membrane) fill of the pixels
+    around it (a Poisson solve with zero guide gradients); outside ``covered`` the image itself."""
+    return poisson_blend(image, np.zeros_like(image), covered)
 
 
 def _srgb8(x):

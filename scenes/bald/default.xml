@@ -33,7 +33,7 @@
             <float name="threshold" value="3.5"/>
         </selection>
         <blend>
-            <integer name="dilate" value="1"/>
+            <integer name="dilate" value="0"/>
             <integer name="spp" value="16"/>
         </blend>
     </bald>
