@@ -38,7 +38,7 @@ def hair_mask_file(cfg: BaldConfig, rec, out: Path, where: str) -> str:
 
     from .command import run_on_view
 
-    path = out / "hair_masks" / f"{where.replace('/', '_')}_{_name(rec)}.png"
+    path = out / "hair_masks" / where / f"{_name(rec)}.png"   # where: "" or "static/"
     if not path.is_file():
         inputs = {"image": str(rec.image_path)}
         if rec.fg_mask_path is not None:
