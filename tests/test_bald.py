@@ -280,3 +280,25 @@ def test13_background_behind_the_head_is_the_harmonic_fill_of_its_surroundings()
     ring = ramp[0:4, 0:6]
     assert np.all(out[0:3, 0:5] >= ring.min(axis=(0, 1)) - 1e-9)
     assert np.all(out[0:3, 0:5] <= ring.max(axis=(0, 1)) + 1e-9)
+
+
+def test14_view_selection_drops_the_inconsistent_view():
+    """Five views see overlapping texels of one texture (with small noise); a sixth was edited
+    into another colour: it alone gets a robust z above the threshold."""
+    from physhead_mi.bald.selection import select_views
+
+    rng = np.random.default_rng(4)
+    truth = rng.uniform(0.2, 0.8, (100, 3))
+    sums = []
+    for i in range(6):
+        w = np.zeros(100)
+        w[i * 4:i * 4 + 80] = 1.0
+        vals = truth + rng.normal(0, 0.01, truth.shape) + (0.3 if i == 4 else 0.0)
+        sums.append((vals * w[:, None], w))
+    sel = select_views([f"v{i}" for i in range(6)], sums, threshold=3.5)
+    assert [s["kept"] for s in sel] == [True, True, True, True, False, True]
+    assert sel[4]["z"] > 3.5 and "inconsistent" in sel[4]["reason"]
+    assert all(abs(s["z"]) < 3.5 for i, s in enumerate(sel) if i != 4)
+    # min_views keeps the best ones even with a threshold nothing passes
+    strict = select_views([f"v{i}" for i in range(6)], sums, threshold=-100.0, min_views=2)
+    assert sum(s["kept"] for s in strict) == 2 and not strict[4]["kept"]

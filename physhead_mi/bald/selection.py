@@ -1,8 +1,9 @@
 """View selection for removers that edit views independently.
 
 Each edited view is reprojected into UV (its own closed-form texture) and scored against the
-texture fitted from all the other views (leave-one-out: the per-view splat sums make this a
-subtraction): the score is the median absolute texel difference over the texels both see. A view
+other views: per texel the median of the other views' reprojections (so one bad view does not
+move its neighbours' scores); the score is the median absolute texel difference over the texels
+the view and at least one other see. A view
 whose robust z-score ``(score − median) / (1.4826 · MAD)`` exceeds the threshold is dropped; the
 ``min_views`` best are always kept.
 """
@@ -15,18 +16,30 @@ import numpy as np
 def select_views(names: list, sums: list, threshold: float, min_views: int = 2) -> list[dict]:
     """One entry per view: ``{"view", "score", "z", "kept", "reason"}``; ``sums`` are the
     views' ``(S [R·R, 3], W [R·R])`` splat sums."""
-    S = sum(s for s, _ in sums)
-    W = sum(w for _, w in sums)
-    scores = []
+    own = []
     for s, w in sums:
-        wo = W - w
-        both = (w > 1e-6) & (wo > 1e-6)
-        if both.sum() < 4:
+        v = np.full(s.shape, np.nan, np.float32)
+        seen = w > 1e-6
+        v[seen] = s[seen] / w[seen, None]
+        own.append(v)
+    scores = []
+    for i, (_, w) in enumerate(sums):
+        texels = np.nonzero(w > 1e-6)[0]
+        others = np.stack([own[j][texels] for j in range(len(sums)) if j != i]) if len(sums) > 1 \
+            else np.full((1, len(texels), 3), np.nan, np.float32)
+        seen_by = np.isfinite(others[..., 0]).sum(0)
+        ok = seen_by >= 1
+        if ok.sum() < 4:
             scores.append(np.nan)
             continue
-        own = s[both] / w[both, None]
-        rest = (S - s)[both] / wo[both, None]
-        scores.append(float(np.median(np.abs(own - rest).mean(1))))
+        # per texel the median of the other views (one bad view does not move it)
+        with np.errstate(all="ignore"):
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                rest = np.nanmedian(others[:, ok], axis=0)
+        scores.append(float(np.median(np.abs(own[i][texels[ok]] - rest).mean(1))))
     sc = np.array(scores)
     finite = np.isfinite(sc)
     med = float(np.median(sc[finite])) if finite.any() else 0.0
