@@ -187,3 +187,39 @@ def test08_shape_errors(rng):
     w = rng.random((8, 8)).astype(np.float32)
     assert value(L.l1(x, mi.TensorXf(b.astype(np.float32)), mi.TensorXf(w[..., None]))) == \
         value(L.l1(x, mi.TensorXf(b.astype(np.float32)), mi.TensorXf(w)))
+
+
+@pytest.mark.parametrize("name", ["ssim", "dssim"])
+def test09_forward_mode_matches_reverse_mode(rng, name):
+    """The window's custom derivative, forward mode: <∇L, δ> from dr.forward equals the
+    reverse-mode gradient dotted with δ (both through the adjoint tables)."""
+    a, b = images(rng, 13, 12, 3)
+    w = rng.random(a.shape[:2])
+    delta = rng.standard_normal(a.shape)
+    x = T64(a)
+    dr.enable_grad(x)
+    loss = getattr(L, name)(x, T64(b), T64(w))
+    dr.backward(loss)
+    rev = float((np.asarray(dr.grad(x)) * delta).sum())
+    x = T64(a)
+    dr.enable_grad(x)
+    loss = getattr(L, name)(x, T64(b), T64(w))
+    dr.set_grad(x, T64(delta))
+    fwd = value(dr.forward_to(loss))
+    assert abs(rev) > 1e-3 and abs(fwd - rev) < 1e-12 * max(1.0, abs(rev)) * 100
+
+
+def test10_srgb_transfer(rng):
+    lin = np.concatenate([rng.random(200), [0.0, 0.0031308, 1.0, -0.2]])
+    want = np.where(lin <= 0.0031308, 12.92 * np.maximum(lin, 0), 1.055 * np.abs(lin) ** (1 / 2.4) - 0.055)
+    x = T64(lin.reshape(-1, 1, 1))
+    dr.enable_grad(x)
+    y = L.linear_to_srgb(x)
+    assert np.abs(np.asarray(y).ravel() - want).max() < 1e-12
+    dr.backward(dr.sum(y.array))
+    g = np.asarray(dr.grad(x)).ravel()[:200]
+    eps = 1e-7
+    hi = 1.055 * (lin[:200] + eps) ** (1 / 2.4) - 0.055
+    lo = 1.055 * (lin[:200] - eps) ** (1 / 2.4) - 0.055
+    fd = np.where(lin[:200] <= 0.0031308 + eps, 12.92, (hi - lo) / (2 * eps))
+    assert np.abs(g - fd).max() < 1e-5 * np.abs(fd).max()

@@ -15,6 +15,9 @@ A stage class (see ``physhead_mi/optim/colors.py`` for a complete one) has:
   optimises, with their initial values;
 - ``render(opt, view, spp, seed) -> mi.TensorXf [H, W, 3]``: linear RGB of ``view`` from the
   current values ``opt[key]`` (differentiable with respect to them);
+- optional ``target(frame) -> (image [H, W, 3], mask [H, W] or None)`` (NumPy, linear, the
+  capture's size) where the stage makes its own targets (default: the frame's ``image`` file
+  and the ``<loss>`` mask, :func:`.views.capture_target`);
 - optional ``regularizers(opt, step) -> {name: one-element tensor}`` (already weighted, added
   to the loss), ``after_step(opt, step)`` (clamping, densification through
   ``opt.reindex``), ``state() -> (arrays, json)`` / ``load_state(arrays, json)`` for anything
@@ -65,8 +68,8 @@ class FitInterrupted(PhysheadError):
 @dataclass
 class FitResult:
     steps: int                     # steps completed (= iterations)
-    first_loss: float              # loss of the first step of this run (or of the resumed run)
-    final_loss: float              # mean loss of the last min(10, steps) steps
+    first_loss: float | None       # loss of the fit's first logged step (before any resume)
+    final_loss: float | None       # mean loss of the last 10 logged steps
     validation: dict = field(default_factory=dict)   # split -> {"psnr", "ssim", "views"}
     seconds: float = 0.0
     resumed_from: int = 0
@@ -261,11 +264,12 @@ def _setup(cfg: FitConfig):
     capture = read_capture(cfg.capture)
     stage = stage_class(cfg.stage)(cfg, capture)
     cams, ts = cfg.index_list("cameras"), cfg.index_list("timesteps")
-    train = load_views(capture, cfg.split, cfg.res, cfg.loss.mask, cams, ts)
+    target = getattr(stage, "target", None)
+    train = load_views(capture, cfg.split, cfg.res, cfg.loss.mask, cams, ts, cfg.image, target)
     if not train:
         raise FitDataError(f"{capture.root}: no {cfg.split!r} frames for cameras "
                            f"{cams or 'all'}, timesteps {ts or 'all'}")
-    held_out = {s: load_views(capture, s, cfg.res, cfg.loss.mask)
+    held_out = {s: load_views(capture, s, cfg.res, cfg.loss.mask, (), (), cfg.image, target)
                 for s in cfg.val_split_list() if s != cfg.split}
     held_out = {s: v for s, v in held_out.items() if v}
     values, group_of = stage.variables()
@@ -296,7 +300,6 @@ def fit(cfg: FitConfig, out_dir, *, resume: bool = False, progress: bool = True,
                 f"with -D iterations={start} or more")
     log = MetricsLog(out_dir / "metrics.jsonl", keep_until=start)
     write_json_atomic(out_dir / "config.json", cfg.to_json())
-    losses_run: list[float] = []
     t_start, ema, s_step = time.perf_counter(), None, 0.0
     bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations,
                disable=not progress, desc=f"fit {cfg.stage}", unit="step")
@@ -307,7 +310,6 @@ def fit(cfg: FitConfig, out_dir, *, resume: bool = False, progress: bool = True,
             dt = time.perf_counter() - t0
             s_step = dt if step == start else 0.8 * s_step + 0.2 * dt
             ema = terms["loss"] if ema is None else 0.6 * ema + 0.4 * terms["loss"]
-            losses_run.append(terms["loss"])
             done = step + 1
             if done % cfg.log_every == 0 or done == cfg.iterations:
                 log.write({"step": done, **terms, "lr": opt.learning_rates(), "s_per_step": dt})
@@ -322,10 +324,10 @@ def fit(cfg: FitConfig, out_dir, *, resume: bool = False, progress: bool = True,
                 bar.close()
                 raise FitInterrupted(done, save_checkpoint(stage, opt, cfg, out_dir, done))
     bar.close()
-    return _finish(stage, opt, cfg, out_dir, held_out, log, losses_run, start, t_start)
+    return _finish(stage, opt, cfg, out_dir, held_out, log, start, t_start)
 
 
-def _finish(stage, opt, cfg, out_dir: Path, held_out, log: MetricsLog, losses_run, start, t_start):
+def _finish(stage, opt, cfg, out_dir: Path, held_out, log: MetricsLog, start, t_start):
     """The end of a run: last checkpoint, validation, the stage's result, summary, curve."""
     if start < cfg.iterations or checkpoint.latest(out_dir) is None:
         save_checkpoint(stage, opt, cfg, out_dir, cfg.iterations)
@@ -336,8 +338,8 @@ def _finish(stage, opt, cfg, out_dir: Path, held_out, log: MetricsLog, losses_ru
     records = log.records()
     train_losses = [r["loss"] for r in records if "loss" in r]
     result = FitResult(steps=cfg.iterations,
-                       first_loss=losses_run[0] if losses_run else float("nan"),
-                       final_loss=float(np.mean(train_losses[-10:])) if train_losses else float("nan"),
+                       first_loss=train_losses[0] if train_losses else None,
+                       final_loss=float(np.mean(train_losses[-10:])) if train_losses else None,
                        validation=validation, seconds=time.perf_counter() - t_start,
                        resumed_from=start, summary=summary)
     write_json_atomic(out_dir / "metrics.json", {
