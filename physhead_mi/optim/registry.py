@@ -12,6 +12,7 @@ import importlib
 
 STAGE_MODULES = {
     "colors": "physhead_mi.optim.colors",
+    "head": "physhead_mi.optim.head_stage",
 }
 
 
