@@ -338,8 +338,9 @@ class Stage:
             return img
         self._step_views.append(view)
         if not bool(dr.all(dr.isfinite(dr.detach(img.array)), axis=None)):
-            self._bad = "render not finite"
-            return dr.detach(view.image)
+            self._bad = "render not finite"   # a stand-in with zero gradients; not applied
+            return mi.TensorXf(dr.detach(view.image.array) + dr.opaque(mi.Float, 0.0) * dr.sum(opt["sh_dc"].array),
+                               view.image.shape)
         if alpha is not None:
             h, w = view.image.shape[:2]
             pixel = dr.arange(mi.UInt32, h * w * 3) // 3
