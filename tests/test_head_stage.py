@@ -216,3 +216,22 @@ def _animate_one_frame(av, avatar):
                               full.model.n_shape)
     res = AvatarAnimator(full, seq, None).frame(0, _camera())
     assert np.isfinite(res.image).all() and res.image.max() > 0.05
+
+
+def test04_tracking_noise_perturbs_pose_expression_translation():
+    """``tracking_noise``: zero leaves the parameters untouched; otherwise pose and expression
+    move by N(0, σ) (the sample σ of 3·3 + 100 draws within 25 %), translation by its own σ, the
+    shape never, and the same timestep draws the same noise."""
+    from physhead_mi.optim.head_stage import HeadConfig, perturbed_params
+
+    p = {"rotation": np.zeros(3), "neck_pose": np.zeros(3), "jaw_pose": np.zeros(3),
+         "expr": np.zeros(100), "translation": np.zeros(3), "shape": np.ones(20)}
+    assert perturbed_params(p, HeadConfig(), 3) is p
+    cfg = HeadConfig(tracking_noise=0.02, tracking_noise_translation=0.005)
+    a, b = perturbed_params(p, cfg, 3), perturbed_params(p, cfg, 4)
+    moved = np.concatenate([a[k] for k in ("rotation", "neck_pose", "jaw_pose", "expr")])
+    assert abs(moved.std() / 0.02 - 1) < 0.25 and np.all(moved != 0)
+    assert 0 < np.abs(a["translation"]).max() < 5 * 0.005
+    np.testing.assert_array_equal(a["shape"], p["shape"])
+    np.testing.assert_array_equal(perturbed_params(p, cfg, 3)["expr"], a["expr"])
+    assert not np.array_equal(a["expr"], b["expr"])

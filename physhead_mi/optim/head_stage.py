@@ -24,8 +24,9 @@ bald frames of a capture, posed per timestep by the capture's FLAME parameters (
   are not rendered, so they get no gradient and Adam leaves them at 0).
 - **Densification** (:func:`~physhead_mi.optim.head.densify_and_prune`) every
   ``densify_every`` steps in ``[densify_from, densify_until)``, on the mean of ``criterion``:
-  ``image`` (∂L/∂mean projected onto the image plane, loss per pixel:
-  :func:`~physhead_mi.optim.head.image_plane_gradient`, exact for one view per step) or
+  ``image`` (∂L/∂mean projected onto the image plane:
+  :func:`~physhead_mi.optim.head.image_plane_gradient`, loss per pixel × width/2 — 3DGS's NDC
+  units, so a threshold does not depend on the resolution; exact for one view per step) or
   ``world`` (|∂L/∂mean| in loss per metre, 3D Gaussian Ray Tracing's). The optimiser moments
   follow the Gaussians (``GroupOptimizer.reindex``).
 - **NaN guard**: a step whose render, loss or gradients are not finite is not applied — the
@@ -383,8 +384,8 @@ class Stage:
         else:
             mu = np.asarray(dr.detach(opt["local_means"]).numpy(), np.float64).reshape(-1, 3)
             means = np.einsum("nij,nj->ni", R[fi], mu) * k[fi, None] + c[fi]
-            cam = view.camera
-            value = image_plane_gradient(g_world, means, cam.c2w, cam.fx, cam.fy)
+            cam = view.camera   # per pixel x w/2: 3DGS's NDC units, independent of the resolution
+            value = image_plane_gradient(g_world, means, cam.c2w, cam.fx, cam.fy) * (cam.width / 2)
         seen = np.any(g_local != 0, axis=1)
         self._grad_sum[seen] += value[seen]
         self._grad_count[seen] += 1

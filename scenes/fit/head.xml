@@ -6,8 +6,8 @@
      -D bald=oracle fits the capture's ground-truth bald frames (the bald stage's upper bound).
      Quick: -D iterations=100 -D res=64. GPU scale: scenes/fit/head_gpu.xml. -->
 <scene version="3.0.0">
-    <default name="iterations" value="1500"/>
-    <default name="res" value="0"/>
+    <default name="iterations" value="600"/>
+    <default name="res" value="64"/>
     <default name="spp" value="1"/>
     <default name="seed" value="0"/>
     <default name="capture" value=""/>
@@ -16,12 +16,16 @@
     <default name="threads" value="0"/>
     <default name="background" value="random"/>
     <default name="criterion" value="image"/>
-    <default name="grad_threshold" value="2e-4"/>
-    <default name="densify_every" value="250"/>
-    <default name="sh_every" value="300"/>
+    <!-- ~ the 90th percentile of each criterion early in a fit (64 px, docs/head.md):
+         image 6.5e-4 (NDC units, 3DGS/GaussianAvatars use 2e-4), world 5.5e-3 (loss/m) -->
+    <default name="grad_threshold" value="6.5e-4"/>
+    <default name="densify_from" value="100"/>
+    <default name="densify_every" value="100"/>
+    <default name="sh_every" value="150"/>
     <default name="tracking_noise" value="0"/>
     <default name="refine_flame" value="false"/>
     <default name="init_log_scale" value="-1"/>
+    <default name="max_gaussians" value="40000"/>
 
     <fit type="head">
         <string name="capture" value="$capture"/>
@@ -44,7 +48,7 @@
             <float name="dssim" value="0.2"/>
         </loss>
 
-        <!-- GaussianAvatars' rates are for 600k steps; these converge in ~1500 (docs/head.md) -->
+        <!-- GaussianAvatars' rates are for 600k steps; these are for ~600 (docs/head.md) -->
         <group name="position"><float name="lr" value="5e-3"/><float name="lr_final" value="5e-5"/></group>
         <group name="features"><float name="lr" value="2.5e-2"/><float name="lr_final" value="2.5e-3"/></group>
         <group name="features_rest"><float name="lr" value="1.25e-3"/><float name="lr_final" value="1.25e-4"/></group>
@@ -60,10 +64,11 @@
             <float name="init_log_scale" value="$init_log_scale"/>
             <integer name="sh_every" value="$sh_every"/>
             <string name="background" value="$background"/>
-            <integer name="densify_from" value="300"/>
+            <integer name="densify_from" value="$densify_from"/>
             <integer name="densify_every" value="$densify_every"/>
             <string name="criterion" value="$criterion"/>
             <float name="grad_threshold" value="$grad_threshold"/>
+            <integer name="max_gaussians" value="$max_gaussians"/>
             <float name="tracking_noise" value="$tracking_noise"/>
             <boolean name="refine_flame" value="$refine_flame"/>
         </model>
