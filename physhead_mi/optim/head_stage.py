@@ -262,10 +262,11 @@ class Stage:
     def _mask_file(self, frame: FrameRecord):
         return frame.bald_fg_mask_path or frame.fg_mask_path
 
-    def target(self, frame: FrameRecord):
-        """``(gt · m, m)`` at the capture's size: the bald frame matted onto black, its head mask."""
+    def target(self, frame: FrameRecord, ground_truth: bool = False):
+        """``(gt · m, m)`` at the capture's size: the bald frame matted onto black, its head mask
+        (``ground_truth``: the capture's bald frame whatever ``bald`` says — the metrics')."""
         where = f"{frame.split} frame {frame.timestep_index:05d}_{frame.camera_index:02d}"
-        if frame.split != "train" or self.cfg.bald == "oracle":
+        if frame.split != "train" or self.cfg.bald == "oracle" or ground_truth:
             path = frame.bald_file_path
             if path is None:
                 raise HeadFitError(f"{where}: the capture has no ground-truth bald frame "
@@ -478,7 +479,8 @@ class Stage:
 
         if split not in self.capture.splits:
             return None
-        views = load_views(self.capture, split, self.fit_cfg.res, "none", target=self.target)
+        views = load_views(self.capture, split, self.fit_cfg.res, "none",
+                           target=lambda f: self.target(f, ground_truth=True))
         if not views:
             return None
         p, s, pl = [], [], []
