@@ -13,6 +13,7 @@
     <default name="capture" value=""/>
     <default name="bald" value=""/>
     <default name="views" value="1"/>
+    <default name="log_every" value="10"/>
     <default name="threads" value="0"/>
     <default name="background" value="random"/>
     <default name="criterion" value="image"/>
@@ -35,7 +36,7 @@
         <integer name="spp" value="$spp"/>
         <integer name="seed" value="$seed"/>
         <integer name="views_per_step" value="$views"/>
-        <integer name="log_every" value="10"/>
+        <integer name="log_every" value="$log_every"/>
         <integer name="checkpoint_every" value="500"/>
         <integer name="checkpoint_keep" value="2"/>
         <integer name="val_every" value="0"/>
