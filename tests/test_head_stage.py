@@ -169,9 +169,10 @@ def _nan_renderer(render):
 def test03_short_fit_lowers_loss_raises_psnr_and_writes_an_animatable_avatar(variant_llvm_ad_rgb,
                                                                              capture_dir, tmp_path):
     """60 steps at 32² from grey with the shipped 2-core schedule: the masked loss of the last 10
-    steps is >= 1.4x below the first step's (measured ~1.6x), val PSNR (sRGB, head mask) rises
-    by >= 1 dB; AVATAR/head loads, its .ply is the canonical pose, and it animates one frame.
-    Slow: 14 minutes on the shared 2-core machine (load 20)."""
+    steps is >= 1.4x below the first step's, val PSNR (sRGB, head mask) rises by >= 1 dB;
+    AVATAR/head loads, its .ply is the canonical pose, and it animates one frame. Measured once
+    (logging every 10 steps): loss 0.298 at step 10 -> 0.193 at step 60, loop val PSNR (linear)
+    14.0 dB at the end. Slow: 14 minutes on the shared 2-core machine (load ~20)."""
     from physhead_mi.avatar.folder import load_avatar
     from physhead_mi.gaussians.ply import read_gaussians_ply
     from physhead_mi.optim.loop import fit_scene
