@@ -161,3 +161,65 @@ def check_roots_on_scalp(strands: np.ndarray, vertices: np.ndarray, faces: np.nd
             f"{source}: {inside.sum()} of {m} strands start inside the head (their second point "
             f"deeper than {inside_depth * 1e3:g} mm); {fix}")
     return stats
+
+
+PLACEMENTS = ("none", "auto")
+
+
+def parse_to_world(text) -> np.ndarray | None:
+    """A ``to_world`` given as text: 16 numbers (row-major 4 × 4), or ``"s"``, ``"s tx ty tz"``
+    (uniform scale, then translation, metres); empty / None → None. An ``[4, 4]`` array passes."""
+    if text is None:
+        return None
+    if not isinstance(text, str):
+        M = np.asarray(text, np.float64)
+        if M.shape != (4, 4):
+            raise StrandPlacementError(f"to_world must be 4 x 4, got {M.shape}")
+        return M
+    vals = [float(v) for v in text.replace(",", " ").split()]
+    if not vals:
+        return None
+    M = np.eye(4)
+    if len(vals) == 16:
+        M = np.asarray(vals).reshape(4, 4)
+    elif len(vals) in (1, 4):
+        M[:3, :3] *= vals[0]
+        M[:3, 3] = vals[1:4] if len(vals) == 4 else 0.0
+    else:
+        raise StrandPlacementError(f"to_world {text!r}: give 16 numbers (4 x 4, row-major), "
+                                   f"'s' or 's tx ty tz'")
+    if not np.isfinite(M).all() or abs(np.linalg.det(M[:3, :3])) < 1e-12:
+        raise StrandPlacementError(f"to_world {text!r}: not an invertible finite transform")
+    return M
+
+
+def place_strands(strands: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                  scalp_mask: np.ndarray, *, to_world=None, placement: str = "none",
+                  source: str = "strands", tolerance: float = 0.005,
+                  allowed_fraction: float = 0.0, seed: int = 0) -> tuple[np.ndarray, dict]:
+    """Strands ``[m, n, 3]`` from a file's frame onto the head, then checked.
+
+    ``to_world`` (``[4, 4]``, applied first) is the file's placement as the user knows it;
+    ``placement="auto"`` then fits the similarity that puts the roots on the scalp
+    (:func:`fit_similarity_to_scalp`); finally :func:`check_roots_on_scalp` refuses roots
+    farther than ``tolerance`` (metres) from the scalp or strands starting inside the head,
+    naming ``source``. Returns ``(placed strands float64, stats)`` (stats: the check's numbers,
+    ``placement``, and the fitted ``to_world`` matrix under ``"matrix"`` when automatic)."""
+    if placement not in PLACEMENTS:
+        raise StrandPlacementError(f"{source}: placement={placement!r}; choose one of "
+                                   f"{', '.join(PLACEMENTS)}")
+    s = np.asarray(strands, np.float64)
+    if s.ndim != 3 or s.shape[2] != 3:
+        raise StrandPlacementError(f"{source}: strands must be [m, n, 3], got {s.shape}")
+    M = parse_to_world(to_world)
+    if M is not None:
+        s = s @ M[:3, :3].T + M[:3, 3]
+    info = {"placement": placement}
+    if placement == "auto":
+        sim = fit_similarity_to_scalp(s[:, 0], vertices, faces, scalp_mask, seed=seed)
+        s = sim.apply(s.reshape(-1, 3)).reshape(s.shape)
+        info["matrix"] = (sim.matrix() @ (M if M is not None else np.eye(4))).tolist()
+        info["scale"] = sim.scale
+    stats = check_roots_on_scalp(s, vertices, faces, scalp_mask, tolerance=tolerance,
+                                 source=source, allowed_fraction=allowed_fraction)
+    return s, {**stats, **info}

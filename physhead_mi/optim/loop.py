@@ -358,10 +358,16 @@ def fit_scene(scene, out, *, defines: dict | None = None, overwrite: bool = Fals
     from .config import load_fit_scene
 
     cfg = load_fit_scene(scene, **(defines or {}))
-    with OutputDir(out, overwrite=overwrite, resume=resume, command="fit") as o:
+    # a stage that makes one layer of an avatar (``avatar_layer``) writes OUT/<layer>, and
+    # records it in OUT/avatar.json once that folder is complete (the other layers stay)
+    layer = getattr(stage_class(cfg.stage), "avatar_layer", "")
+    with OutputDir(Path(out) / layer if layer else out, overwrite=overwrite, resume=resume,
+                   command="fit") as o:
         result = fit(cfg, o.dir, resume=o.resumed, progress=progress, on_step=on_step)
         o.manifest({"stage": cfg.stage, "scene": str(scene), "defines": dict(defines or {}),
                     "iterations": cfg.iterations, "resumed_from": result.resumed_from,
                     "first_loss": result.first_loss, "final_loss": result.final_loss,
                     "validation": result.validation})
+    if layer:
+        stage_class(cfg.stage).record_layer(cfg, Path(out), result)
     return result

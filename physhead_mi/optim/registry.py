@@ -12,6 +12,7 @@ import importlib
 
 STAGE_MODULES = {
     "colors": "physhead_mi.optim.colors",
+    "hair": "physhead_mi.optim.hair",
 }
 
 
