@@ -87,20 +87,26 @@ def consistency_drjit(colours, edges: np.ndarray, m: int, s: int):
 
 def hidden_strand_error(colours: np.ndarray, seen: np.ndarray, neighbours: np.ndarray,
                         m: int, s: int) -> dict:
-    """Colour error of the strands no training view saw against the colour their seen
-    neighbours learned: per hidden strand with ≥ 1 seen neighbour, the RMS over segments and
-    channels of ``c_i,s − mean_{j∈N(i) seen} c_j,s``. ``colours [m·s, 3]``, ``seen [m]`` bool,
-    ``neighbours [m, k]``. Returns ``{"hidden", "scored", "rms", "mean_abs"}``."""
+    """Colour error of the strands no training view saw against the colour their neighbours
+    learned where they were seen. ``colours [m·s, 3]``, ``seen [m, s]`` bool (per Gaussian: the
+    image loss reached it), ``neighbours [m, k]``. A strand is hidden when none of its segments
+    was seen; its segment s is scored against the mean colour of segment s of its neighbours
+    that were seen there. Returns ``{"hidden", "scored" (hidden strands with a scored segment),
+    "segments", "rms", "mean_abs"}`` over the scored segments and channels."""
     c = np.asarray(colours, np.float64).reshape(m, s, 3)
-    seen = np.asarray(seen, bool)
-    errs, abs_errs = [], []
-    for i in np.flatnonzero(~seen):
-        nb = [j for j in neighbours[i] if seen[j]]
-        if not nb:
+    seen = np.asarray(seen, bool).reshape(m, s)
+    hidden = ~seen.any(axis=1)
+    diffs, scored = [], 0
+    for i in np.flatnonzero(hidden):
+        nb = np.asarray(neighbours[i])
+        w = seen[nb]                                   # [k, s]
+        ok = w.any(axis=0)
+        if not ok.any():
             continue
-        d = c[i] - c[nb].mean(axis=0)
-        errs.append(np.sqrt(np.mean(d * d)))
-        abs_errs.append(np.mean(np.abs(d)))
-    return {"hidden": int((~seen).sum()), "scored": len(errs),
-            "rms": float(np.mean(errs)) if errs else float("nan"),
-            "mean_abs": float(np.mean(abs_errs)) if abs_errs else float("nan")}
+        scored += 1
+        mean = (c[nb] * w[..., None]).sum(axis=0)[ok] / w.sum(axis=0)[ok][:, None]
+        diffs.append(c[i][ok] - mean)
+    d = np.concatenate(diffs) if diffs else np.zeros((0, 3))
+    return {"hidden": int(hidden.sum()), "scored": scored, "segments": int(len(d)),
+            "rms": float(np.sqrt(np.mean(d * d))) if len(d) else float("nan"),
+            "mean_abs": float(np.mean(np.abs(d))) if len(d) else float("nan")}

@@ -213,7 +213,10 @@ class Stage:
             self._last_view = view
         cache = self._caches.setdefault(view.name, TileListCache())
         layers = self.layers(opt, view.frame, self.degree(opt.step_index))
-        return render_gaussians(layers, view.camera, spp=spp, seed=seed,
+        # one ray through each pixel centre at 1 spp (the footprint filter does the pixel's
+        # area): the renderer's sampler takes its seed as a literal, so jittered rays with a
+        # new seed every step would compile a new kernel every step
+        return render_gaussians(layers, view.camera, spp=spp, seed=seed, jitter=spp > 1,
                                 background=self.cfg.background, cache=cache).image
 
     # ---- consistency ---------------------------------------------------------------------------
@@ -263,8 +266,8 @@ class Stage:
 
     def hidden_error(self, opt) -> dict:
         dc = np.asarray(dr.detach(opt["sh_dc"].array)).reshape(-1, 3)
-        return cons.hidden_strand_error(0.5 + SH_C0 * dc, self.strand_seen(), self.neighbours,
-                                        self.m, self.s)
+        return cons.hidden_strand_error(0.5 + SH_C0 * dc, self.seen.reshape(self.m, self.s),
+                                        self.neighbours, self.m, self.s)
 
     def heldout_metrics(self, opt) -> dict:
         """PSNR / SSIM of the val and test frames in the hair mask and in the fg mask (head +
@@ -285,7 +288,7 @@ class Stage:
                     from ..gaussians.render import render_gaussians
 
                     img = render_gaussians(self.layers(opt, h.frame, degree), h.camera,
-                                           spp=self.cfg.metrics_spp, seed=10_000 + i,
+                                           spp=self.cfg.metrics_spp, seed=10_000,
                                            background=self.cfg.background).image
                     img = np.clip(np.asarray(img), 0, 1)
                     for key, v in (("hair_mask", h), ("full", f)):

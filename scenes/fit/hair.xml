@@ -28,6 +28,8 @@
     <default name="frame" value="rmf"/>
     <default name="sh_degree" value="3"/>
     <default name="sh_degree_every" value="100"/>
+    <default name="lr" value="0.05"/>
+    <default name="init_rgb" value="0.2"/>
     <default name="consistency" value="1.0"/>
     <default name="consistency_k" value="8"/>
     <default name="consistency_start" value="200"/>
@@ -57,7 +59,7 @@
         </loss>
 
         <group name="features">
-            <float name="lr" value="0.05"/>
+            <float name="lr" value="$lr"/>
             <float name="lr_final" value="0.005"/>
         </group>
         <group name="features_rest">
@@ -79,7 +81,7 @@
             <string name="frame" value="$frame"/>
             <integer name="sh_degree" value="$sh_degree"/>
             <integer name="sh_degree_every" value="$sh_degree_every"/>
-            <float name="init_rgb" value="0.2"/>
+            <float name="init_rgb" value="$init_rgb"/>
             <boolean name="footprint_filter" value="true"/>
             <float name="footprint_scale" value="0.29"/>
             <float name="consistency" value="$consistency"/>
