@@ -149,8 +149,9 @@ def check_roots_on_scalp(strands: np.ndarray, vertices: np.ndarray, faces: np.nd
     m = len(s)
     stats = {"strands": m, "max_root_mm": float(d.max() * 1e3), "median_root_mm": float(np.median(d) * 1e3),
              "far": int(far.sum()), "inside": int(inside.sum())}
-    fix = ("give the file's placement: <transform name=\"to_world\"> on the groom or strand_hair, "
-           "or placement=\"auto\" to fit the roots onto the scalp")
+    fix = ("give the file's placement: to_world (<transform name=\"to_world\"> on strand_hair; "
+           "<string name=\"to_world\" value=\"s tx ty tz\"/> or 16 numbers on <groom type=\"file\"> "
+           "and in the hair fit, -D to_world=...), or placement=\"auto\" to fit the roots onto the scalp")
     if far.sum() > allowed_fraction * m:
         raise StrandPlacementError(
             f"{source}: {far.sum()} of {m} strands have roots farther than {tolerance * 1e3:g} mm from the "

@@ -30,6 +30,12 @@ class StrandHairConfig:
     min_length         cleaning: drop strands shorter than this (metres)
     knn                neighbours per strand for the colour-consistency loss (0 = none)
     seed               for choosing / densifying
+    placement          "none": drawn where the file (and to_world) puts them; "check": refuse
+                       roots farther than root_tolerance_mm from the scalp of ``head`` (or
+                       strands starting inside it); "auto": fit the roots onto that scalp
+                       first (hair.placement), then check
+    head               FLAME model file of the head the strands grow on ("" = the bundled one)
+    root_tolerance_mm  the check's tolerance on the root-scalp distance
     """
 
     filename: str
@@ -40,8 +46,13 @@ class StrandHairConfig:
     min_length: float = 1e-3
     knn: int = 0
     seed: int = 0
+    placement: str = "none"
+    head: str = ""
+    root_tolerance_mm: float = 5.0
 
     def __post_init__(self):
+        if self.placement not in PLACEMENT_MODES:
+            raise ValueError(f"placement={self.placement!r}: choose one of {', '.join(PLACEMENT_MODES)}")
         if self.points_per_strand < 2:
             raise ValueError(f"points_per_strand={self.points_per_strand} must be >= 2")
         if self.strand_count < 0 or self.knn < 0:
@@ -69,6 +80,25 @@ class PreparedStrands:
         m, n = len(self.strands), int(self.strands.counts[0])
         c = self.strands.colors.reshape(m, n, 3)
         return 0.5 * (c[:, 1:] + c[:, :-1])
+
+
+PLACEMENT_MODES = ("none", "check", "auto")
+
+
+def _placed_on_head(dense: np.ndarray, config: StrandHairConfig, notes: list) -> np.ndarray:
+    """The strands checked against (``"auto"``: first fitted onto) the scalp of the head."""
+    from ..flame.model import load_flame
+    from .placement import place_strands
+
+    model = load_flame(config.head or None)
+    placed, stats = place_strands(dense, model.v_template, model.f, model.scalp_mask,
+                                  placement="auto" if config.placement == "auto" else "none",
+                                  source=str(config.filename),
+                                  tolerance=config.root_tolerance_mm * 1e-3)
+    notes.append(f"roots on the scalp of {config.head or 'the bundled head'}: median "
+                 f"{stats['median_root_mm']:.2f} mm, max {stats['max_root_mm']:.2f} mm"
+                 + (f" (placement auto, scale {stats['scale']:.4f})" if config.placement == "auto" else ""))
+    return placed
 
 
 def prepare_strands(config: StrandHairConfig, to_world: np.ndarray | None = None,
@@ -99,6 +129,8 @@ def prepare_strands(config: StrandHairConfig, to_world: np.ndarray | None = None
     if to_world is not None:
         t = np.asarray(to_world, np.float64).reshape(4, 4)
         dense = dense @ t[:3, :3].T + t[:3, 3]
+    if config.placement != "none":
+        dense = _placed_on_head(dense, config, notes)
     out = Strands.from_dense(dense.astype(np.float32), source=str(config.filename),
                              colors=None if colors is None else colors.reshape(-1, 3))
     if config.knn:

@@ -127,10 +127,24 @@ class Simulation:
             self.dropped_input = np.array([i for i, a in enumerate(strands) if len(a) < 2], np.int64)
             if not keep:
                 raise ValueError(f"{spec.filename}: no strand has 2 or more points")
-            return np.asarray(resample_arclength([strands[i] for i in keep], self.scene.guides.points), np.float64)
+            dense = np.asarray(resample_arclength([strands[i] for i in keep], self.scene.guides.points), np.float64)
+            return self._placed(dense, spec)
         from ..hair.groom import GroomConfig, generate_groom
 
         return generate_groom(self.head, GroomConfig(**spec.params), spec.seed, sdf=groom_sdf(self.head))
+
+    def _placed(self, dense: np.ndarray, spec) -> np.ndarray:
+        """A file's strands put on the head (``to_world``, ``placement``) and refused when their
+        roots miss its scalp (hair.placement.place_strands; the analytic sphere has no scalp)."""
+        if self.head.analytic_sphere:
+            return dense
+        from ..hair.placement import place_strands
+
+        p = spec.params
+        placed, _ = place_strands(dense, self.head.v_template, self.head.f, self.head.scalp_mask,
+                                  to_world=p.get("to_world") or None, placement=p.get("placement", "none"),
+                                  source=spec.filename, tolerance=p.get("root_tolerance_mm", 5.0) * 1e-3)
+        return placed
 
     def control(self, frame: int) -> Control:
         t0, t1 = frame * self.dt, (frame + 1) * self.dt

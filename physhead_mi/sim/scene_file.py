@@ -207,7 +207,8 @@ def _read_groom(reader: Reader, node: Node) -> GroomSpec:
     t = _typed(reader, node, ["procedural", "file"])
     gfields = {f.name: f for f in dataclasses.fields(GroomConfig)}
     own = {"seed": _p("random seed", 0), "settle": dict(dataclasses.fields(GroomSpec)[4].metadata)}
-    allowed = (set(gfields) if t == "procedural" else {"filename"}) | set(own)
+    file_keys = {"filename", "to_world", "placement", "root_tolerance_mm"}  # placement: hair.placement
+    allowed = (set(gfields) if t == "procedural" else file_keys) | set(own)
     spec = GroomSpec(type=t)
     for v in node.children:
         name = v.attrs.get("name")
@@ -219,11 +220,18 @@ def _read_groom(reader: Reader, node: Node) -> GroomSpec:
             spec.seed = reader.value(v, "int", own["seed"])
         elif name == "settle":
             spec.settle = reader.value(v, "float", own["settle"])
+        elif name in ("to_world", "placement"):
+            spec.params[name] = reader.value(v, "str", {})
+        elif name == "root_tolerance_mm":
+            spec.params[name] = reader.value(v, "float", {"low": 0.0})
         else:
             spec.params[name] = reader.value(v, field_kind(gfields[name]), dict(gfields[name].metadata))
     if t == "file":
         if not spec.filename:
             reader.fail(node, "<groom type=\"file\"> needs <string name=\"filename\" value=\"...\"/>")
+        if spec.params.get("placement", "none") not in ("none", "auto"):
+            reader.fail(node, f"<groom type=\"file\">: placement={spec.params['placement']!r}; "
+                              f"choose none (the file's frame, checked) or auto (fitted onto the scalp)")
         fp = Path(spec.filename)
         if not fp.is_absolute():
             fp = Path(reader.path).parent / fp

@@ -66,6 +66,19 @@ Strand hair (:monosp:`strand_hair`)
  * - to_world
    - |transform|
    - Applied to the strand points (thickness stays in world metres). (Default: identity)
+ * - placement
+   - |string|
+   - ``none``: drawn where the file and ``to_world`` put them; ``check``: refuse roots farther
+     than ``root_tolerance_mm`` from the scalp of ``head`` (or strands starting inside it), with
+     the file, how many strands and how far; ``auto``: fit the roots onto that scalp (similarity
+     transform, after ``to_world``), then check. (Default: none)
+ * - head
+   - |string|
+   - FLAME model file (``.pkl``/``.npz``) of the head the strands grow on, for ``placement``.
+     (Default: the bundled head)
+ * - root_tolerance_mm
+   - |float|
+   - Root-scalp distance refused above, mm. (Default: 5)
 
 The constructor returns the project's ``gaussians`` shape (through
 ``physhead_mi.gaussians.shape.make_strand_gaussian_shape``) under this shape's ``id``, so
@@ -124,6 +137,9 @@ PARAMS = (
     Param("extent", 3.0, "truncation radius (standard deviations)", low=1.0, high=10.0,
           convert=float),
     Param("to_world", None, "object-to-world transform"),
+    Param("placement", "none", "roots on a head: none | check | auto", choices=("none", "check", "auto")),
+    Param("head", "", "FLAME model the strands grow on (placement; empty: bundled)", convert=str),
+    Param("root_tolerance_mm", 5.0, "root-scalp distance refused above (mm)", low=0.0, convert=float),
 )
 
 
@@ -143,7 +159,9 @@ def make_strand_hair(props) -> mi.Shape:
     hair = StrandHairConfig(filename=str(path), up=cfg["up"], units=cfg["units"],
                             strand_count=cfg["strand_count"],
                             points_per_strand=cfg["points_per_strand"],
-                            min_length=cfg["min_length"], seed=cfg["seed"])
+                            min_length=cfg["min_length"], seed=cfg["seed"],
+                            placement=cfg["placement"], head=cfg["head"],
+                            root_tolerance_mm=cfg["root_tolerance_mm"])
     prepared = prepare_strands(hair, _matrix(cfg["to_world"]))
     if prepared.report.changed:
         mi.Log(mi.LogLevel.Info, f"{where}: cleaned {cfg['filename']}:\n{prepared.report}")
