@@ -168,3 +168,63 @@ def test07_strand_hair_shape_checks_its_head(variant_llvm_ad_rgb, head, files):
     ref = as_read(strands)
     mid = 0.5 * (ref[:, 1:] + ref[:, :-1]).reshape(-1, 3)
     np.testing.assert_allclose(means, mid, atol=3e-6)
+
+
+def test08_one_head_per_capture_scene(tmp_path):
+    """The simulation grooms on the head the capture draws: a FLAME <head> without a file takes
+    the capture's; another file, or a sphere, is refused."""
+    from physhead_mi.data.synthetic import CaptureHeadError, CaptureConfig, HeadSpec, one_head
+    from physhead_mi.sim.scene_file import parse_sim_string
+
+    (tmp_path / "mine.npz").write_bytes(b"")
+    (tmp_path / "other.npz").write_bytes(b"")
+    cfg = CaptureConfig(head=HeadSpec(filename=str(tmp_path / "mine.npz")), scene_file="cap.xml")
+    sim = SIM.format(file="x.data", extra="")
+    scene = parse_sim_string(sim, str(tmp_path / "s.xml"))
+    one_head(cfg, scene)
+    assert scene.head.filename == str((tmp_path / "mine.npz").resolve())
+    other = parse_sim_string(sim.replace('<head type="flame"/>',
+                                         f'<head type="flame"><string name="filename" value="{tmp_path / "other.npz"}"/></head>'),
+                             str(tmp_path / "s.xml"))
+    with pytest.raises(CaptureHeadError, match=r"cap.xml: two heads .*mine.npz.*other.npz; name the head once"):
+        one_head(cfg, other)
+    with pytest.raises(CaptureHeadError, match="two heads .*the bundled head"):
+        one_head(CaptureConfig(scene_file="cap.xml"), other)
+    sphere = parse_sim_string(sim.replace('<head type="flame"/>', '<head type="sphere"/>'), "s.xml")
+    with pytest.raises(CaptureHeadError, match="the <simulation> head is a sphere"):
+        one_head(cfg, sphere)
+    same = parse_sim_string(sim, "s.xml")
+    one_head(CaptureConfig(), same)
+    assert same.head.filename == ""                                  # bundled on both sides
+
+
+def test09_official_region_masks_through_the_restricted_unpickler(tmp_path):
+    import pickle
+
+    from physhead_mi.data.subject import load_head
+    from physhead_mi.data.synthetic import CaptureHeadError, official_regions
+    from physhead_mi.flame.safe_pickle import UnsafePickleError
+
+    head = load_head(None)
+    n = len(head.v_rest)
+    masks = {"scalp": np.arange(0, 100), "face": np.arange(200, 260), "left_ear": np.array([5, 6]),
+             "right_ear": np.array([7]), "boundary": np.array([1])}
+    with open(tmp_path / "FLAME_masks.pkl", "wb") as fh:
+        pickle.dump(masks, fh, protocol=2)
+    official_regions(head, str(tmp_path / "FLAME_masks.pkl"))
+    assert np.flatnonzero(head.regions["scalp"]).tolist() == list(range(100))
+    assert np.flatnonzero(head.regions["ears"]).tolist() == [5, 6, 7]
+    assert head.regions["face"].sum() == 60 and len(head.regions["scalp"]) == n
+    with open(tmp_path / "big.pkl", "wb") as fh:
+        pickle.dump({"scalp": np.array([n + 3])}, fh, protocol=2)
+    with pytest.raises(CaptureHeadError, match=f"indexes vertex {n + 3}, the head has {n} vertices"):
+        official_regions(head, str(tmp_path / "big.pkl"))
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    with open(tmp_path / "evil.pkl", "wb") as fh:
+        pickle.dump({"scalp": Evil()}, fh)
+    with pytest.raises(UnsafePickleError):
+        official_regions(head, str(tmp_path / "evil.pkl"))

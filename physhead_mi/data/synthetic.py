@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import PhysheadError
 from .cameras import RigConfig, camera_to_sensor, ring_rig, sphere_cap_rig
 from .dataset import FrameRecord, write_capture_index, write_flame_npz
 from .lighting import EnvLightConfig, area_light, envmap_emitter, sky_envmap
@@ -69,6 +70,7 @@ class RenderConfig:
 @dataclass
 class HeadSpec:
     filename: str = ""             # FLAME .pkl/.npz; "" = the bundled head
+    masks: str = ""                # FLAME's FLAME_masks.pkl (official topology); "" = geometric guess
     texture_resolution: int = 512
     roughness: float = 0.5
     specular: float = 0.4
@@ -229,6 +231,57 @@ def _interpolated_motion(transforms: list, dt: float):
     return motion
 
 
+class CaptureHeadError(PhysheadError, ValueError):
+    """A capture scene whose capture and simulation name different heads."""
+
+
+def one_head(cfg: CaptureConfig, scene) -> None:
+    """The simulation's head is the capture's: a FLAME ``<head>`` without a file in the
+    ``<simulation>`` takes the capture's model (a scene names its head once); a different file,
+    or a sphere, would groom and simulate the hair on another head than the one drawn: refused."""
+    h, mine = scene.head, cfg.head.filename
+    where = cfg.scene_file or "capture scene"
+    if h.type != "flame":
+        raise CaptureHeadError(f"{where}: the <simulation> head is a {h.type}, the capture draws "
+                               f"{mine or 'the bundled FLAME head'}; use <head type=\"flame\"/> in "
+                               f"<simulation> (it takes the capture's head)")
+    if h.filename and (not mine or Path(h.filename).resolve() != Path(mine).resolve()):
+        raise CaptureHeadError(f"{where}: two heads — <capture><head> draws {mine or 'the bundled head'}, "
+                               f"<simulation><head> grooms and simulates on {h.filename}; name the "
+                               f"head once, in <capture><head>, and leave <head type=\"flame\"/> "
+                               f"in <simulation> without a filename")
+    if mine and not h.filename:
+        h.filename = str(Path(mine).resolve())
+
+
+def official_regions(head: HeadAsset, path: str) -> None:
+    """Replace the head's region masks by FLAME's official ``FLAME_masks.pkl`` (vertex index
+    arrays per region, read through the restricted unpickler)."""
+    from ..flame.safe_pickle import load_pickle
+
+    d = load_pickle(path)
+    if not isinstance(d, dict) or "scalp" not in d:
+        raise CaptureHeadError(f"{path}: not FLAME_masks.pkl (a dict of vertex index arrays with "
+                               f"'scalp'); keys: {sorted(d) if isinstance(d, dict) else type(d).__name__}")
+    n = len(head.v_rest)
+    names = {"scalp": ("scalp",), "face": ("face",), "neck": ("neck",), "nose": ("nose",),
+             "lips": ("lips",), "forehead": ("forehead",), "ears": ("left_ear", "right_ear"),
+             "eye_left": ("left_eyeball",), "eye_right": ("right_eyeball",)}
+    regions = {}
+    for ours, theirs in names.items():
+        idx = [np.asarray(d[k], np.int64).ravel() for k in theirs if k in d]
+        if not idx:
+            continue
+        idx = np.concatenate(idx)
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise CaptureHeadError(f"{path}: region {ours!r} indexes vertex {idx.max()}, the head "
+                                   f"has {n} vertices (the masks are for FLAME's 5023-vertex topology)")
+        m = np.zeros(n, bool)
+        m[idx] = True
+        regions[ours] = m
+    head.regions.update(regions)
+
+
 def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: list, info: dict):
     """``(rest strands [m, n, 3] head frame, strands per timestep)``; ``(None, [None]*T)`` bald.
     ``info["simulation"]`` receives the simulation scene's settings when the simulator runs.
@@ -246,6 +299,7 @@ def hair_motion(cfg: CaptureConfig, head: HeadAsset, params: list[dict], notes: 
         from ..sim import load_sim_scene
 
         scene = load_sim_scene(cfg.scene_file, **cfg.defines)
+        one_head(cfg, scene)
         info["simulation"] = _jsonable(dataclasses.asdict(scene))
         dense = _file_strands(cfg.hair) if cfg.hair.filename else None
         sim = Simulation(scene, backend=cfg.motion.sim_backend, dense=dense)
@@ -526,6 +580,12 @@ def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict
     notes: list = []
     _hair_source(cfg)  # fail before any rendering
     head = load_head(cfg.head.filename or None)
+    if cfg.head.masks:
+        official_regions(head, cfg.head.masks)
+    info_regions = (f"official FLAME_masks.pkl: {cfg.head.masks}" if cfg.head.masks else
+                    "bundled head's own masks" if not cfg.head.filename else
+                    "geometric guess (flame.model.geometric_regions; give <head><string name=\"masks\"> "
+                    "FLAME_masks.pkl for the official ones)")
     texture, env = write_assets(cfg, head, root / "assets")
     params = motion_params(cfg.motion, head)
     verts = [head.posed_vertices(p) for p in params]
@@ -547,6 +607,7 @@ def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict
             r.index = i
     write_flame_npz(root / "canonical_flame_param.npz", rest_params)
     manifest = _manifest(cfg, head, notes, 0 if rest is None else len(rest), info)
+    manifest["head_regions"] = info_regions
     if static_cams:
         rest_seq = _Sequence(static_cams, [rest_params], [rest_verts], [rest], tag="static")
         srecs = write_sequence(cfg, root / "static", rest_seq, head, scenes, sparams,
