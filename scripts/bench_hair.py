@@ -174,6 +174,7 @@ def main(argv=None):
     ap.add_argument("--only", choices=("fits", "steps"), default=None)
     ap.add_argument("--counts", type=int, nargs="+", default=[1000, 10000, 60000])
     ap.add_argument("--head-iterations", type=int, default=150)
+    ap.add_argument("--variants", type=int, default=0, help="only the first N rows (0: all)")
     a = ap.parse_args(argv)
     physhead_mi.set_variant()
     from physhead_mi.machine import describe
@@ -201,6 +202,8 @@ def main(argv=None):
                     "long axis L (paper)": {"long_axis": 1.0},
                     "thickness 1e-4 (paper)": {"thickness": 1e-4},
                     "consistency on DC": {"consistency_colour": "dc"}}
+        if a.variants:
+            variants = {k: v for i, (k, v) in enumerate(variants.items()) if i < a.variants}
         rows = {}
         for name, d in variants.items():
             rows[name] = run_fit(cap, avatar, out / f"fit_{len(rows)}", res, its, **d)
