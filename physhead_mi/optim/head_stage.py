@@ -151,7 +151,7 @@ class Stage:
     """The ``head`` stage (module docstring; protocol: :mod:`physhead_mi.optim.loop`)."""
 
     Config = HeadConfig
-    layer = "head"           # fit_scene writes into OUT/head and calls land() afterwards
+    avatar_layer = "head"    # fit_scene writes into OUT/head and calls record_layer afterwards
 
     @classmethod
     def default_groups(cls) -> dict[str, Schedule]:
@@ -516,7 +516,7 @@ class Stage:
                                "frames matted onto black; psnr/ssim on sRGB, psnr_linear on linear"}
 
     @staticmethod
-    def land(cfg: FitConfig, avatar, result) -> None:
+    def record_layer(cfg: FitConfig, avatar, result) -> None:
         """After ``AVATAR/head`` is complete: record the layer in ``avatar.json``."""
         from ..avatar.folder import update_avatar_json
 

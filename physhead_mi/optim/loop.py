@@ -370,9 +370,9 @@ def fit_scene(scene, out, *, defines: dict | None = None, overwrite: bool = Fals
     from .config import load_fit_scene
 
     cfg = load_fit_scene(scene, **(defines or {}))
-    # a stage that makes one layer of an avatar folder (``Stage.layer``) writes OUT/<layer>
-    # and records it afterwards (``Stage.land``), leaving the avatar's other layers alone
-    layer = getattr(stage_class(cfg.stage), "layer", "")
+    # a stage that makes one layer of an avatar (``avatar_layer``) writes OUT/<layer>, and
+    # records it in OUT/avatar.json once that folder is complete (the other layers stay)
+    layer = getattr(stage_class(cfg.stage), "avatar_layer", "")
     with OutputDir(Path(out) / layer if layer else out, overwrite=overwrite, resume=resume,
                    command="fit") as o:
         result = fit(cfg, o.dir, resume=o.resumed, progress=progress, on_step=on_step)
@@ -381,5 +381,5 @@ def fit_scene(scene, out, *, defines: dict | None = None, overwrite: bool = Fals
                     "first_loss": result.first_loss, "final_loss": result.final_loss,
                     "validation": result.validation})
     if layer:
-        stage_class(cfg.stage).land(cfg, Path(out), result)
+        stage_class(cfg.stage).record_layer(cfg, Path(out), result)
     return result

@@ -13,6 +13,7 @@ import importlib
 STAGE_MODULES = {
     "colors": "physhead_mi.optim.colors",
     "head": "physhead_mi.optim.head_stage",
+    "hair": "physhead_mi.optim.hair",
 }
 
 
