@@ -362,7 +362,9 @@ def fit_scene(scene, out, *, defines: dict | None = None, overwrite: bool = Fals
     cfg = load_fit_scene(scene, **(defines or {}))
     # a stage that makes one layer of an avatar folder (``Stage.layer``) writes OUT/<layer>
     # and records it afterwards (``Stage.land``), leaving the avatar's other layers alone
-    layer = getattr(stage_class(cfg.stage), "layer", "")
+    # (hair17 names the same hooks ``avatar_layer`` / ``record_layer``: both are accepted)
+    cls = stage_class(cfg.stage)
+    layer = getattr(cls, "layer", "") or getattr(cls, "avatar_layer", "")
     with OutputDir(Path(out) / layer if layer else out, overwrite=overwrite, resume=resume,
                    command="fit") as o:
         result = fit(cfg, o.dir, resume=o.resumed, progress=progress, on_step=on_step)
@@ -371,5 +373,6 @@ def fit_scene(scene, out, *, defines: dict | None = None, overwrite: bool = Fals
                     "first_loss": result.first_loss, "final_loss": result.final_loss,
                     "validation": result.validation})
     if layer:
-        stage_class(cfg.stage).land(cfg, Path(out), result)
+        land = getattr(cls, "land", None) or getattr(cls, "record_layer")
+        land(cfg, Path(out), result)
     return result
