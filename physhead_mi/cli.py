@@ -31,6 +31,7 @@ SUBCOMMANDS = {
     "bald": "physhead_mi.commands.bald",
     "fit": "physhead_mi.commands.fit",
     "animate": "physhead_mi.commands.animate",
+    "evaluate": "physhead_mi.commands.evaluate",
 }
 
 EXIT_REFUSED = 2      # a bad file, scene, option or output folder (one line on stderr)

@@ -33,13 +33,14 @@ from ..mitsuba_scene import SceneError
 from ..xmlsyntax import Node, Reader, parse_xml
 from .cameras import RigConfig
 from .lighting import EnvLightConfig
-from .synthetic import (CaptureConfig, HairSpec, HeadSpec, MotionConfig, RenderConfig,
-                        SplitConfig)
+from .synthetic import (CaptureConfig, HairSpec, HeadSpec, HeldoutConfig, MotionConfig,
+                        RenderConfig, SplitConfig)
 from .texture import SkinTextureConfig
 
 SECTIONS = {"rig": RigConfig, "static_rig": RigConfig, "render": RenderConfig, "head": HeadSpec,
             "hair": HairSpec, "motion": MotionConfig, "envmap": EnvLightConfig,
-            "skin": SkinTextureConfig, "split": SplitConfig}
+            "skin": SkinTextureConfig, "split": SplitConfig,
+            "heldout": HeldoutConfig}  # heldout: issue 19's held-out motions
 
 
 @dataclass

@@ -146,6 +146,7 @@ class CaptureConfig:
     scene_file: str = ""           # the scene file (its <simulation> element moves the hair)
     defines: dict = field(default_factory=dict)
     has_simulation: bool = False
+    heldout: "HeldoutConfig" = field(default_factory=lambda: HeldoutConfig())  # issue 19
 
 
 # ---- motion ----------------------------------------------------------------------------------
@@ -562,5 +563,142 @@ def generate_capture(cfg: CaptureConfig, out_dir, progress: bool = True) -> dict
         "noise_floor_method": "two renders of camera 0 (last pose) with independent seeds; "
                               "PSNR of one against the converged image = 10 log10(2 / mse(a, b)), "
                               "8-bit sRGB values in [0, 1]"}
+    if cfg.heldout.names():   # issue 19: held-out motions, after the capture's own frames
+        manifest["heldout_motions"] = write_heldout_motions(cfg, root, head, scenes, sparams, cams,
+                                                            progress)
     write_capture_index(root, splits, manifest)
     return manifest
+
+
+# ---- held-out motions (issue 19): ground truth for motion the avatar never saw ----------------
+
+HELDOUT_MOTIONS = ("turn_fast", "wind_gust", "nod_talk")
+
+
+@dataclass
+class HeldoutConfig:
+    """Held-out motion sequences, rendered from some of the capture's cameras at the held-out spp
+    into ``motions/<name>/`` (the capture layout, one ``test`` split), every strand simulated by
+    the capture's ``<simulation>`` and saved per frame (``strands/TTTTT.npz``) with the rest pose
+    (``strands_rest.npz``, head frame). ``motions``: comma-separated names of
+    :data:`HELDOUT_MOTIONS` ("" = none); ``cameras``: capture camera indices ("val" = the val
+    camera and camera 0)."""
+
+    motions: str = ""
+    frames: int = 8
+    fps: float = 24.0
+    cameras: str = "val"
+    wind_speed: float = 3.0        # m/s, the gust of "wind_gust"
+
+    def names(self) -> list[str]:
+        out = [m.strip() for m in self.motions.split(",") if m.strip()]
+        bad = [m for m in out if m not in HELDOUT_MOTIONS]
+        if bad:
+            raise ValueError(f"heldout: unknown motion(s) {', '.join(bad)}; choose from "
+                             f"{', '.join(HELDOUT_MOTIONS)}")
+        return out
+
+    def __post_init__(self):
+        self.names()
+        if self.frames < 2 or self.fps <= 0:
+            raise ValueError(f"heldout: need frames >= 2 and fps > 0, got {self.frames}, {self.fps}")
+
+
+def heldout_motion_params(name: str, frames: int, fps: float, head: HeadAsset) -> list[dict]:
+    """FLAME parameters per frame of a held-out motion: ``turn_fast`` (±40° yaw in 0.5 s: faster
+    and wider than the capture's turn), ``wind_gust`` (a still head: the wind moves the hair),
+    ``nod_talk`` (±15° neck pitch at 1 Hz with the jaw opening at 3 Hz)."""
+    n_expr = max(head.n_expr, 0)
+    out = []
+    for t in range(frames):
+        s = t / fps
+        p = {"translation": np.zeros(3), "rotation": np.zeros(3), "neck_pose": np.zeros(3),
+             "jaw_pose": np.zeros(3), "eyes_pose": np.zeros(6), "shape": np.zeros(head.n_shape),
+             "expr": np.zeros(n_expr), "static_offset": np.zeros((len(head.v_rest), 3))}
+        if name == "turn_fast":
+            p["rotation"][1] = math.radians(40.0) * math.sin(2 * math.pi * s / 0.5)
+        elif name == "nod_talk":
+            p["neck_pose"][0] = math.radians(15.0) * math.sin(2 * math.pi * s)
+            p["jaw_pose"][0] = 0.2 * 0.5 * (1 - math.cos(2 * math.pi * 3.0 * s))
+            if n_expr:
+                p["expr"][0] = 0.8 * math.sin(2 * math.pi * 1.5 * s) ** 2
+        out.append(p)
+    return out
+
+
+def heldout_sim_scene(cfg: CaptureConfig, name: str):
+    """The capture's ``<simulation>`` scene for the held-out motion ``name`` (``wind_gust`` adds a
+    gusty side wind); the evaluation's animation-error sweep starts from the same scene."""
+    from ..sim import load_sim_scene
+    from ..sim.effects import WindConfig
+
+    if not (cfg.has_simulation and cfg.scene_file):
+        raise ValueError("held-out motions need a <simulation> element in the capture scene")
+    scene = load_sim_scene(cfg.scene_file, **cfg.defines)
+    if name == "wind_gust":
+        scene.effects["wind"] = WindConfig(direction=(1.0, 0.0, 0.3), speed=cfg.heldout.wind_speed,
+                                           coupling=2.0, gust_amplitude=0.6, gust_frequency=1.5)
+    return scene
+
+
+def heldout_hair(cfg: CaptureConfig, head: HeadAsset, name: str, params: list[dict]):
+    """``(rest [m, n, 3] head frame, strands per frame [m, n, 3] world, sim settings)``: every
+    strand simulated by the capture's ``<simulation>`` (the same groom, settle and substeps as
+    the capture), plus a gusty side wind for ``wind_gust``."""
+    from ..sim.run import Simulation
+
+    scene = heldout_sim_scene(cfg, name)
+    dt = 1.0 / cfg.heldout.fps
+    transforms = [head_transform(head, p) for p in params]
+    dense = _file_strands(cfg.hair) if cfg.hair.filename else None
+    sim = Simulation(scene, backend=cfg.motion.sim_backend, dense=dense)
+    sim.dt, sim.motion = dt, _interpolated_motion(transforms, dt)
+    rest = np.asarray(sim.rest(), np.float64)
+    out = [rest @ transforms[0][0].T + transforms[0][1]]
+    for dense_t, _ in sim.run(len(params) - 1):
+        out.append(np.asarray(dense_t, np.float64))
+    settings = {"substeps": scene.solver.substeps, "iterations": scene.solver.iterations,
+                "guides": scene.guides.type, "effects": sorted(scene.effects), "fps": cfg.heldout.fps}
+    return rest, out, settings
+
+
+def _heldout_cameras(cfg: CaptureConfig, cams: list) -> list[int]:
+    spec = cfg.heldout.cameras.strip()
+    if spec == "val":
+        val = cfg.split.val_camera if cfg.split.val_camera >= 0 else (
+            len(cams) // 2 if len(cams) >= 4 else None)
+        return sorted({0} | ({val} if val is not None else set()))
+    idx = [int(c) for c in spec.split(",") if c.strip()]
+    if not idx or any(not 0 <= c < len(cams) for c in idx):
+        raise ValueError(f"heldout: cameras {spec!r} must be indices in 0..{len(cams) - 1} or 'val'")
+    return idx
+
+
+def write_heldout_motions(cfg: CaptureConfig, root: Path, head: HeadAsset, scenes, sparams,
+                          cams: list, progress: bool = True) -> dict:
+    """Render every held-out motion of ``cfg.heldout`` into ``root/motions/<name>/``; returns
+    ``{name: {frames, fps, cameras, simulation}}`` for the manifest."""
+    from tqdm import tqdm
+
+    info = {}
+    idx = _heldout_cameras(cfg, cams)
+    for name in cfg.heldout.names():
+        params = heldout_motion_params(name, cfg.heldout.frames, cfg.heldout.fps, head)
+        verts = [head.posed_vertices(p) for p in params]
+        rest, strands, settings = heldout_hair(cfg, head, name, params)
+        folder = root / "motions" / name
+        folder.mkdir(parents=True, exist_ok=True)
+        np.savez(folder / "strands_rest.npz", strands=rest.astype(np.float32))
+        bar = tqdm(total=len(params) * len(idx), desc=f"motion {name}", unit="view",
+                   disable=not progress)
+        seq = _Sequence([cams[i] for i in idx], params, verts, strands, tag=f"motion_{name}")
+        recs = write_sequence(cfg, folder, seq, head, scenes, sparams, lambda t, c: "test", bar)
+        bar.close()
+        for i, r in enumerate(recs):
+            r.index, r.extra = i, dict(getattr(r, "extra", None) or {}, capture_camera=idx[r.camera_index])
+        entry = {"frames": len(params), "fps": cfg.heldout.fps, "cameras": idx,
+                 "simulation": settings, "spp": cfg.render.spp_of("heldout")}
+        write_capture_index(folder, {"test": recs}, {"format": "physhead-mi held-out motion",
+                                                     "motion": name, **entry})
+        info[name] = entry
+    return info

@@ -74,3 +74,61 @@ def ssim(a, b, data_range: float = 1.0, mask=None) -> float:
     if w.sum() <= 0:
         raise ValueError("mask is empty: no pixel to compare")
     return float((w * smap).sum() / w.sum())
+
+
+def flip_available() -> bool:
+    """Whether NVIDIA ꟻLIP (``flip-evaluator``, the optional extra ``flip``) is installed."""
+    import importlib.util
+
+    return importlib.util.find_spec("flip_evaluator") is not None
+
+
+def flip(a, b, mask=None) -> float:
+    """Mean LDR-ꟻLIP error (0 = identical, 1 = most different) of sRGB images ``[H, W, 3]`` in
+    [0, 1]; ``a`` the test image, ``b`` the reference (``flip_evaluator.evaluate(reference, test,
+    "LDR")``); masked: the mask-weighted mean of its error map. Needs the extra ``flip``."""
+    if not flip_available():
+        raise ImportError("ꟻLIP needs flip-evaluator: pip install 'physhead-mi[flip]'")
+    import flip_evaluator
+
+    a, b = _pair(a, b)
+    emap, mean, _ = flip_evaluator.evaluate(np.ascontiguousarray(b, np.float32),
+                                            np.ascontiguousarray(a, np.float32), "LDR")
+    if mask is None:
+        return float(mean)
+    emap = np.asarray(emap, np.float64).reshape(a.shape[:2])
+    w = np.asarray(mask, np.float64)
+    if w.shape != emap.shape or w.sum() <= 0:
+        raise ValueError(f"mask {w.shape} must match the image {emap.shape} and not be empty")
+    return float((w * emap).sum() / w.sum())
+
+
+def lpips_status() -> str:
+    """``"available"`` when ``lpips`` and its AlexNet weights are installed locally, else why not
+    (LPIPS is never downloaded at run time: its weights cannot be fetched here)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.find_spec("lpips")
+    if spec is None:
+        return "not computed: the lpips package is not installed"
+    weights = Path(spec.origin).parent / "weights" / "v0.1" / "alex.pth"
+    torch_hub = Path.home() / ".cache" / "torch" / "hub" / "checkpoints"
+    if not weights.is_file() or not any(torch_hub.glob("alexnet-*.pth")):
+        return "not computed: lpips is installed but its weights are not present locally"
+    return "available"
+
+
+def lpips(a, b) -> float:
+    """LPIPS (AlexNet) of sRGB images ``[H, W, 3]`` in [0, 1]; only when :func:`lpips_status` is
+    ``"available"`` (raises otherwise)."""
+    status = lpips_status()
+    if status != "available":
+        raise ImportError(f"LPIPS {status}")
+    import lpips as _lpips
+    import torch
+
+    net = _lpips.LPIPS(net="alex", verbose=False)
+    t = [torch.from_numpy(np.asarray(x, np.float32)).permute(2, 0, 1)[None] * 2 - 1 for x in (a, b)]
+    with torch.no_grad():
+        return float(net(*t).item())

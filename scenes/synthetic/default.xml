@@ -14,6 +14,9 @@
     <default name="fps" value="6"/>
     <default name="strands" value="2000"/>
     <default name="seed" value="0"/>
+    <!-- held-out motions for the evaluation (issue 19): e.g. -D motions="turn_fast, wind_gust, nod_talk" -->
+    <default name="motions" value=""/>
+    <default name="motion_frames" value="8"/>
 
     <capture type="synthetic">
         <integer name="seed" value="$seed"/>
@@ -71,6 +74,12 @@
             <float name="size" value="0.4"/>
             <rgb name="radiance" value="3, 3, 3.3"/>
         </area_light>
+        <heldout>
+            <string name="motions" value="$motions"/>
+            <integer name="frames" value="$motion_frames"/>
+            <float name="fps" value="24"/>
+            <string name="cameras" value="val"/>
+        </heldout>
     </capture>
 
     <!-- ground-truth hair motion: every strand simulated (guides "all"), many substeps -->
