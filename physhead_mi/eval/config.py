@@ -56,6 +56,7 @@ class EvalConfig:
     head_iterations: int = field(default=300, metadata=meta("head-stage iterations of a fitted row", 1))
     hair_iterations: int = field(default=200, metadata=meta("hair-stage iterations of a fitted row", 1))
     bald_iterations: int = field(default=60, metadata=meta("bald-stage texture iterations", 1))
+    bald_texres: int = field(default=256, metadata=meta("bald-stage texture resolution", 16, 8192))
     spp: int = field(default=4, metadata=meta("samples per pixel of the avatar renders", 1, 4096))
     render_guides: int = field(default=300, metadata=meta("guide strands animating the avatar's hair", 1))
     max_views: int = field(default=0, metadata=meta("at most this many images per split (0 = all)", 0))

@@ -93,7 +93,8 @@ def flip(a, b, mask=None) -> float:
 
     a, b = _pair(a, b)
     emap, mean, _ = flip_evaluator.evaluate(np.ascontiguousarray(b, np.float32),
-                                            np.ascontiguousarray(a, np.float32), "LDR")
+                                            np.ascontiguousarray(a, np.float32), "LDR",
+                                            applyMagma=False)   # the error map, not its colours
     if mask is None:
         return float(mean)
     emap = np.asarray(emap, np.float64).reshape(a.shape[:2])

@@ -46,7 +46,8 @@ def run_bald_stage(cfg: EvalConfig, out: Path) -> Path:
     if out.is_dir() and read_manifest(out, require=False) is not None:
         return out
     bcfg = load_bald_scene(SCENES / "bald" / "default.xml", capture=cfg.capture,
-                           iterations=str(cfg.bald_iterations), res=str(cfg.res))
+                           iterations=str(cfg.bald_iterations), res=str(cfg.res),
+                           texres=str(cfg.bald_texres))
     with OutputDir(out, overwrite=True, command="bald") as o:
         run_bald(bcfg, o.dir)
         o.manifest({"capture": cfg.capture, "from": "physhead-mi evaluate"})
@@ -236,23 +237,27 @@ def run_row(row: RowConfig, cfg: EvalConfig, out: Path, done: dict, sets: list[d
     return entry
 
 
-def _ray_row(row, cfg, out, done, sets, variant):
-    from ..variant import set_variant
+def _ray_row(row, cfg, out, done, variant):
+    from .rowjob import run_in_subprocess
 
-    set_variant(variant)
-    return run_row(row, cfg, out, done, sets)
+    return run_in_subprocess(row, cfg, out, done, variant)
 
 
 def run_rows(cfg: EvalConfig, out, sets: list[dict], ray_address: str | None = None,
              progress=print) -> list[dict]:
-    """Every selected row, in the scene's order (or as Ray tasks at ``ray_address``)."""
+    """Every selected row, in the scene's order, each in its own process
+    (:mod:`physhead_mi.eval.rowjob`), or as Ray tasks at ``ray_address``."""
+    import mitsuba as mi
+
+    from .rowjob import run_in_subprocess
+
     rows = cfg.selected_rows()
     done: dict = {}
     if ray_address is None:
         results = []
         for row in rows:
             progress(f"evaluate: row {row.name} ...")
-            r = run_row(row, cfg, Path(out), done, sets)
+            r = run_in_subprocess(row, cfg, Path(out), dict(done), mi.variant())
             if r["status"] == "ok":
                 done[row.name] = r["avatar"]
             progress(f"evaluate: row {row.name} {r['status']} ({r['cost']['minutes']:.1f} min)"
@@ -263,14 +268,13 @@ def run_rows(cfg: EvalConfig, out, sets: list[dict], ray_address: str | None = N
         import ray
     except ImportError:
         raise RowError("--ray needs Ray: pip install 'physhead-mi[cluster]'") from None
-    import mitsuba as mi
 
     ray.init(address=ray_address, ignore_reinit_error=True)
     task = ray.remote(_ray_row)
     by_name = {}
     # rows that copy another's head layer wait for it: two waves
     for wave in ([r for r in rows if not r.head_from], [r for r in rows if r.head_from]):
-        refs = [(r, task.remote(r, cfg, Path(out), dict(done), sets, mi.variant())) for r in wave]
+        refs = [(r, task.remote(r, cfg, Path(out), dict(done), mi.variant())) for r in wave]
         for r, ref in refs:
             res = ray.get(ref)
             by_name[r.name] = res
