@@ -82,8 +82,14 @@ def make_avatar(folder, strands):
     return folder
 
 
+pytestmark = pytest.mark.slow   # a capture, renders and simulations: minutes on 2 cores
+
+
 @pytest.fixture(scope="module")
-def evaluated(tmp_path_factory, variant_llvm_ad_rgb):
+def evaluated(tmp_path_factory):
+    from physhead_mi.variant import set_variant
+
+    set_variant("llvm_ad_rgb")
     tmp = tmp_path_factory.mktemp("eval")
     (tmp / "capture.xml").write_text(CAPTURE)
     cap = tmp / "cap"
@@ -131,7 +137,7 @@ def test03_report_numbers_equal_metrics_json(evaluated):
     full = next(r for r in m["rows"] if r["name"] == "full")
     checked = 0
     for key, s in full["metrics"].items():
-        section = report.split(key.split("/", 1)[-1], 1)[1]
+        section = report.split(f"[`{key}`]", 1)[1]
         line = next(ln for ln in section.splitlines() if ln.startswith("| full |"))
         cells = [c.strip() for c in line.strip("|").split("|")]
         for col, name in zip(cells[1:6], ("psnr", "ssim", "flip", "psnr_hair", "ssim_hair")):

@@ -84,7 +84,8 @@ def capture_config(capture_dir):
 
 def simulate_setting(cfg, name: str, rest, params: list, fps: float, setting: SimSetting,
                      backend: str = "numpy"):
-    """Dense strands per frame ``[m, n, 3]`` (world) for one setting, and the seconds it took."""
+    """Dense strands per frame ``[m, n, 3]`` (world) for one setting, and the seconds its frames
+    took (simulation + propagation; the set-up of the collider is left out)."""
     from ..data.synthetic import _interpolated_motion, head_transform, heldout_sim_scene
     from ..data.subject import load_head
     from ..sim.run import Simulation
@@ -99,10 +100,10 @@ def simulate_setting(cfg, name: str, rest, params: list, fps: float, setting: Si
                                                            iterations=setting.iterations))
     head = load_head(cfg.head.filename or None)
     transforms = [head_transform(head, p) for p in params]
-    t0 = time.perf_counter()
     sim = Simulation(scene, backend=backend, dense=rest)
     sim.dt = 1.0 / fps
     sim.motion = _interpolated_motion(transforms, sim.dt)
+    t0 = time.perf_counter()          # the frames only (not the collider's set-up)
     out = [rest @ transforms[0][0].T + transforms[0][1]]
     for dense, _ in sim.run(len(params) - 1):
         out.append(np.asarray(dense, np.float64))

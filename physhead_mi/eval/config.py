@@ -55,6 +55,7 @@ class EvalConfig:
     res: int = field(default=0, metadata=meta("fitting resolution (0 = the capture's)", 0, 8192))
     head_iterations: int = field(default=300, metadata=meta("head-stage iterations of a fitted row", 1))
     hair_iterations: int = field(default=200, metadata=meta("hair-stage iterations of a fitted row", 1))
+    consistency_start: int = field(default=50, metadata=meta("hair stage: consistency from this step", 0))
     bald_iterations: int = field(default=60, metadata=meta("bald-stage texture iterations", 1))
     bald_texres: int = field(default=256, metadata=meta("bald-stage texture resolution", 16, 8192))
     spp: int = field(default=4, metadata=meta("samples per pixel of the avatar renders", 1, 4096))

@@ -21,6 +21,8 @@ def fmt(x, digits: int) -> str:
     """A number as the report prints it (``—`` for missing, ``inf`` for identical images)."""
     if x is None:
         return "—"
+    if isinstance(x, str):              # metrics.json writes infinities as "inf"
+        return x
     if isinstance(x, float) and math.isinf(x):
         return "inf"
     return f"{x:.{digits}f}"
@@ -75,7 +77,7 @@ def write_report_md(metrics: dict, path) -> Path:
          f"LPIPS: {m['lpips']}. ꟻLIP: {'flip-evaluator' if m['flip'] else 'not installed (pip install physhead-mi[flip])'}.", ""]
     titles = {"novel_view": "Novel view (the val camera)", "self_reenactment": "Self-reenactment (test timesteps)"}
     for key in m["sets"]:
-        L += [f"## {titles.get(key, 'Novel motion: ' + key.split('/', 1)[-1])}", "",
+        L += [f"## {titles.get(key, 'Novel motion: ' + key.split('/', 1)[-1])} [`{key}`]", "",
               *_metric_table(m, key), ""]
     L += ["## Animation error (dense strands vs the all-strand ground truth)", "",
           *_animation_table(m), "",

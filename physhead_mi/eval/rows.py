@@ -93,7 +93,8 @@ def make_avatar(row: RowConfig, cfg: EvalConfig, work: Path, done: dict) -> tupl
     if row.hair:
         t = time.perf_counter()
         _fit("hair.xml", av, dict(common, capture=cfg.capture, avatar=str(av),
-                                  iterations=cfg.hair_iterations, consistency=row.consistency))
+                                  iterations=cfg.hair_iterations, consistency=row.consistency,
+                                  consistency_start=min(cfg.consistency_start, cfg.hair_iterations // 2)))
         stages["hair"] = time.perf_counter() - t
     return av, {"stages": stages, "given": False}
 
