@@ -156,3 +156,23 @@ def test04_animation_error_all_strands_at_ground_truth_settings_is_zero(evaluate
     assert rows[("10", 4)]["mean_mm"] > 0.01            # 10 guides for 40 strands: an error
     same = animation_error(cap, "turn_fast", [SimSetting("all", 4, 2)])[0]
     assert same["mean_mm"] < 1e-4 and same["max_mm"] < 1e-3
+
+
+def test05_rows_as_ray_tasks_on_a_local_instance(evaluated, tmp_path):
+    ray = pytest.importorskip("ray")
+    from physhead_mi.eval.config import parse_eval_string
+    from physhead_mi.eval.rows import evaluation_sets, run_rows
+
+    cap, out, m = evaluated
+    av = Path(m["rows"][0]["avatar"])
+    av = av if av.is_absolute() else out / av
+    cfg = parse_eval_string(EVAL, "eval.xml", capture=str(cap), avatar=str(av))
+    try:
+        rows = run_rows(cfg, tmp_path, evaluation_sets(cfg), ray_address="local")
+    finally:
+        ray.shutdown()
+    by = {r["name"]: r for r in rows}
+    assert by["missing"]["status"] == "failed" and by["full"]["status"] == "ok"
+    ref = next(r for r in m["rows"] if r["name"] == "full")
+    key = "novel_motion/turn_fast"
+    assert by["full"]["metrics"][key]["mean"]["psnr"] == pytest.approx(ref["metrics"][key]["mean"]["psnr"], abs=1e-9)
