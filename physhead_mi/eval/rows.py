@@ -8,8 +8,11 @@ its error — and the others go on.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
+import subprocess
+import sys
 import time
 import traceback
 from pathlib import Path
@@ -29,28 +32,42 @@ class RowError(PhysheadError):
 
 # ---------------------------------------------------------------- making the avatar
 
-def _fit(scene: str, out: Path, defines: dict) -> dict:
-    from ..optim.loop import fit_scene
+def _cli(args: list, log: Path) -> None:
+    """One ``physhead-mi`` command in a child process (the stages import ``eval.metrics``; the
+    evaluation runs them as commands rather than importing them back)."""
+    with open(log, "a") as fh:
+        fh.write("$ physhead-mi " + " ".join(map(str, args)) + "\n")
+        fh.flush()
+        import mitsuba as mi
 
-    r = fit_scene(SCENES / "fit" / scene, out, defines={k: str(v) for k, v in defines.items()},
-                  overwrite=True, progress=False)
-    return {"steps": r.steps, "seconds": r.seconds, "validation": r.validation}
+        variant = ["--variant", mi.variant()] if mi.variant() else []
+        proc = subprocess.run([sys.executable, "-m", "physhead_mi.cli", *variant, *map(str, args)],
+                              stdout=fh, stderr=subprocess.STDOUT)
+    if proc.returncode != 0:
+        lines = log.read_text().strip().splitlines()
+        raise RowError(f"`physhead-mi {args[0]} {args[1]}` exited with {proc.returncode}: "
+                       f"{lines[-1] if lines else '(no output)'} (log: {log})")
+
+
+def _defines(d: dict) -> list:
+    return [x for k, v in d.items() for x in ("-D", f"{k}={v}")]
+
+
+def _fit(scene: str, out: Path, defines: dict) -> None:
+    _cli(["fit", SCENES / "fit" / scene, *_defines(defines), "--out", out, "--overwrite", "--quiet"],
+         out.parent / "stages.log")
 
 
 def run_bald_stage(cfg: EvalConfig, out: Path) -> Path:
     """The bald stage (texture remover) on the capture, into ``out`` (skipped when done)."""
-    from ..bald.config import load_bald_scene
-    from ..bald.pipeline import run_bald
-    from ..io.output import OutputDir, read_manifest
+    from ..io.output import read_manifest
 
     if out.is_dir() and read_manifest(out, require=False) is not None:
         return out
-    bcfg = load_bald_scene(SCENES / "bald" / "default.xml", capture=cfg.capture,
-                           iterations=str(cfg.bald_iterations), res=str(cfg.res),
-                           texres=str(cfg.bald_texres))
-    with OutputDir(out, overwrite=True, command="bald") as o:
-        run_bald(bcfg, o.dir)
-        o.manifest({"capture": cfg.capture, "from": "physhead-mi evaluate"})
+    _cli(["bald", SCENES / "bald" / "default.xml",
+          *_defines({"capture": cfg.capture, "iterations": cfg.bald_iterations, "res": cfg.res,
+                     "texres": cfg.bald_texres}), "--out", out, "--overwrite"],
+         out.parent / "bald.log")
     return out
 
 
@@ -238,9 +255,40 @@ def run_row(row: RowConfig, cfg: EvalConfig, out: Path, done: dict, sets: list[d
     return entry
 
 
-def _ray_row(row, cfg, out, done, variant):
-    from .rowjob import run_in_subprocess
+def job_config(cfg) -> dict:
+    return dataclasses.asdict(cfg)
 
+
+def config_from_job(d: dict):
+    from .config import EvalConfig, RowConfig
+
+    d = dict(d)
+    rows = [RowConfig(**r) for r in d.pop("row_list")]
+    return EvalConfig(**d, row_list=rows)
+
+
+def run_in_subprocess(row, cfg, out: Path, done: dict, variant: str) -> dict:
+    """Run :func:`physhead_mi.eval.rows.run_row` for ``row`` in a child interpreter."""
+    work = Path(out) / "rows" / row.name
+    work.mkdir(parents=True, exist_ok=True)
+    job, result = work / "job.json", work / "result.json"
+    result.unlink(missing_ok=True)
+    job.write_text(json.dumps({"config": job_config(cfg), "row": dataclasses.asdict(row),
+                               "out": str(out), "done": done, "variant": variant}))
+    t0 = time.perf_counter()
+    with open(work / "log.txt", "w") as log:
+        proc = subprocess.run([sys.executable, "-m", "physhead_mi.eval.rowjob", str(job), str(result)],
+                              stdout=log, stderr=subprocess.STDOUT)
+    if result.is_file():
+        return json.loads(result.read_text())
+    tail = (work / "log.txt").read_text()[-600:]
+    return {"name": row.name, "label": row.label or row.name, "status": "failed",
+            "error": f"the row's process exited with code {proc.returncode} and no result; "
+                     f"end of its log: {tail.strip().splitlines()[-1] if tail.strip() else '(empty)'}",
+            "cost": {"minutes": (time.perf_counter() - t0) / 60}}
+
+
+def _ray_row(row, cfg, out, done, variant):
     return run_in_subprocess(row, cfg, out, done, variant)
 
 
@@ -249,8 +297,6 @@ def run_rows(cfg: EvalConfig, out, sets: list[dict], ray_address: str | None = N
     """Every selected row, in the scene's order, each in its own process
     (:mod:`physhead_mi.eval.rowjob`), or as Ray tasks at ``ray_address``."""
     import mitsuba as mi
-
-    from .rowjob import run_in_subprocess
 
     rows = cfg.selected_rows()
     done: dict = {}
