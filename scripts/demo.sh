@@ -1,16 +1,24 @@
 #!/usr/bin/env bash
 # The whole chain on a small configuration: capture -> bald -> head -> hair -> animate -> evaluate.
-# Usage: scripts/demo.sh [OUT]   (default out/demo; PHYSHEAD_MI=... to use another executable)
+# Usage: scripts/demo.sh [OUT]   (default out/demo; PHYSHEAD_MI=... to use another executable;
+#        DEMO_FROM=hair resumes at that stage, keeping the earlier stages' folders)
 # Ends by printing where the report and the video are. Each stage's time goes to OUT/times.txt.
 set -euo pipefail
 OUT=${1:-out/demo}
 PM=${PHYSHEAD_MI:-.venv/bin/physhead-mi}
 RES=${DEMO_RES:-64}
 mkdir -p "$OUT"
-: > "$OUT/times.txt"
+[ "${DEMO_FROM:-capture}" = capture ] && : > "$OUT/times.txt"
+
+STAGES="capture bald head hair animate evaluate"
+FROM=${DEMO_FROM:-capture}
+case " $STAGES " in *" $FROM "*) ;; *) echo "demo: DEMO_FROM=$FROM; choose one of: $STAGES" >&2; exit 2;; esac
+SKIPPING=1
 
 stage() {   # stage NAME command...: run one stage, fail clearly, record its seconds
     local name=$1; shift
+    [ "$name" = "$FROM" ] && SKIPPING=0
+    if [ $SKIPPING = 1 ]; then echo "== demo: $name (skipped: DEMO_FROM=$FROM)"; return; fi
     echo "== demo: $name"
     local t0=$SECONDS
     if ! "$@"; then
@@ -27,7 +35,7 @@ for f in scenes/synthetic/default.xml scenes/bald/default.xml scenes/fit/head.xm
 done
 
 T0=$SECONDS
-rm -rf "$OUT/capture"   # the capture command never writes into a non-empty folder
+[ "$FROM" = capture ] && rm -rf "$OUT/capture"   # the capture command never writes into a non-empty folder
 stage capture "$PM" capture scenes/synthetic/default.xml --out "$OUT/capture" \
     --views 4 --frames 4 --res "$RES" --spp 4 --static-views 0 --strands 300 --quiet \
     -D motions="turn_fast, wind_gust" -D motion_frames=6 -D heldout_spp=16 -D bald_spp=16
@@ -36,7 +44,7 @@ stage bald "$PM" bald scenes/bald/default.xml -D capture="$OUT/capture" -D itera
 stage head "$PM" fit scenes/fit/head.xml -D capture="$OUT/capture" -D bald="$OUT/bald" \
     -D iterations=120 --out "$OUT/avatar" --overwrite --quiet
 stage hair "$PM" fit scenes/fit/hair.xml -D capture="$OUT/capture" -D avatar="$OUT/avatar" \
-    -D iterations=60 -D consistency_start=20 --out "$OUT/avatar" --overwrite --quiet
+    -D iterations=60 -D consistency_start=20 -D res=0 --out "$OUT/avatar" --overwrite --quiet
 stage animate "$PM" animate scenes/animate/shake.xml -D avatar="$OUT/avatar" -D frames=12 \
     -D res="$RES" -D guides=100 --out "$OUT/anim" --overwrite
 stage evaluate "$PM" evaluate scenes/eval/default.xml -D capture="$OUT/capture" \
