@@ -9,16 +9,13 @@ PYTEST_ARGS ?=
 setup:
 	@bash scripts/setup.sh
 
-# The longest chain that exists: check the install, simulate hair on the bundled head, make a small
-# path-traced synthetic capture (bundled FLAME head + simulated groom), then draw one of its
-# ground-truth grooms as strand Gaussians with gaussian_splat. About a minute on 2 cores.
+# The whole chain on a small configuration (scripts/demo.sh): a path-traced synthetic capture
+# (bundled FLAME head + simulated groom) -> bald images -> head layer -> hair layer -> an animation
+# with simulated hair -> the evaluation report. Ends by printing where the report and the video are.
 DEMO ?= out/demo
 demo: setup
 	$(VENV)/bin/physhead-mi doctor
-	$(VENV)/bin/physhead-mi simulate scenes/sim/headshake.xml --frames 24 --out $(DEMO)/headshake --overwrite
-	$(VENV)/bin/physhead-mi capture scenes/synthetic/default.xml --out $(DEMO)/capture --views 4 --frames 2 --res 128 --spp 16 --static-views 4 --strands 1000 --overwrite
-	$(VENV)/bin/physhead-mi render scenes/hair/strands_splat.xml -D strands=$(DEMO)/capture/strands/00001.npz -D res=128 --out $(DEMO)/hair_splat.exr --out $(DEMO)/hair_splat.png
-	@echo "demo: outputs under $(DEMO)/ (capture: $(DEMO)/capture/transforms_train.json, images/, bald/, *_masks/)"
+	PHYSHEAD_MI=$(VENV)/bin/physhead-mi bash scripts/demo.sh $(DEMO)
 
 # pytest exits 5 when it collected no test: not a failure of the suite itself
 test: setup

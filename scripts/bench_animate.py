@@ -32,7 +32,7 @@ def build_avatar(folder: Path, strands: int, points: int = 16, seed: int = 0) ->
     from physhead_mi.hair.groom import GroomConfig, generate_groom
     from physhead_mi.sim.colliders import groom_sdf
     from physhead_mi.io.output import OutputDir
-    from physhead_mi.optim.head import HeadLayer
+    from physhead_mi.avatar.head import HeadLayer
 
     model = load_flame(None)
     head = HeadLayer(model, sh_degree=0, opacity=0.3, color=(0.6, 0.42, 0.33))

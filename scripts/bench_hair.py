@@ -45,7 +45,7 @@ def standin_head(capture_dir: Path, avatar: Path, res: int, iterations: int) -> 
     from physhead_mi.flame.params import FlameParams
     from physhead_mi.gaussians.ply import write_gaussians_ply
     from physhead_mi.io.output import OutputDir
-    from physhead_mi.optim.head import HeadLayer
+    from physhead_mi.avatar.head import HeadLayer
     from physhead_mi.optim.loop import fit_scene
 
     cap = read_capture(capture_dir)
@@ -126,7 +126,7 @@ def step_times(counts, res: int = 256, repeats: int = 3) -> list:
     from physhead_mi.gaussians.splat import ShapeView
     from physhead_mi.gaussians.strands import owned_float, strand_ellipsoid_data
     from physhead_mi.hair.groom import GroomConfig, generate_groom
-    from physhead_mi.optim.head import HeadLayer
+    from physhead_mi.avatar.head import HeadLayer
     from physhead_mi.sim.colliders import groom_sdf
 
     model = load_flame(None)

@@ -15,7 +15,7 @@ def make_avatar(folder, strands=24, points=6, seed=0):
     from physhead_mi.flame.model import load_flame
     from physhead_mi.hair.groom import GroomConfig, generate_groom
     from physhead_mi.sim.colliders import groom_sdf
-    from physhead_mi.optim.head import HeadLayer
+    from physhead_mi.avatar.head import HeadLayer
 
     model = load_flame(None, n_shape=N_SHAPE, n_expr=N_EXPR)
     head = HeadLayer(model, sh_degree=0, opacity=0.6, color=(0.6, 0.4, 0.3))

@@ -67,7 +67,7 @@ def make_avatar(folder, strands):
     from physhead_mi.avatar.folder import HairLayer, update_avatar_json, write_hair_layer
     from physhead_mi.flame.model import load_flame
     from physhead_mi.io.output import OutputDir
-    from physhead_mi.optim.head import HeadLayer
+    from physhead_mi.avatar.head import HeadLayer
 
     model = load_flame(None, n_shape=N_SHAPE, n_expr=N_EXPR)
     head = HeadLayer(model, sh_degree=0, opacity=0.6, color=(0.6, 0.4, 0.3))

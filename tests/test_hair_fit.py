@@ -34,7 +34,7 @@ def write_avatar_head(folder: Path, model, opacity=0.99):
     """AVATAR/head (one Gaussian per triangle, nearly opaque) and avatar.json."""
     from physhead_mi.avatar.folder import update_avatar_json
     from physhead_mi.io.output import OutputDir
-    from physhead_mi.optim.head import HeadLayer
+    from physhead_mi.avatar.head import HeadLayer
 
     head = HeadLayer(model, sh_degree=0, opacity=opacity, color=(0.6, 0.45, 0.35))
     with OutputDir(folder / "head") as o:
@@ -135,7 +135,7 @@ def test01_consistency_value_and_gradient_match_numpy(variant_llvm_ad_rgb):
     import mitsuba as mi
 
     from physhead_mi.gaussians.sh import SH_C0
-    from physhead_mi.hair.consistency import colours_drjit, colours_numpy, consistency_drjit, consistency_numpy
+    from physhead_mi.optim.consistency import colours_drjit, colours_numpy, consistency_drjit, consistency_numpy
     from physhead_mi.hair.neighbours import knn_edges
 
     rng = np.random.default_rng(0)

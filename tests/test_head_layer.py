@@ -1,4 +1,4 @@
-"""Head layer model (physhead_mi.optim.head): bound Gaussians follow FLAME, regularisers and their
+"""Head layer model (physhead_mi.avatar.head, physhead_mi.optim.head): bound Gaussians follow FLAME, regularisers and their
 gradients, the image-plane gradient used for densification, binding files."""
 
 import numpy as np
@@ -9,7 +9,8 @@ from physhead_mi.flame.lbs_reference import flame_vertices_numpy
 from physhead_mi.flame.model import load_flame
 from physhead_mi.flame.params import FlameParams
 from physhead_mi.gaussians.binding import init_per_triangle
-from physhead_mi.optim.head import (HeadLayer, HeadRegularizers, image_plane_gradient,
+from physhead_mi.avatar.head import HeadLayer
+from physhead_mi.optim.head import (HeadRegularizers, image_plane_gradient,
                                     position_regularizer, regularizer, scale_regularizer)
 
 

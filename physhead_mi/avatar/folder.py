@@ -64,7 +64,7 @@ class Avatar:
     path: Path
     info: dict
     model: object                         # FlameModel
-    head: object = None                   # optim.head.HeadLayer
+    head: object = None                   # avatar.head.HeadLayer
     hair: HairLayer | None = None
     metrics: dict = field(default_factory=dict)
 
@@ -140,7 +140,7 @@ def load_avatar(folder) -> Avatar:
     (a layer folder must carry a manifest that matches its files: see io.output)."""
     from ..flame.model import load_flame
     from ..io.output import read_manifest
-    from ..optim.head import HeadLayer
+    from .head import HeadLayer
 
     folder = Path(folder)
     path = folder / AVATAR_JSON

@@ -11,7 +11,7 @@ the hair of its timestep as two layers of one splatting pass (``render_gaussians
 ``gaussian_splat``), compared inside the hair mask by the loop (``<loss>``: 0.8 L1 + 0.2
 D-SSIM, ``mask="hair_mask_path"``).
 
-After ``consistency_start`` steps the colour-consistency term of :mod:`physhead_mi.hair.consistency`
+After ``consistency_start`` steps the colour-consistency term of :mod:`physhead_mi.optim.consistency`
 over the k-NN strand graph (``consistency_k``) is added with weight ``consistency``
 (``consistency_colour``: the SH along the step's view directions, or the DC term); weight 0 is
 the ablation (``-D consistency=0``).
@@ -39,7 +39,7 @@ import numpy as np
 
 from ..flame.params import FlameParams
 from ..gaussians.sh import SH_C0
-from ..hair import consistency as cons
+from . import consistency as cons
 from ..xmlsyntax import meta
 from .config import FitConfig, FitSceneError
 from .groups import Schedule

@@ -1,6 +1,6 @@
 """Fitting stage ``head``: FLAME-bound Gaussians fitted on the bald frames (GaussianAvatars' recipe).
 
-``<fit type="head">`` (``scenes/fit/head.xml``) fits a :class:`~physhead_mi.optim.head.HeadLayer`
+``<fit type="head">`` (``scenes/fit/head.xml``) fits a :class:`~physhead_mi.avatar.head.HeadLayer`
 — one Gaussian per FLAME triangle to start, local mean 0, log scale 0, opacity 0.1 — to the
 bald frames of a capture, posed per timestep by the capture's FLAME parameters (Dr.Jit LBS).
 
@@ -57,12 +57,13 @@ from ..data.dataset import Capture, FrameRecord, read_rgb, read_mask
 from ..errors import PhysheadError
 from ..flame.params import FlameParams
 from ..gaussians.binding import TriangleBinding, bound_gaussians, binding_table, triangle_frames_numpy
+from ..avatar.head import HeadLayer
 from ..gaussians.sh import rgb_to_sh_dc
 from ..xmlsyntax import meta
 from .config import FitConfig, FitSceneError
 from .groups import Schedule
-from .head import (DensifyConfig, HeadLayer, HeadRegularizers, densify_and_prune,
-                   image_plane_gradient, regularizer)
+from .head import (DensifyConfig, HeadRegularizers, densify_and_prune, image_plane_gradient,
+                   regularizer)
 
 BACKGROUNDS = ("random", "black", "white")
 CRITERIA = ("image", "world")
