@@ -75,6 +75,10 @@ class HairFitConfig:
     head_footprint_filter: bool = field(default=False, metadata=meta("head layer: footprint filter"))
     background: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0),
                                                    metadata=meta("linear RGB behind the Gaussians"))
+    background_plate: str = field(default="auto", metadata=meta(
+        "what lies behind both layers: the capture's background (its bald frame outside the bald "
+        "fg mask) where the frame has one ('auto'), or 'none' (the background colour)",
+        choices=("auto", "none")))
     # colour consistency
     consistency: float = field(default=1.0, metadata=meta("weight of the consistency term (0: off)", 0.0))
     consistency_k: int = field(default=8, metadata=meta("neighbours per strand", 1, 64))
@@ -122,6 +126,7 @@ class Stage:
         self._caches: dict[str, object] = {}
         self._sh_index: dict[int, tuple] = {}
         self._last_view = None
+        self._plates: dict = {}
 
     # ---- per timestep: the frozen head and the hair geometry --------------------------------
     def params(self, timestep: int) -> FlameParams:
@@ -206,18 +211,49 @@ class Stage:
 
     def render(self, opt, view, spp: int, seed: int):
         """The image ``[H, W, 3]`` of ``view``: frozen head + hair of its timestep, one pass."""
-        from ..gaussians.render import render_gaussians
         from ..gaussians.tiles import TileListCache
 
         if view.frame.split == self.fit_cfg.split:
             self._last_view = view
         cache = self._caches.setdefault(view.name, TileListCache())
-        layers = self.layers(opt, view.frame, self.degree(opt.step_index))
+        return self.image(opt, view, spp, seed, self.degree(opt.step_index), cache)
+
+    def image(self, opt, view, spp: int, seed: int, degree: int, cache=None):
+        """Head + hair of ``view``'s timestep over the background plate (if any)."""
+        from ..gaussians.render import render_gaussians
+
+        plate = self.plate(view)
         # one ray through each pixel centre at 1 spp (the footprint filter does the pixel's
         # area): the renderer's sampler takes its seed as a literal, so jittered rays with a
         # new seed every step would compile a new kernel every step
-        return render_gaussians(layers, view.camera, spp=spp, seed=seed, jitter=spp > 1,
-                                background=self.cfg.background, cache=cache).image
+        out = render_gaussians(self.layers(opt, view.frame, degree), view.camera, spp=spp,
+                               seed=seed, jitter=spp > 1, background=self.cfg.background,
+                               cache=cache, aovs=plate is not None)
+        if plate is None:
+            return out.image
+        h, w = out.alpha.shape
+        a3 = dr.gather(mi.Float, out.alpha.array, dr.arange(mi.UInt32, h * w * 3) // 3)
+        return mi.TensorXf(out.image.array + (1.0 - a3) * plate, (h, w, 3))
+
+    def plate(self, view):
+        """``mi.Float [H·W·3]``: the capture's background behind the layers — its bald frame
+        where the bald fg mask is empty (the environment the camera sees; no head, no hair) —
+        or None (``background_plate="none"``, or a frame without a bald image)."""
+        f = view.frame
+        if self.cfg.background_plate == "none" or f.bald_file_path is None:
+            return None
+        key = (view.name, view.camera.width)
+        if key not in self._plates:
+            from ..data.dataset import read_mask, read_rgb
+            from .views import _resize
+
+            size = (view.camera.width, view.camera.height)
+            img = _resize(read_rgb(f.bald_file_path, linear=True).astype(np.float32), size)
+            fg = f.bald_fg_mask_path or f.fg_mask_path
+            cov = _resize(read_mask(fg).astype(np.float32), size) if fg is not None else 0.0
+            bg = img * (1.0 - np.clip(cov, 0, 1))[..., None]
+            self._plates[key] = mi.Float(np.ascontiguousarray(bg, np.float32).ravel())
+        return self._plates[key]
 
     # ---- consistency ---------------------------------------------------------------------------
     def _view_dirs(self, view):
@@ -285,11 +321,7 @@ class Stage:
                 fv = load_views(self.capture, split, self.fit_cfg.res, "fg_mask_path")
                 rows = {"hair_mask": ([], []), "full": ([], [])}
                 for i, (h, f) in enumerate(zip(hv, fv)):
-                    from ..gaussians.render import render_gaussians
-
-                    img = render_gaussians(self.layers(opt, h.frame, degree), h.camera,
-                                           spp=self.cfg.metrics_spp, seed=10_000,
-                                           background=self.cfg.background).image
+                    img = self.image(opt, h, self.cfg.metrics_spp, 10_000, degree)
                     img = np.clip(np.asarray(img), 0, 1)
                     for key, v in (("hair_mask", h), ("full", f)):
                         gt = np.clip(v.image_np, 0, 1)
