@@ -125,6 +125,7 @@ def step_times(counts, res: int = 256, repeats: int = 3) -> list:
     from physhead_mi.gaussians.render import gaussian_layer, render_gaussians
     from physhead_mi.gaussians.splat import ShapeView
     from physhead_mi.gaussians.strands import owned_float, strand_ellipsoid_data
+    from physhead_mi.gaussians.tiles import TileListCache
     from physhead_mi.hair.groom import GroomConfig, generate_groom
     from physhead_mi.optim.head import HeadLayer
     from physhead_mi.sim.colliders import groom_sdf
@@ -145,10 +146,11 @@ def step_times(counts, res: int = 256, repeats: int = 3) -> list:
         dr.enable_grad(sh)
         dr.eval(data, opac, sh)
         times = []
+        cache = TileListCache()      # the geometry is fixed in a hair fit: lists built once
         for i in range(repeats + 1):
             t = time.perf_counter()
             hair = ShapeView(None, n, data, opac, sh, 0, 3.0, False, True, 0.29)
-            img = render_gaussians([head, hair], cam, spp=1, jitter=False).image
+            img = render_gaussians([head, hair], cam, spp=1, jitter=False, cache=cache).image
             loss = dr.mean(dr.abs(img - 0.3), axis=None)
             dr.backward(loss)
             g = dr.grad(sh)
@@ -156,7 +158,7 @@ def step_times(counts, res: int = 256, repeats: int = 3) -> list:
             dr.sync_thread()
             times.append(time.perf_counter() - t)
             dr.clear_grad(sh)
-        out.append({"strands": m, "gaussians": n, "first_s": times[0],
+        out.append({"strands": m, "gaussians": n, "first_s": times[0], "lists_built": cache.built,
                     "step_s": float(np.median(times[1:])), "groom_s": t_groom})
         print(f"{m:8d} strands {n:9d} Gaussians: first {times[0]:.2f} s, step {np.median(times[1:]):.2f} s "
               f"(median of {repeats})", flush=True)
