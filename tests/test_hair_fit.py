@@ -135,7 +135,7 @@ def test01_consistency_value_and_gradient_match_numpy(variant_llvm_ad_rgb):
     import mitsuba as mi
 
     from physhead_mi.gaussians.sh import SH_C0
-    from physhead_mi.hair.consistency import colours_drjit, colours_numpy, consistency_drjit, consistency_numpy
+    from physhead_mi.optim.hair_consistency import colours_drjit, colours_numpy, consistency_drjit, consistency_numpy
     from physhead_mi.hair.neighbours import knn_edges
 
     rng = np.random.default_rng(0)

@@ -11,7 +11,7 @@ the hair of its timestep as two layers of one splatting pass (``render_gaussians
 ``gaussian_splat``), compared inside the hair mask by the loop (``<loss>``: 0.8 L1 + 0.2
 D-SSIM, ``mask="hair_mask_path"``).
 
-After ``consistency_start`` steps the colour-consistency term of :mod:`physhead_mi.hair.consistency`
+After ``consistency_start`` steps the colour-consistency term of :mod:`physhead_mi.optim.hair_consistency`
 over the k-NN strand graph (``consistency_k``) is added with weight ``consistency``
 (``consistency_colour``: the SH along the step's view directions, or the DC term); weight 0 is
 the ablation (``-D consistency=0``).
@@ -39,7 +39,7 @@ import numpy as np
 
 from ..flame.params import FlameParams
 from ..gaussians.sh import SH_C0
-from ..hair import consistency as cons
+from . import hair_consistency as cons
 from ..xmlsyntax import meta
 from .config import FitConfig, FitSceneError
 from .groups import Schedule
@@ -100,7 +100,6 @@ class Stage:
                 "features_rest": Schedule(lr=0.0025, lr_final=0.00025)}
 
     def __init__(self, cfg: FitConfig, capture):
-        from ..avatar.folder import load_avatar
         from ..hair.fit_input import fit_strands
         from ..hair.neighbours import knn_edges, strand_knn
 
@@ -109,8 +108,7 @@ class Stage:
             raise FitSceneError(f"{cfg.scene_file or 'scene'}: <fit type='hair'> needs the avatar "
                                 f"folder with the head layer: -D avatar=AVATAR")
         self.fit_cfg, self.cfg, self.capture = cfg, m_cfg, capture
-        self.avatar = load_avatar(m_cfg.avatar).require("head")
-        self.model = self.avatar.model
+        self.head, self.model, self.avatar_info = read_head_layer(m_cfg.avatar)
         self._transforms: dict[int, tuple] = {}
         self.strands = fit_strands(m_cfg, capture, self.model, self.transform)
         self.m, self.n = self.strands.shape
@@ -160,7 +158,7 @@ class Stage:
 
         c = self.cfg
         with dr.suspend_grad():
-            head_g = self.avatar.head.gaussians(self.params(ti))
+            head_g = self.head.gaussians(self.params(ti))
             head = gaussian_layer(head_g, extent=c.extent, footprint_filter=c.head_footprint_filter)
             pts = self.hair_points(frame)
             flat = owned_float(np.ascontiguousarray(pts, np.float32).reshape(-1))
@@ -343,12 +341,14 @@ class Stage:
                            self.sh_numpy(opt))
 
     def write_result(self, opt, out_dir: Path) -> dict:
-        from ..avatar.folder import HairLayer, write_hair_layer
         from ..gaussians.ply import write_gaussians_ply
 
         c = self.cfg
-        write_hair_layer(out_dir, HairLayer(self.strands.rest, self.sh_numpy(opt), c.thickness,
-                                            c.long_axis_factor, c.frame))
+        # the avatar folder's hair files (avatar.folder.write_hair_layer's layout, read back by
+        # load_avatar in tests/test_hair_fit.py)
+        np.savez(Path(out_dir) / "strands.npz", strands=np.asarray(self.strands.rest, np.float32))
+        np.savez(Path(out_dir) / "appearance.npz", sh=self.sh_numpy(opt), thickness=np.float64(c.thickness),
+                 long_axis_factor=np.float64(c.long_axis_factor), frame=np.array(c.frame))
         write_gaussians_ply(Path(out_dir) / "point_cloud.ply", self.rest_gaussians(opt))
         seen = self.strand_seen()
         return {"strands": self.strands.info, "gaussians": self.count,
@@ -366,22 +366,65 @@ class Stage:
         folder other than the avatar gets a copy of its head layer, so that it is an avatar)."""
         import shutil
 
-        from ..avatar.folder import AVATAR_JSON, _read_json, update_avatar_json
-
         avatar, out = Path(cfg.model.avatar), Path(out)
-        info = _read_json(avatar / AVATAR_JSON)
+        info = _read_json(avatar / "avatar.json")
         if out.resolve() != avatar.resolve():
             if not (out / "head").exists():
                 shutil.copytree(avatar / "head", out / "head")
             if "head" in info.get("layers", {}):
-                update_avatar_json(out, **_flame(info), layer="head", entry=info["layers"]["head"])
+                _update_avatar_json(out, info, "head", info["layers"]["head"])
         v = result.summary.get("heldout", {})
-        update_avatar_json(out, **_flame(info), layer="hair", entry={
+        _update_avatar_json(out, info, "hair", {
             "scene": cfg.scene_file, "defines": dict(cfg.defines), "iterations": cfg.iterations,
             "model": dataclasses.asdict(cfg.model), "heldout": v,
             "strands": result.summary.get("strands", {})})
 
 
-def _flame(info: dict) -> dict:
-    f = info["flame"]
-    return {"flame_model": f["model"], "n_shape": f["n_shape"], "n_expr": f["n_expr"]}
+def _read_json(path: Path) -> dict:
+    import json
+
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise FitSceneError(f"{path}: unreadable avatar.json ({e})") from None
+
+
+def _update_avatar_json(folder: Path, source: dict, layer: str, entry: dict) -> None:
+    """``avatar.json`` of ``folder`` with ``layer`` recorded, the FLAME entry of ``source``
+    (as avatar.folder.update_avatar_json, which this package may not import: avatar imports
+    optim.head)."""
+    from ..io.output import write_json_atomic
+
+    path = Path(folder) / "avatar.json"
+    info = _read_json(path) if path.is_file() else {"format": source.get("format", "physhead-mi avatar 1")}
+    if info.get("flame", source["flame"]) != source["flame"]:
+        raise FitSceneError(f"{path}: fitted with FLAME {info['flame']}, the hair layer with {source['flame']}")
+    info["flame"] = source["flame"]
+    info.setdefault("layers", {})[layer] = entry
+    write_json_atomic(path, info)
+
+
+def read_head_layer(avatar) -> tuple:
+    """``(HeadLayer, FlameModel, avatar.json)`` of an avatar folder's complete head layer."""
+    from ..flame.model import load_flame
+    from ..io.output import read_manifest
+    from .head import HeadLayer
+
+    folder = Path(avatar)
+    path = folder / "avatar.json"
+    if not path.is_file():
+        raise FitSceneError(f"{folder}: not an avatar folder (no avatar.json); fit its head layer "
+                            f"first: physhead-mi fit scenes/fit/head.xml ... --out {folder}")
+    info = _read_json(path)
+    if not (folder / "head").is_dir() or read_manifest(folder / "head", require=False) is None:
+        raise FitSceneError(f"avatar {folder}: no head layer ({folder / 'head'} missing or incomplete); "
+                            f"make it with: physhead-mi fit scenes/fit/head.xml -D capture=CAP "
+                            f"-D bald=BALD --out {folder}")
+    try:
+        f = info["flame"]
+        model = load_flame(None if f["model"] == "bundled" else f["model"], n_shape=int(f["n_shape"]),
+                           n_expr=int(f["n_expr"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise FitSceneError(f"{path}: bad 'flame' entry ({e})") from None
+    binding = HeadLayer.load_binding(folder / "head" / "binding.npz", len(model.f))
+    return HeadLayer(model, binding), model, info

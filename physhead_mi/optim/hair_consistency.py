@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..gaussians.sh import SH_C0, eval_sh_numpy
+from ..gaussians.sh import SH_C0, eval_sh_numpy  # optim may import gaussians; hair may not (cycle)
 
 MODES = ("sh", "dc")
 
