@@ -86,7 +86,8 @@ def _pixel_rays(sensor, spp: int, seed: int, jitter: bool):
     pix = idx // spp
     x, y = mi.Float(pix % w), mi.Float(pix // w)
     if jitter:
-        rng = mi.PCG32(w * h * spp, mi.UInt64(seed), mi.UInt64(idx))  # one stream per ray
+        # the seed as an opaque value: a literal would compile a new kernel for every seed
+        rng = mi.PCG32(w * h * spp, dr.opaque(mi.UInt64, seed), mi.UInt64(idx))  # a stream per ray
         x, y = x + rng.next_float32(), y + rng.next_float32()
     else:
         x, y = x + 0.5, y + 0.5
