@@ -46,3 +46,20 @@ def test04_non_finite_state_names_the_frame_and_keeps_frames_apart(tmp_path, cap
     err = capsys.readouterr().err
     assert "became non-finite at frame 0" in err and "simulated strands, the first" in err
     assert not out.exists() and (tmp_path / "o.partial").is_dir()   # nothing that looks complete
+
+
+def test05_strand_file_in_the_wrong_unit_refused(tmp_path, capsys):
+    """A groom file whose lengths are millimetres read as metres (strands of 100 m) is refused
+    with the median length and the unit option; zero-length strands likewise."""
+    t = np.linspace(0, 1, 8)[:, None]
+    strand = np.hstack([0.0 * t, 0.09 + 0.1 * t, 0.0 * t])          # 0.1 m up from the crown
+    assert check_strand_lengths(strand[None].repeat(3, 0))[0] == pytest.approx(0.1)
+    with pytest.raises(StrandPlacementError, match=r"median strand length 100 m .*in millimetres that is 100 mm"):
+        check_strand_lengths(1000 * strand[None].repeat(3, 0), source="hair.npz")
+    with pytest.raises(StrandPlacementError, match="zero length"):
+        check_strand_lengths(np.zeros((3, 8, 3)))
+    np.save(tmp_path / "mm.npy", (1000 * strand)[None].repeat(5, 0))
+    text = SMALL.replace('<groom type="procedural">', '<groom type="file"><string name="filename" value="mm.npy"/></groom><!--').replace(
+        '</groom>\n        <guides', '-->\n        <guides')
+    assert _run(tmp_path, text, "--frames", "1", "--out", str(tmp_path / "o")) == 2
+    assert "median strand length" in capsys.readouterr().err

@@ -224,3 +224,25 @@ def place_strands(strands: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     stats = check_roots_on_scalp(s, vertices, faces, scalp_mask, tolerance=tolerance,
                                  source=source, allowed_fraction=allowed_fraction)
     return s, {**stats, **info}
+
+
+#: human hair, metres: shorter than this is no strand, longer is another unit (a millimetre file
+#: read as metres gives strands of tens of metres)
+STRAND_LENGTH_RANGE = (1e-3, 2.0)
+
+
+def check_strand_lengths(strands: np.ndarray, *, source: str = "strands",
+                         length_range: tuple = STRAND_LENGTH_RANGE) -> np.ndarray:
+    """Refuse strands ``[m, n, 3]`` (metres) whose median arc length lies outside
+    ``length_range``; returns the lengths ``[m]``."""
+    s = np.asarray(strands, np.float64)
+    lengths = np.linalg.norm(np.diff(s, axis=1), axis=2).sum(axis=1)
+    med = float(np.median(lengths)) if len(lengths) else 0.0
+    lo, hi = length_range
+    if not lo <= med <= hi:
+        hint = ("all strands have (almost) zero length" if med < lo else
+                f"in millimetres that is {med:g} mm, in centimetres {med * 10:g} mm")
+        raise StrandPlacementError(
+            f"{source}: median strand length {med:.4g} m is outside [{lo:g}, {hi:g}] m ({hint}); "
+            f"give the file's unit (units=\"mm\" or \"cm\" on the reader, or a scaling to_world)")
+    return lengths

@@ -135,15 +135,18 @@ class Simulation:
 
     def _placed(self, dense: np.ndarray, spec) -> np.ndarray:
         """A file's strands put on the head (``to_world``, ``placement``) and refused when their
-        roots miss its scalp (hair.placement.place_strands; the analytic sphere has no scalp)."""
-        if self.head.analytic_sphere:
-            return dense
-        from ..hair.placement import place_strands
+        roots miss its scalp (hair.placement.place_strands; the analytic sphere has no scalp) or
+        their lengths are not a hair's in metres (a millimetre file read as metres)."""
+        from ..hair.placement import check_strand_lengths, place_strands
 
+        if self.head.analytic_sphere:
+            check_strand_lengths(dense, source=spec.filename)
+            return dense
         p = spec.params
         placed, _ = place_strands(dense, self.head.v_template, self.head.f, self.head.scalp_mask,
                                   to_world=p.get("to_world") or None, placement=p.get("placement", "none"),
                                   source=spec.filename, tolerance=p.get("root_tolerance_mm", 5.0) * 1e-3)
+        check_strand_lengths(placed, source=spec.filename)  # after to_world: it may carry the unit
         return placed
 
     def control(self, frame: int) -> Control:
