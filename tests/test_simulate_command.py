@@ -2,8 +2,11 @@
 
 import json
 
+import numpy as np
+import pytest
 
 from physhead_mi.cli import main
+from physhead_mi.hair.placement import StrandPlacementError, check_strand_lengths
 from physhead_mi.io.output import read_manifest
 from test_sim_scene import SMALL
 
