@@ -207,11 +207,11 @@ def _animate_one_frame(av, avatar):
     from physhead_mi.avatar.animate import AvatarAnimator
     from physhead_mi.avatar.folder import HairLayer, load_avatar, update_avatar_json, write_hair_layer
     from physhead_mi.flame.sequence import ProceduralMotion, procedural_sequence
-    from physhead_mi.hair.groom import GroomConfig, generate_groom
     from physhead_mi.io.output import OutputDir
     from test_animate import _camera
 
-    rest = generate_groom(avatar.model, GroomConfig(count=8, points=4, length=0.08), 0)
+    roots = np.asarray(avatar.model.v_template)[np.asarray(avatar.model.scalp_mask)][:8]
+    rest = roots[:, None, :] + np.linspace(0, 0.06, 4)[None, :, None] * np.array([0, 1.0, 0])
     with OutputDir(av / "hair") as o:
         write_hair_layer(o.dir, HairLayer(np.asarray(rest, np.float64), np.zeros((8 * 3, 1, 3))))
     flame = json.loads((av / "avatar.json").read_text())["flame"]
