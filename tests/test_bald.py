@@ -137,7 +137,7 @@ def test06_texture_fit_recovers_a_known_texture():
                               target=(0.0, 0.0, 0.0)), (0.0,))
     views = [FitView(f"v{i}", c, render(proxy, c, 16), np.ones((32, 32), np.float32), {}, "rest")
              for i, c in enumerate(cams)]
-    cfg_cf = TextureConfig(resolution=R, method="closed_form", iterations=0)
+    cfg_cf = TextureConfig(resolution=R, method="closed_form", iterations=0, sigma=0.0)
     cf = fit(proxy, views, cfg_cf, lambda T, s: T)
     cfg = TextureConfig(resolution=R, method="adam", iterations=30, lr=0.05, init="grey",
                         smoothness=0.0, views_per_step=0, spp=4)
@@ -246,3 +246,59 @@ def test10_default_scene_and_quick_overrides(repo_root):
 def test11_scene_errors_name_the_element(text, match):
     with pytest.raises(BaldSceneError, match=match):
         parse_bald_string(text)
+
+
+def test12_cli_reports_a_missing_capture_and_a_full_output_folder(tmp_path, capsys, repo_root):
+    from physhead_mi.cli import main as cli_main
+
+    scene = str(repo_root / "scenes/bald/default.xml")
+    assert cli_main(["bald", scene, "-D", f"capture={tmp_path / 'nope'}", "--out", str(tmp_path / "o")]) == 2
+    assert f"capture folder not found: {tmp_path / 'nope'}" in capsys.readouterr().err
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "x").write_text("x")
+    assert cli_main(["bald", scene, "-D", "capture=C", "--out", str(full)]) == 2
+    assert "is not empty; pass --overwrite" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists() and (full / "x").read_text() == "x"
+
+
+def test13_background_behind_the_head_is_the_harmonic_fill_of_its_surroundings():
+    from physhead_mi.bald.pipeline import background_fill
+
+    y, x = np.mgrid[0:20, 0:24].astype(float)
+    ramp = np.stack([0.2 + 0.01 * x, 0.6 - 0.02 * y, 0.3 + 0.005 * (x + y)], -1)
+    image = ramp.copy()
+    covered = np.zeros((20, 24), bool)
+    covered[4:15, 6:20] = True
+    covered[0:3, 0:5] = True          # touching the border
+    image[covered] = 0.9              # a "head" in front of the background
+    out = background_fill(image, covered)
+    assert np.array_equal(out[~covered], image[~covered])
+    # interior: an affine background is harmonic, so it comes back exactly (not the 0.9 "head")
+    assert np.abs(out[4:15, 6:20] - ramp[4:15, 6:20]).max() < 1e-9
+    # at the border (Neumann there) the fill stays within what surrounds it
+    ring = ramp[0:4, 0:6]
+    assert np.all(out[0:3, 0:5] >= ring.min(axis=(0, 1)) - 1e-9)
+    assert np.all(out[0:3, 0:5] <= ring.max(axis=(0, 1)) + 1e-9)
+
+
+def test14_view_selection_drops_the_inconsistent_view():
+    """Five views see overlapping texels of one texture (with small noise); a sixth was edited
+    into another colour: it alone gets a robust z above the threshold."""
+    from physhead_mi.bald.selection import select_views
+
+    rng = np.random.default_rng(4)
+    truth = rng.uniform(0.2, 0.8, (100, 3))
+    sums = []
+    for i in range(6):
+        w = np.zeros(100)
+        w[i * 4:i * 4 + 80] = 1.0
+        vals = truth + rng.normal(0, 0.01, truth.shape) + (0.3 if i == 4 else 0.0)
+        sums.append((vals * w[:, None], w))
+    sel = select_views([f"v{i}" for i in range(6)], sums, threshold=3.5)
+    assert [s["kept"] for s in sel] == [True, True, True, True, False, True]
+    assert sel[4]["z"] > 3.5 and "inconsistent" in sel[4]["reason"]
+    assert all(abs(s["z"]) < 3.5 for i, s in enumerate(sel) if i != 4)
+    # min_views keeps the best ones even with a threshold nothing passes
+    strict = select_views([f"v{i}" for i in range(6)], sums, threshold=-100.0, min_views=2)
+    assert sum(s["kept"] for s in strict) == 2 and not strict[4]["kept"]

@@ -316,7 +316,8 @@ def test13_lists_are_cached_per_camera_until_the_gaussians_change(rng):
 def test14_peak_keys_bound_every_accepted_peak(rng):
     """peak_keys (the lists' sort keys) lower-bound the distance from the centre of the peak of
     every ray from it that the Gaussian accepts (peak inside its ellipsoid), are at least the
-    support-plane keys, and are nearly attained by a sphere: sqrt(D² − r²), not D − r."""
+    support-plane keys, and are nearly attained by a sphere: D − r²/D (its nearest peak is at
+    sqrt(D² − r²)), not D − r."""
     cam = tiles.pinhole_camera(sensor_of())
     c = np.asarray(cam.centre)
     mu, rot, h = random_ellipsoids(rng, 40)
@@ -332,4 +333,100 @@ def test14_peak_keys_bound_every_accepted_peak(rng):
     inside = np.linalg.norm(cw[:, None] + t[..., None] * w, axis=2) <= 1 + 1e-12
     assert inside.mean() > 0.9 and (t[inside] >= key[:, None].repeat(3000, 1)[inside] - 1e-12).all()
     k = tiles.peak_keys(cam, np.array([[0, 0, 1.0]]), np.eye(3)[None], np.full((1, 3), 0.1))
-    assert np.allclose(k, np.sqrt(1.0 - 0.01), atol=1e-12)
+    assert np.allclose(k, 1.0 - 0.01, atol=1e-12)
+
+
+def test15_moved_gaussians_keep_their_lists_within_the_margin(rng):
+    """Lists rebuilt after a move are binned ``margin`` wider: a Gaussian moved within it keeps
+    them (no rebuild) and the image is that of fresh lists; moved just past it (sideways, in
+    its bounding ellipsoid's frame: beyond H − h) it alone is re-binned into them; the image is
+    that of fresh lists either way."""
+    from physhead_mi.data.cameras import Camera, look_at
+    from physhead_mi.gaussians.composite import CompositeConfig
+    from physhead_mi.gaussians.core import GaussianSet
+    from physhead_mi.gaussians.render import render_gaussians
+
+    n, m = 30, 0.05
+    r = rng.uniform(0.004, 0.01, n)
+    g0 = gset(np.stack([rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n),
+                        rng.uniform(-0.02, 0.02, n)], 1), np.repeat(r[:, None], 3, 1), None,
+              rng.uniform(0.3, 0.9, n), random_colours(rng, n))
+    cam = Camera(30.0, 30.0, 12.0, 12.0, 24, 24, look_at([0, 0, 0.5], [0, 0, 0]))
+    cfg = CompositeConfig(min_transmittance=0.0)
+    cache = tiles.TileListCache(margin=m)
+
+    def moved(j, dx):
+        g = GaussianSet(**{k: np.array(v) for k, v in vars(g0).items()})
+        g.means[j, 0] += dx
+        return g
+
+    def render(g, c):
+        return np.array(render_gaussians(g, cam, jitter=False, config=cfg, cache=c).image)
+
+    render(g0, cache)
+    render(moved(0, 1e-5), cache)          # a move: the exact first lists give way to wider
+    assert cache.built == 2
+    h = 3 * r[5]
+    H = h * (1 + m) + m * h  # the margin of Gaussian 5 (isotropic: its own max half-axis)
+    for dx, rebuilt in ((0.99 * (H - h), False), (1.01 * (H - h), True)):
+        rebinned = cache.rebinned
+        img = render(moved(5, dx), cache)
+        assert cache.built == 2 and cache.rebinned == rebinned + rebuilt, (dx, cache.rebinned)
+        fresh = render(moved(5, dx), tiles.TileListCache())
+        assert np.abs(img - fresh).max() <= 1e-6 and img.max() > 0.1
+        assert np.abs(fresh - render(g0, tiles.TileListCache())).max() > 1e-3  # it moved
+    # three Gaussians far past their margins, in random directions: re-binned, merged in order
+    g = moved(5, 1.01 * (H - h))  # where it was re-binned
+    far = rng.choice(np.delete(np.arange(n), 5), 3, replace=False)
+    g.means[far] += rng.normal(0, 0.01, (3, 3))
+    rebinned = cache.rebinned
+    img = render(g, cache)
+    assert cache.built == 2 and cache.rebinned == rebinned + 3
+    assert np.abs(img - render(g, tiles.TileListCache())).max() <= 1e-6
+    lists = cache.last
+    for t in range(lists.nx * lists.ny):
+        assert (np.diff(lists.key[lists.start[t]:lists.start[t + 1]]) >= 0).all()
+
+
+def test16_served_gaussians_lie_inside_their_bounds_and_peak_after_their_keys(rng):
+    """The check that keeps lists after a move: for every Gaussian it passes, sampled points of
+    the moved (shifted, rescaled, turned) ellipsoid lie inside the one it was binned for, and
+    the peaks of rays from the centre that it accepts lie beyond its list key; the perturbations
+    are sized so that both verdicts occur."""
+    from physhead_mi.gaussians import splat
+    from physhead_mi.gaussians.quaternion import quat_multiply_numpy
+    from physhead_mi.gaussians.render import gaussian_layer
+
+    n, m = 400, 0.05
+    cam = tiles.pinhole_camera(sensor_of())
+    q0 = random_quats(rng, n)
+    s0 = np.exp(rng.uniform(np.log(1e-3), np.log(0.02), (n, 3)))
+    mu0 = np.stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.3, 0.3, n), rng.uniform(0.5, 2, n)], 1)
+    g0 = gset(mu0, s0, q0)
+    pack0 = splat.build_pack([gaussian_layer(g0)])
+    _, bound = tiles.TileListCache._build(cam, (2, 2), pack0, m)
+    size = s0.max(1, keepdims=True) * 3
+    turn = np.concatenate([np.ones((n, 1)), rng.normal(0, 1, (n, 3)) * rng.uniform(0, 0.02, (n, 1))], 1)
+    g1 = gset(mu0 + rng.normal(0, 1, (n, 3)) * size * rng.uniform(0, 0.02, (n, 1)),
+              s0 * np.exp(rng.normal(0, 0.01, (n, 3))),
+              quat_multiply_numpy(q0, turn / np.linalg.norm(turn, axis=1, keepdims=True)))
+    ok = np.array(tiles._still_served(bound, splat.build_pack([gaussian_layer(g1)]), cam.centre))
+    assert 0.2 < ok.mean() < 0.95
+    # containment, sampled: bounds of the build (float64, as binned)
+    mu, rot, h = tiles.pack_ellipsoids(pack0)
+    (rot_b, big), keys = tiles.TileListCache._bounds(cam, mu, rot, h, m)
+    mu1, rot1, h1 = tiles.pack_ellipsoids(splat.build_pack([gaussian_layer(g1)]))
+    pts = surface_points(rng, mu1, rot1, h1, 2000)                           # [N, M, 3]
+    local = np.einsum("nji,nmj->nmi", rot_b, pts - mu[:, None]) / big[:, None]
+    assert (np.linalg.norm(local, axis=2)[ok] <= 1 + 1e-6).all()
+    assert (np.linalg.norm(local, axis=2)[~ok].max(1) > 1).any()  # some failures are real
+    # keys: peaks of accepting rays from the centre (as in test14)
+    c = np.asarray(cam.centre)
+    d = pts - c
+    d /= np.linalg.norm(d, axis=2, keepdims=True)
+    w = np.einsum("nji,nmj->nmi", rot1, d) / h1[:, None]
+    cw = np.einsum("nji,nj->ni", rot1, c - mu1) / h1
+    t = -np.einsum("nmi,ni->nm", w, cw) / np.einsum("nmi,nmi->nm", w, w)
+    inside = np.linalg.norm(cw[:, None] + t[..., None] * w, axis=2) <= 1
+    key32 = np.array(bound.key)
+    assert (t[ok][inside[ok]] >= np.repeat(key32[ok, None], 2000, 1)[inside[ok]] - 1e-7).all()

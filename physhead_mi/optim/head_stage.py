@@ -35,11 +35,11 @@ bald frames of a capture, posed per timestep by the capture's FLAME parameters (
 - ``tracking_noise`` perturbs the capture's FLAME parameters as they are loaded (robustness to
   imperfect tracking); ``refine_flame`` optimises per-timestep expression / pose / translation.
 
-Output (:meth:`Stage.write_result`, into ``AVATAR/head/`` — the stage's :attr:`Stage.layer`):
+Output (:meth:`Stage.write_result`, into ``AVATAR/head/`` — the stage's :attr:`Stage.avatar_layer`):
 ``binding.npz``, ``point_cloud.ply`` (canonical pose), ``metrics.json`` with ``val`` / ``test``
 / ``train`` PSNR and SSIM against the ground-truth bald frames in the head mask (sRGB, as the
 files; ``psnr_linear`` too), ``gaussians``, ``skipped_steps``; ``avatar.json`` is updated when
-the layer lands (:meth:`Stage.land`).
+the layer lands (:meth:`Stage.record_layer`).
 """
 
 from __future__ import annotations
@@ -151,7 +151,7 @@ class Stage:
     """The ``head`` stage (module docstring; protocol: :mod:`physhead_mi.optim.loop`)."""
 
     Config = HeadConfig
-    layer = "head"           # fit_scene writes into OUT/head and calls land() afterwards
+    avatar_layer = "head"    # fit_scene writes into OUT/head and calls record_layer afterwards
 
     @classmethod
     def default_groups(cls) -> dict[str, Schedule]:
@@ -516,7 +516,7 @@ class Stage:
                                "frames matted onto black; psnr/ssim on sRGB, psnr_linear on linear"}
 
     @staticmethod
-    def land(cfg: FitConfig, avatar, result) -> None:
+    def record_layer(cfg: FitConfig, avatar, result) -> None:
         """After ``AVATAR/head`` is complete: record the layer in ``avatar.json`` — the format of
         ``physhead_mi.avatar.folder.update_avatar_json``, written here because ``avatar``
         imports ``optim`` (HeadLayer) and the import rules forbid the reverse."""
