@@ -69,7 +69,7 @@ def test01_scene_file_defaults_and_errors(known):
     text = open(SCENE).read()
     with pytest.raises(FitSceneError, match="declares <default>s.*missing: seed"):
         parse_fit_string(text.replace('<default name="seed" value="0"/>', ""), "x.xml")
-    with pytest.raises(FitSceneError, match="unknown fitting stage type 'nosuchstage'; allowed: colors, head"):
+    with pytest.raises(FitSceneError, match="unknown fitting stage type 'nosuchstage'; allowed: colors, hair, head"):
         parse_fit_string(text.replace('<fit type="colors">', '<fit type="nosuchstage">'), "x.xml")
     with pytest.raises(FitSceneError, match="unknown parameter group 'position'; this stage has features"):
         parse_fit_string(text.replace('<group name="features">', '<group name="position">'), "x.xml")
