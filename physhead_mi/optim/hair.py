@@ -390,18 +390,12 @@ def _read_json(path: Path) -> dict:
 
 
 def _update_avatar_json(folder: Path, source: dict, layer: str, entry: dict) -> None:
-    """``avatar.json`` of ``folder`` with ``layer`` recorded, the FLAME entry of ``source``
-    (as avatar.folder.update_avatar_json, which this package may not import: avatar imports
-    optim.head)."""
-    from ..io.output import write_json_atomic
+    """``avatar.json`` of ``folder`` with ``layer`` recorded under the FLAME entry of ``source``."""
+    from ..avatar.folder import update_avatar_json
 
-    path = Path(folder) / "avatar.json"
-    info = _read_json(path) if path.is_file() else {"format": source.get("format", "physhead-mi avatar 1")}
-    if info.get("flame", source["flame"]) != source["flame"]:
-        raise FitSceneError(f"{path}: fitted with FLAME {info['flame']}, the hair layer with {source['flame']}")
-    info["flame"] = source["flame"]
-    info.setdefault("layers", {})[layer] = entry
-    write_json_atomic(path, info)
+    f = source["flame"]
+    update_avatar_json(folder, flame_model=f["model"], n_shape=f["n_shape"], n_expr=f["n_expr"],
+                       layer=layer, entry=entry)
 
 
 def read_head_layer(avatar) -> tuple:

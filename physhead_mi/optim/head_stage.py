@@ -57,6 +57,7 @@ from ..data.dataset import Capture, FrameRecord, read_rgb, read_mask
 from ..errors import PhysheadError
 from ..flame.params import FlameParams
 from ..gaussians.binding import TriangleBinding, bound_gaussians, binding_table, triangle_frames_numpy
+from ..avatar.folder import update_avatar_json
 from ..avatar.head import HeadLayer
 from ..gaussians.sh import rgb_to_sh_dc
 from ..xmlsyntax import meta
@@ -518,23 +519,11 @@ class Stage:
 
     @staticmethod
     def record_layer(cfg: FitConfig, avatar, result) -> None:
-        """After ``AVATAR/head`` is complete: record the layer in ``avatar.json`` — the format of
-        ``physhead_mi.avatar.folder.update_avatar_json``, written here because ``avatar``
-        imports ``optim`` (HeadLayer) and the import rules forbid the reverse."""
-        from ..io.output import write_json_atomic
-
-        path = Path(avatar) / "avatar.json"
-        info = json.loads(path.read_text()) if path.is_file() else {"format": "physhead-mi avatar 1"}
+        """After ``AVATAR/head`` is complete: record the layer in ``avatar.json``."""
         s = result.summary.get("flame", {})
-        flame = {"model": s.get("model", "bundled"), "n_shape": int(s.get("n_shape", 0)),
-                 "n_expr": int(s.get("n_expr", 0))}
-        if info.get("flame", flame) != flame:
-            raise HeadFitError(f"{path}: fitted with FLAME {info['flame']}, this head layer "
-                               f"uses {flame}")
-        info["flame"] = flame
-        info.setdefault("layers", {})["head"] = {
+        update_avatar_json(avatar, flame_model=s.get("model", "bundled"), n_shape=int(s.get("n_shape", 0)),
+                           n_expr=int(s.get("n_expr", 0)), layer="head", entry={
             "scene": cfg.scene_file, "defines": dict(cfg.defines), "iterations": cfg.iterations,
             "gaussians": result.summary.get("gaussians"), "val": result.summary.get("val"),
             "test": result.summary.get("test"), "bald": cfg.model.bald,
-            "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-        write_json_atomic(path, info)
+            "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
