@@ -68,8 +68,9 @@ def test01_scene_file_defaults_and_errors(known):
     text = open(SCENE).read()
     with pytest.raises(FitSceneError, match="declares <default>s.*missing: seed"):
         parse_fit_string(text.replace('<default name="seed" value="0"/>', ""), "x.xml")
-    with pytest.raises(FitSceneError, match="unknown fitting stage type 'head'; allowed: colors"):
-        parse_fit_string(text.replace('<fit type="colors">', '<fit type="head">'), "x.xml")
+    # (merge of head16 + hair17: 'head' and 'hair' are stages now; an unknown type is refused)
+    with pytest.raises(FitSceneError, match="unknown fitting stage type 'nope'; allowed: colors, hair, head"):
+        parse_fit_string(text.replace('<fit type="colors">', '<fit type="nope">'), "x.xml")
     with pytest.raises(FitSceneError, match="unknown parameter group 'position'; this stage has features"):
         parse_fit_string(text.replace('<group name="features">', '<group name="position">'), "x.xml")
     with pytest.raises(FitSceneError, match=r"x.xml, line \d+, <integer>: unknown parameter 'itrations' of <fit type='colors'>; allowed: cameras"):
