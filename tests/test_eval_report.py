@@ -49,6 +49,9 @@ def test01_report_numbers_equal_metrics_and_failed_rows_stay(tmp_path):
     assert "30.28" not in text.split("[`novel_motion/wind_gust`]", 1)[1].split("\n## ", 1)[0]
     assert "| wind_gust | 300 | 16 × 8 | 1.235 | 4.568 | 9.870 | 12.3 |" in text
     assert "41.23 dB" in text and "lpips package is not installed" in text
+    assert "below 40 dB" not in text
+    m["noise_floor"]["heldout"]["noise_floor_db"] = 29.6
+    assert "below 40 dB" in write_report_md(m, tmp_path / "r2.md").read_text()
     assert "| single layer | failed | 0.01 |" in text
     assert PAPER["GaussianHaircut"] == (30.55, 0.915, 0.071)
 

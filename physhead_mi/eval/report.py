@@ -73,7 +73,11 @@ def write_report_md(metrics: dict, path) -> Path:
          "resolution, fitted for a few hundred iterations on a CPU, and the metrics use ꟻLIP "
          "where the paper used LPIPS; the paper's numbers are on real multi-view captures "
          "(600k iterations on a GPU). They are printed beside ours for reference only.", "",
-         f"Ground-truth noise floor (PSNR of one render against the converged image): {floor}.",
+         f"Ground-truth noise floor (PSNR of one render against the converged image): {floor}."
+         + (" **The held-out images are below 40 dB from converged: scores above that are noise-"
+            "limited (raise heldout_spp).**"
+            if (nf.get("heldout") or {}).get("noise_floor_db") not in (None,) and
+            (nf.get("heldout") or {}).get("noise_floor_db") < 40 else ""),
          f"LPIPS: {m['lpips']}. ꟻLIP: {'flip-evaluator' if m['flip'] else 'not installed (pip install physhead-mi[flip])'}.", ""]
     titles = {"novel_view": "Novel view (the val camera)", "self_reenactment": "Self-reenactment (test timesteps)"}
     for key in m["sets"]:
