@@ -18,6 +18,7 @@ from physhead_mi.io.output import read_manifest
 from physhead_mi.optim import checkpoint
 from physhead_mi.optim.colors import write_gaussian_capture
 from physhead_mi.optim.config import FitSceneError, load_fit_scene, parse_fit_string
+from physhead_mi.optim.groups import lr_at
 from physhead_mi.optim.loop import FitInterrupted, fit_scene
 from physhead_mi.optim.views import FitDataError, load_view
 
@@ -68,9 +69,8 @@ def test01_scene_file_defaults_and_errors(known):
     text = open(SCENE).read()
     with pytest.raises(FitSceneError, match="declares <default>s.*missing: seed"):
         parse_fit_string(text.replace('<default name="seed" value="0"/>', ""), "x.xml")
-    # (merge of head16 + hair17: 'head' and 'hair' are stages now; an unknown type is refused)
-    with pytest.raises(FitSceneError, match="unknown fitting stage type 'nope'; allowed: colors, hair, head"):
-        parse_fit_string(text.replace('<fit type="colors">', '<fit type="nope">'), "x.xml")
+    with pytest.raises(FitSceneError, match="unknown fitting stage type 'skin'; allowed: colors, hair, head"):
+        parse_fit_string(text.replace('<fit type="colors">', '<fit type="skin">'), "x.xml")
     with pytest.raises(FitSceneError, match="unknown parameter group 'position'; this stage has features"):
         parse_fit_string(text.replace('<group name="features">', '<group name="position">'), "x.xml")
     with pytest.raises(FitSceneError, match=r"x.xml, line \d+, <integer>: unknown parameter 'itrations' of <fit type='colors'>; allowed: cameras"):
@@ -120,6 +120,11 @@ def test03_colors_fit_recovers_known_colours(known, tmp_path):
     records = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r_["step"] for r_ in records if "loss" in r_] == list(range(1, 81))
     assert [r_["step"] for r_ in records if "validation" in r_] == [50, 80]
+    # the logged rate of step s (1-based) is the group's schedule at index s - 1
+    sched = load_fit_scene(SCENE, **defines(known, iterations=80)).groups["features"]
+    lrs = [r_["lr"]["features"] for r_ in records if "lr" in r_]
+    assert lrs[0] == lr_at(sched, 0, 80) == pytest.approx(0.1, rel=1e-12)
+    assert lrs[-1] == lr_at(sched, 79, 80) and abs(lrs[-1] - 0.01) < 5e-4
     assert open(out / "loss.png", "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
@@ -197,3 +202,16 @@ def test06_eval_ssim_matches_the_loss(rng):
     assert abs(ssim(a, b, mask=w) - float(np.asarray(losses.ssim(T64(a), T64(b), T64(w)))[0])) < 1e-12
     with pytest.raises(ValueError, match="empty"):
         ssim(a, b, mask=np.zeros((24, 20)))
+
+
+def test07_second_ctrl_c_stops_at_once(known, tmp_path):
+    def twice(step, terms):
+        if step == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt):
+        fit_scene(SCENE, tmp_path / "run", defines=defines(known, iterations=8, spp=1, res=16),
+                  progress=False, on_step=twice)
+    assert checkpoint.latest(tmp_path / "run.partial") is None  # no checkpoint was written
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored

@@ -156,7 +156,6 @@ class ReplayState:
     dacc: list = None           # forward-mode tangents
     active: mi.Bool = None
 
-    DRJIT_STRUCT = dict.fromkeys(("k", "T", "acc", "dacc", "active"), object)  # no variant at import
 
 
 def _reduce_mode():

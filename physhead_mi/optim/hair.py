@@ -11,7 +11,7 @@ the hair of its timestep as two layers of one splatting pass (``render_gaussians
 ``gaussian_splat``), compared inside the hair mask by the loop (``<loss>``: 0.8 L1 + 0.2
 D-SSIM, ``mask="hair_mask_path"``).
 
-After ``consistency_start`` steps the colour-consistency term of :mod:`physhead_mi.hair.consistency`
+After ``consistency_start`` steps the colour-consistency term of :mod:`physhead_mi.optim.hair_consistency`
 over the k-NN strand graph (``consistency_k``) is added with weight ``consistency``
 (``consistency_colour``: the SH along the step's view directions, or the DC term); weight 0 is
 the ablation (``-D consistency=0``).
@@ -39,7 +39,7 @@ import numpy as np
 
 from ..flame.params import FlameParams
 from ..gaussians.sh import SH_C0
-from ..hair import consistency as cons
+from . import hair_consistency as cons
 from ..xmlsyntax import meta
 from .config import FitConfig, FitSceneError
 from .groups import Schedule
@@ -75,6 +75,10 @@ class HairFitConfig:
     head_footprint_filter: bool = field(default=False, metadata=meta("head layer: footprint filter"))
     background: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0),
                                                    metadata=meta("linear RGB behind the Gaussians"))
+    background_plate: str = field(default="auto", metadata=meta(
+        "what lies behind both layers: the capture's background (its bald frame outside the bald "
+        "fg mask) where the frame has one ('auto'), or 'none' (the background colour)",
+        choices=("auto", "none")))
     # colour consistency
     consistency: float = field(default=1.0, metadata=meta("weight of the consistency term (0: off)", 0.0))
     consistency_k: int = field(default=8, metadata=meta("neighbours per strand", 1, 64))
@@ -96,7 +100,6 @@ class Stage:
                 "features_rest": Schedule(lr=0.0025, lr_final=0.00025)}
 
     def __init__(self, cfg: FitConfig, capture):
-        from ..avatar.folder import load_avatar
         from ..hair.fit_input import fit_strands
         from ..hair.neighbours import knn_edges, strand_knn
 
@@ -105,8 +108,7 @@ class Stage:
             raise FitSceneError(f"{cfg.scene_file or 'scene'}: <fit type='hair'> needs the avatar "
                                 f"folder with the head layer: -D avatar=AVATAR")
         self.fit_cfg, self.cfg, self.capture = cfg, m_cfg, capture
-        self.avatar = load_avatar(m_cfg.avatar).require("head")
-        self.model = self.avatar.model
+        self.head, self.model, self.avatar_info = read_head_layer(m_cfg.avatar)
         self._transforms: dict[int, tuple] = {}
         self.strands = fit_strands(m_cfg, capture, self.model, self.transform)
         self.m, self.n = self.strands.shape
@@ -122,6 +124,7 @@ class Stage:
         self._caches: dict[str, object] = {}
         self._sh_index: dict[int, tuple] = {}
         self._last_view = None
+        self._plates: dict = {}
 
     # ---- per timestep: the frozen head and the hair geometry --------------------------------
     def params(self, timestep: int) -> FlameParams:
@@ -155,7 +158,7 @@ class Stage:
 
         c = self.cfg
         with dr.suspend_grad():
-            head_g = self.avatar.head.gaussians(self.params(ti))
+            head_g = self.head.gaussians(self.params(ti))
             head = gaussian_layer(head_g, extent=c.extent, footprint_filter=c.head_footprint_filter)
             pts = self.hair_points(frame)
             flat = owned_float(np.ascontiguousarray(pts, np.float32).reshape(-1))
@@ -206,18 +209,49 @@ class Stage:
 
     def render(self, opt, view, spp: int, seed: int):
         """The image ``[H, W, 3]`` of ``view``: frozen head + hair of its timestep, one pass."""
-        from ..gaussians.render import render_gaussians
         from ..gaussians.tiles import TileListCache
 
         if view.frame.split == self.fit_cfg.split:
             self._last_view = view
         cache = self._caches.setdefault(view.name, TileListCache())
-        layers = self.layers(opt, view.frame, self.degree(opt.step_index))
+        return self.image(opt, view, spp, seed, self.degree(opt.step_index), cache)
+
+    def image(self, opt, view, spp: int, seed: int, degree: int, cache=None):
+        """Head + hair of ``view``'s timestep over the background plate (if any)."""
+        from ..gaussians.render import render_gaussians
+
+        plate = self.plate(view)
         # one ray through each pixel centre at 1 spp (the footprint filter does the pixel's
         # area): the renderer's sampler takes its seed as a literal, so jittered rays with a
         # new seed every step would compile a new kernel every step
-        return render_gaussians(layers, view.camera, spp=spp, seed=seed, jitter=spp > 1,
-                                background=self.cfg.background, cache=cache).image
+        out = render_gaussians(self.layers(opt, view.frame, degree), view.camera, spp=spp,
+                               seed=seed, jitter=spp > 1, background=self.cfg.background,
+                               cache=cache, aovs=plate is not None)
+        if plate is None:
+            return out.image
+        h, w = out.alpha.shape
+        a3 = dr.gather(mi.Float, out.alpha.array, dr.arange(mi.UInt32, h * w * 3) // 3)
+        return mi.TensorXf(out.image.array + (1.0 - a3) * plate, (h, w, 3))
+
+    def plate(self, view):
+        """``mi.Float [H·W·3]``: the capture's background behind the layers — its bald frame
+        where the bald fg mask is empty (the environment the camera sees; no head, no hair) —
+        or None (``background_plate="none"``, or a frame without a bald image)."""
+        f = view.frame
+        if self.cfg.background_plate == "none" or f.bald_file_path is None:
+            return None
+        key = (view.name, view.camera.width)
+        if key not in self._plates:
+            from ..data.dataset import read_mask, read_rgb
+            from .views import _resize
+
+            size = (view.camera.width, view.camera.height)
+            img = _resize(read_rgb(f.bald_file_path, linear=True).astype(np.float32), size)
+            fg = f.bald_fg_mask_path or f.fg_mask_path
+            cov = _resize(read_mask(fg).astype(np.float32), size) if fg is not None else 0.0
+            bg = img * (1.0 - np.clip(cov, 0, 1))[..., None]
+            self._plates[key] = mi.Float(np.ascontiguousarray(bg, np.float32).ravel())
+        return self._plates[key]
 
     # ---- consistency ---------------------------------------------------------------------------
     def _view_dirs(self, view):
@@ -285,11 +319,7 @@ class Stage:
                 fv = load_views(self.capture, split, self.fit_cfg.res, "fg_mask_path")
                 rows = {"hair_mask": ([], []), "full": ([], [])}
                 for i, (h, f) in enumerate(zip(hv, fv)):
-                    from ..gaussians.render import render_gaussians
-
-                    img = render_gaussians(self.layers(opt, h.frame, degree), h.camera,
-                                           spp=self.cfg.metrics_spp, seed=10_000,
-                                           background=self.cfg.background).image
+                    img = self.image(opt, h, self.cfg.metrics_spp, 10_000, degree)
                     img = np.clip(np.asarray(img), 0, 1)
                     for key, v in (("hair_mask", h), ("full", f)):
                         gt = np.clip(v.image_np, 0, 1)
@@ -311,12 +341,14 @@ class Stage:
                            self.sh_numpy(opt))
 
     def write_result(self, opt, out_dir: Path) -> dict:
-        from ..avatar.folder import HairLayer, write_hair_layer
         from ..gaussians.ply import write_gaussians_ply
 
         c = self.cfg
-        write_hair_layer(out_dir, HairLayer(self.strands.rest, self.sh_numpy(opt), c.thickness,
-                                            c.long_axis_factor, c.frame))
+        # the avatar folder's hair files (avatar.folder.write_hair_layer's layout, read back by
+        # load_avatar in tests/test_hair_fit.py)
+        np.savez(Path(out_dir) / "strands.npz", strands=np.asarray(self.strands.rest, np.float32))
+        np.savez(Path(out_dir) / "appearance.npz", sh=self.sh_numpy(opt), thickness=np.float64(c.thickness),
+                 long_axis_factor=np.float64(c.long_axis_factor), frame=np.array(c.frame))
         write_gaussians_ply(Path(out_dir) / "point_cloud.ply", self.rest_gaussians(opt))
         seen = self.strand_seen()
         return {"strands": self.strands.info, "gaussians": self.count,
@@ -334,22 +366,65 @@ class Stage:
         folder other than the avatar gets a copy of its head layer, so that it is an avatar)."""
         import shutil
 
-        from ..avatar.folder import AVATAR_JSON, _read_json, update_avatar_json
-
         avatar, out = Path(cfg.model.avatar), Path(out)
-        info = _read_json(avatar / AVATAR_JSON)
+        info = _read_json(avatar / "avatar.json")
         if out.resolve() != avatar.resolve():
             if not (out / "head").exists():
                 shutil.copytree(avatar / "head", out / "head")
             if "head" in info.get("layers", {}):
-                update_avatar_json(out, **_flame(info), layer="head", entry=info["layers"]["head"])
+                _update_avatar_json(out, info, "head", info["layers"]["head"])
         v = result.summary.get("heldout", {})
-        update_avatar_json(out, **_flame(info), layer="hair", entry={
+        _update_avatar_json(out, info, "hair", {
             "scene": cfg.scene_file, "defines": dict(cfg.defines), "iterations": cfg.iterations,
             "model": dataclasses.asdict(cfg.model), "heldout": v,
             "strands": result.summary.get("strands", {})})
 
 
-def _flame(info: dict) -> dict:
-    f = info["flame"]
-    return {"flame_model": f["model"], "n_shape": f["n_shape"], "n_expr": f["n_expr"]}
+def _read_json(path: Path) -> dict:
+    import json
+
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise FitSceneError(f"{path}: unreadable avatar.json ({e})") from None
+
+
+def _update_avatar_json(folder: Path, source: dict, layer: str, entry: dict) -> None:
+    """``avatar.json`` of ``folder`` with ``layer`` recorded, the FLAME entry of ``source``
+    (as avatar.folder.update_avatar_json, which this package may not import: avatar imports
+    optim.head)."""
+    from ..io.output import write_json_atomic
+
+    path = Path(folder) / "avatar.json"
+    info = _read_json(path) if path.is_file() else {"format": source.get("format", "physhead-mi avatar 1")}
+    if info.get("flame", source["flame"]) != source["flame"]:
+        raise FitSceneError(f"{path}: fitted with FLAME {info['flame']}, the hair layer with {source['flame']}")
+    info["flame"] = source["flame"]
+    info.setdefault("layers", {})[layer] = entry
+    write_json_atomic(path, info)
+
+
+def read_head_layer(avatar) -> tuple:
+    """``(HeadLayer, FlameModel, avatar.json)`` of an avatar folder's complete head layer."""
+    from ..flame.model import load_flame
+    from ..io.output import read_manifest
+    from ..avatar.head import HeadLayer
+
+    folder = Path(avatar)
+    path = folder / "avatar.json"
+    if not path.is_file():
+        raise FitSceneError(f"{folder}: not an avatar folder (no avatar.json); fit its head layer "
+                            f"first: physhead-mi fit scenes/fit/head.xml ... --out {folder}")
+    info = _read_json(path)
+    if not (folder / "head").is_dir() or read_manifest(folder / "head", require=False) is None:
+        raise FitSceneError(f"avatar {folder}: no head layer ({folder / 'head'} missing or incomplete); "
+                            f"make it with: physhead-mi fit scenes/fit/head.xml -D capture=CAP "
+                            f"-D bald=BALD --out {folder}")
+    try:
+        f = info["flame"]
+        model = load_flame(None if f["model"] == "bundled" else f["model"], n_shape=int(f["n_shape"]),
+                           n_expr=int(f["n_expr"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise FitSceneError(f"{path}: bad 'flame' entry ({e})") from None
+    binding = HeadLayer.load_binding(folder / "head" / "binding.npz", len(model.f))
+    return HeadLayer(model, binding), model, info

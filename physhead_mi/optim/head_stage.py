@@ -1,6 +1,6 @@
 """Fitting stage ``head``: FLAME-bound Gaussians fitted on the bald frames (GaussianAvatars' recipe).
 
-``<fit type="head">`` (``scenes/fit/head.xml``) fits a :class:`~physhead_mi.optim.head.HeadLayer`
+``<fit type="head">`` (``scenes/fit/head.xml``) fits a :class:`~physhead_mi.avatar.head.HeadLayer`
 — one Gaussian per FLAME triangle to start, local mean 0, log scale 0, opacity 0.1 — to the
 bald frames of a capture, posed per timestep by the capture's FLAME parameters (Dr.Jit LBS).
 
@@ -24,8 +24,9 @@ bald frames of a capture, posed per timestep by the capture's FLAME parameters (
   are not rendered, so they get no gradient and Adam leaves them at 0).
 - **Densification** (:func:`~physhead_mi.optim.head.densify_and_prune`) every
   ``densify_every`` steps in ``[densify_from, densify_until)``, on the mean of ``criterion``:
-  ``image`` (∂L/∂mean projected onto the image plane, loss per pixel:
-  :func:`~physhead_mi.optim.head.image_plane_gradient`, exact for one view per step) or
+  ``image`` (∂L/∂mean projected onto the image plane:
+  :func:`~physhead_mi.optim.head.image_plane_gradient`, loss per pixel × width/2 — 3DGS's NDC
+  units, so a threshold does not depend on the resolution; exact for one view per step) or
   ``world`` (|∂L/∂mean| in loss per metre, 3D Gaussian Ray Tracing's). The optimiser moments
   follow the Gaussians (``GroupOptimizer.reindex``).
 - **NaN guard**: a step whose render, loss or gradients are not finite is not applied — the
@@ -56,12 +57,13 @@ from ..data.dataset import Capture, FrameRecord, read_rgb, read_mask
 from ..errors import PhysheadError
 from ..flame.params import FlameParams
 from ..gaussians.binding import TriangleBinding, bound_gaussians, binding_table, triangle_frames_numpy
+from ..avatar.head import HeadLayer
 from ..gaussians.sh import rgb_to_sh_dc
 from ..xmlsyntax import meta
 from .config import FitConfig, FitSceneError
 from .groups import Schedule
-from .head import (DensifyConfig, HeadLayer, HeadRegularizers, densify_and_prune,
-                   image_plane_gradient, regularizer)
+from .head import (DensifyConfig, HeadRegularizers, densify_and_prune, image_plane_gradient,
+                   regularizer)
 
 BACKGROUNDS = ("random", "black", "white")
 CRITERIA = ("image", "world")
@@ -150,7 +152,7 @@ class Stage:
     """The ``head`` stage (module docstring; protocol: :mod:`physhead_mi.optim.loop`)."""
 
     Config = HeadConfig
-    layer = "head"           # fit_scene writes into OUT/head and calls land() afterwards
+    avatar_layer = "head"    # fit_scene writes into OUT/head and calls record_layer afterwards
 
     @classmethod
     def default_groups(cls) -> dict[str, Schedule]:
@@ -261,10 +263,11 @@ class Stage:
     def _mask_file(self, frame: FrameRecord):
         return frame.bald_fg_mask_path or frame.fg_mask_path
 
-    def target(self, frame: FrameRecord):
-        """``(gt · m, m)`` at the capture's size: the bald frame matted onto black, its head mask."""
+    def target(self, frame: FrameRecord, ground_truth: bool = False):
+        """``(gt · m, m)`` at the capture's size: the bald frame matted onto black, its head mask
+        (``ground_truth``: the capture's bald frame whatever ``bald`` says — the metrics')."""
         where = f"{frame.split} frame {frame.timestep_index:05d}_{frame.camera_index:02d}"
-        if frame.split != "train" or self.cfg.bald == "oracle":
+        if frame.split != "train" or self.cfg.bald == "oracle" or ground_truth:
             path = frame.bald_file_path
             if path is None:
                 raise HeadFitError(f"{where}: the capture has no ground-truth bald frame "
@@ -338,8 +341,9 @@ class Stage:
             return img
         self._step_views.append(view)
         if not bool(dr.all(dr.isfinite(dr.detach(img.array)), axis=None)):
-            self._bad = "render not finite"
-            return dr.detach(view.image)
+            self._bad = "render not finite"   # a stand-in with zero gradients; not applied
+            return mi.TensorXf(dr.detach(view.image.array) + dr.opaque(mi.Float, 0.0) * dr.sum(opt["sh_dc"].array),
+                               view.image.shape)
         if alpha is not None:
             h, w = view.image.shape[:2]
             pixel = dr.arange(mi.UInt32, h * w * 3) // 3
@@ -382,8 +386,8 @@ class Stage:
         else:
             mu = np.asarray(dr.detach(opt["local_means"]).numpy(), np.float64).reshape(-1, 3)
             means = np.einsum("nij,nj->ni", R[fi], mu) * k[fi, None] + c[fi]
-            cam = view.camera
-            value = image_plane_gradient(g_world, means, cam.c2w, cam.fx, cam.fy)
+            cam = view.camera   # per pixel x w/2: 3DGS's NDC units, independent of the resolution
+            value = image_plane_gradient(g_world, means, cam.c2w, cam.fx, cam.fy) * (cam.width / 2)
         seen = np.any(g_local != 0, axis=1)
         self._grad_sum[seen] += value[seen]
         self._grad_count[seen] += 1
@@ -476,7 +480,8 @@ class Stage:
 
         if split not in self.capture.splits:
             return None
-        views = load_views(self.capture, split, self.fit_cfg.res, "none", target=self.target)
+        views = load_views(self.capture, split, self.fit_cfg.res, "none",
+                           target=lambda f: self.target(f, ground_truth=True))
         if not views:
             return None
         p, s, pl = [], [], []
@@ -512,7 +517,7 @@ class Stage:
                                "frames matted onto black; psnr/ssim on sRGB, psnr_linear on linear"}
 
     @staticmethod
-    def land(cfg: FitConfig, avatar, result) -> None:
+    def record_layer(cfg: FitConfig, avatar, result) -> None:
         """After ``AVATAR/head`` is complete: record the layer in ``avatar.json``."""
         from ..avatar.folder import update_avatar_json
 

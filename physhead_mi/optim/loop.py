@@ -48,7 +48,7 @@ from ..data.dataset import read_capture
 from ..errors import PhysheadError
 from ..io.output import write_json_atomic
 from . import checkpoint, losses
-from .config import FitConfig
+from .config import FitConfig, FitSceneError
 from .groups import GroupOptimizer
 from .registry import stage_class
 from .views import FitDataError, View, load_views
@@ -235,12 +235,19 @@ def plot_loss_curve(records: list[dict], path: Path, title: str) -> None:
 
 @contextlib.contextmanager
 def _sigint_flag():
-    """A flag set by SIGINT (Ctrl-C) while the block runs (main thread only)."""
+    """A flag set by SIGINT (Ctrl-C) while the block runs (main thread only); a second Ctrl-C
+    before the step ends raises ``KeyboardInterrupt`` at once (no checkpoint)."""
     flag = threading.Event()
     if threading.current_thread() is not threading.main_thread():
         yield flag
         return
-    previous = signal.signal(signal.SIGINT, lambda *_: flag.set())
+
+    def handler(*_):
+        if flag.is_set():
+            raise KeyboardInterrupt
+        flag.set()
+
+    previous = signal.signal(signal.SIGINT, handler)
     try:
         yield flag
     finally:
@@ -261,6 +268,9 @@ def _threads(n: int):
 
 
 def _setup(cfg: FitConfig):
+    if not cfg.capture:
+        raise FitSceneError(f"{cfg.scene_file or 'scene'}: <fit> names no capture; pass "
+                            f"-D capture=DIR (a folder read_capture reads)")
     capture = read_capture(cfg.capture)
     stage = stage_class(cfg.stage)(cfg, capture)
     cams, ts = cfg.index_list("cameras"), cfg.index_list("timesteps")
@@ -360,11 +370,9 @@ def fit_scene(scene, out, *, defines: dict | None = None, overwrite: bool = Fals
     from .config import load_fit_scene
 
     cfg = load_fit_scene(scene, **(defines or {}))
-    # a stage that makes one layer of an avatar folder (``Stage.layer``) writes OUT/<layer>
-    # and records it afterwards (``Stage.land``), leaving the avatar's other layers alone
-    # (hair17 names the same hooks ``avatar_layer`` / ``record_layer``: both are accepted)
-    cls = stage_class(cfg.stage)
-    layer = getattr(cls, "layer", "") or getattr(cls, "avatar_layer", "")
+    # a stage that makes one layer of an avatar (``avatar_layer``) writes OUT/<layer>, and
+    # records it in OUT/avatar.json once that folder is complete (the other layers stay)
+    layer = getattr(stage_class(cfg.stage), "avatar_layer", "")
     with OutputDir(Path(out) / layer if layer else out, overwrite=overwrite, resume=resume,
                    command="fit") as o:
         result = fit(cfg, o.dir, resume=o.resumed, progress=progress, on_step=on_step)
@@ -373,6 +381,5 @@ def fit_scene(scene, out, *, defines: dict | None = None, overwrite: bool = Fals
                     "first_loss": result.first_loss, "final_loss": result.final_loss,
                     "validation": result.validation})
     if layer:
-        land = getattr(cls, "land", None) or getattr(cls, "record_layer")
-        land(cfg, Path(out), result)
+        stage_class(cfg.stage).record_layer(cfg, Path(out), result)
     return result

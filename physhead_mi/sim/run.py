@@ -127,10 +127,24 @@ class Simulation:
             self.dropped_input = np.array([i for i, a in enumerate(strands) if len(a) < 2], np.int64)
             if not keep:
                 raise ValueError(f"{spec.filename}: no strand has 2 or more points")
-            return np.asarray(resample_arclength([strands[i] for i in keep], self.scene.guides.points), np.float64)
+            dense = np.asarray(resample_arclength([strands[i] for i in keep], self.scene.guides.points), np.float64)
+            return self._placed(dense, spec)
         from ..hair.groom import GroomConfig, generate_groom
 
         return generate_groom(self.head, GroomConfig(**spec.params), spec.seed, sdf=groom_sdf(self.head))
+
+    def _placed(self, dense: np.ndarray, spec) -> np.ndarray:
+        """A file's strands put on the head (``to_world``, ``placement``) and refused when their
+        roots miss its scalp (hair.placement.place_strands; the analytic sphere has no scalp)."""
+        if self.head.analytic_sphere:
+            return dense
+        from ..hair.placement import place_strands
+
+        p = spec.params
+        placed, _ = place_strands(dense, self.head.v_template, self.head.f, self.head.scalp_mask,
+                                  to_world=p.get("to_world") or None, placement=p.get("placement", "none"),
+                                  source=spec.filename, tolerance=p.get("root_tolerance_mm", 5.0) * 1e-3)
+        return placed
 
     def control(self, frame: int) -> Control:
         t0, t1 = frame * self.dt, (frame + 1) * self.dt
@@ -157,7 +171,11 @@ class Simulation:
             ms = (time.perf_counter() - t_start) * 1e3
             x, v = state.positions(), state.velocities()
             if not (np.isfinite(x).all() and np.isfinite(v).all()):
-                raise FloatingPointError(f"simulation became non-finite at frame {f} (please report the scene)")
+                bad = np.nonzero(~(np.isfinite(x).all(axis=(1, 2)) & np.isfinite(v).all(axis=(1, 2))))[0]
+                raise FloatingPointError(
+                    f"the simulation became non-finite at frame {f}: {len(bad)} of {len(x)} "
+                    f"simulated strands, the first {bad[:5].tolist()} (a force or stiffness too "
+                    f"large for the time step?)")
             stretch, pen, ke = strand_stats(self.model, x, v, self.colliders, c.rotation_end, c.translation_end)
             yield dense, FrameStats(f, (f + 1) * self.dt, stretch, pen, ke, ms)
 
