@@ -697,7 +697,7 @@ def heldout_hair(cfg: CaptureConfig, head: HeadAsset, name: str, params: list[di
     transforms = [head_transform(head, p) for p in params]
     dense = _file_strands(cfg.hair) if cfg.hair.filename else None
     sim = Simulation(scene, backend=cfg.motion.sim_backend, dense=dense)
-    sim.dt, sim.motion = dt, _interpolated_motion(transforms, dt)
+    sim.dt, sim.motion = dt, interpolated_motion(transforms, dt)
     rest = np.asarray(sim.rest(), np.float64)
     out = [rest @ transforms[0][0].T + transforms[0][1]]
     for dense_t, _ in sim.run(len(params) - 1):

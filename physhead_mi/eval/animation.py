@@ -86,7 +86,8 @@ def simulate_setting(cfg, name: str, rest, params: list, fps: float, setting: Si
                      backend: str = "numpy"):
     """Dense strands per frame ``[m, n, 3]`` (world) for one setting, and the seconds its frames
     took (simulation + propagation; the set-up of the collider is left out)."""
-    from ..data.synthetic import _interpolated_motion, head_transform, heldout_sim_scene
+    from ..data.synthetic import head_transform, heldout_sim_scene
+    from ..flame.sequence import interpolated_motion
     from ..data.subject import load_head
     from ..sim.run import Simulation
 
@@ -102,7 +103,7 @@ def simulate_setting(cfg, name: str, rest, params: list, fps: float, setting: Si
     transforms = [head_transform(head, p) for p in params]
     sim = Simulation(scene, backend=backend, dense=rest)
     sim.dt = 1.0 / fps
-    sim.motion = _interpolated_motion(transforms, sim.dt)
+    sim.motion = interpolated_motion(transforms, sim.dt)
     t0 = time.perf_counter()          # the frames only (not the collider's set-up)
     out = [rest @ transforms[0][0].T + transforms[0][1]]
     for dense, _ in sim.run(len(params) - 1):
