@@ -23,6 +23,11 @@ def hairy_targets(capture, out) -> tuple[Path, Path]:
     if cap.exists():
         shutil.rmtree(cap)
     shutil.copytree(src, cap, ignore=lambda d, names: [n for n in names if Path(d) == src and n in SKIP])
+    # the copy is a changed capture (its JSONs differ, its bald/ left out): not the capture
+    # command's output any more, so without that command's file listing
+    from ..io.output import MANIFEST
+
+    (cap / MANIFEST).unlink(missing_ok=True)
     (bald / "bald").mkdir(parents=True, exist_ok=True)
     for js in sorted(cap.glob("transforms*.json")):
         data = json.loads(js.read_text())
