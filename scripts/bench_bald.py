@@ -37,7 +37,7 @@ def cpu_header() -> str:
 
 def small_capture(folder: Path) -> Path:
     from physhead_mi.data.command import apply_overrides
-    from physhead_mi.data.scene_file import load_capture_scene
+    from physhead_mi.data.capture_scene import load_capture_scene
     from physhead_mi.data.synthetic import generate_capture
 
     args = argparse.Namespace(views=4, frames=2, res=64, spp=16, static_views=4, strands=400, seed=None)

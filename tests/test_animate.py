@@ -71,7 +71,7 @@ def test02_rigid_frame_equals_numpy_references(variant_llvm_ad_rgb, avatar_dir):
 
     from physhead_mi.avatar.animate import AvatarAnimator
     from physhead_mi.flame.lbs_reference import flame_vertices_numpy, head_transform
-    from physhead_mi.gaussians.core import to_ellipsoid_data
+    from physhead_mi.gaussians.gaussian_set import to_ellipsoid_data
     from physhead_mi.gaussians.strands import strand_geometry_numpy
 
     av = load_avatar(avatar_dir)

@@ -11,7 +11,7 @@ import pytest
 
 from physhead_mi.data.cameras import Camera, look_at
 from physhead_mi.data.dataset import read_capture
-from physhead_mi.gaussians.core import GaussianSet
+from physhead_mi.gaussians.gaussian_set import GaussianSet
 from physhead_mi.gaussians.ply import write_gaussians_ply
 from physhead_mi.gaussians.sh import rgb_to_sh_dc
 from physhead_mi.io.output import read_manifest

@@ -9,7 +9,7 @@ import pytest
 
 from physhead_mi.data.cameras import Camera, camera_to_sensor, look_at, sensor_dict
 from physhead_mi.gaussians.composite import CompositeConfig
-from physhead_mi.gaussians.core import GaussianSet
+from physhead_mi.gaussians.gaussian_set import GaussianSet
 from physhead_mi.gaussians.render import gaussian_layer, render_gaussians
 from physhead_mi.gaussians.shape import make_gaussian_shape
 from test_splat import gset, random_colours, random_quats

@@ -7,7 +7,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from physhead_mi.gaussians.core import GaussianSet
+from physhead_mi.gaussians.gaussian_set import GaussianSet
 from physhead_mi.gaussians.shape import make_gaussian_shape
 from physhead_mi.gaussians.sh import SH_C0
 from test_splat_reference import composite_ray, quat_to_matrix_wxyz
@@ -149,7 +149,7 @@ def volprim_shape(g, extent=5.0):
     composited twice). ``extent`` 5 makes the hull-vs-ellipsoid truncation difference
     negligible (G(5σ) = 4e-6).
     """
-    from physhead_mi.gaussians.core import to_ellipsoid_data
+    from physhead_mi.gaussians.gaussian_set import to_ellipsoid_data
 
     n = len(g.means)
     return {"type": "ellipsoidsmesh", "extent": extent,

@@ -343,7 +343,7 @@ def test15_moved_gaussians_keep_their_lists_within_the_margin(rng):
     that of fresh lists either way."""
     from physhead_mi.data.cameras import Camera, look_at
     from physhead_mi.gaussians.composite import CompositeConfig
-    from physhead_mi.gaussians.core import GaussianSet
+    from physhead_mi.gaussians.gaussian_set import GaussianSet
     from physhead_mi.gaussians.render import render_gaussians
 
     n, m = 30, 0.05

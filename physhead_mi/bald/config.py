@@ -27,7 +27,7 @@ import os
 from dataclasses import dataclass, field
 
 from ..errors import PhysheadError
-from ..scene import SceneError
+from ..mitsuba_scene import SceneError
 from ..xmlsyntax import Node, Reader, meta, read_scene_file, scene_element
 
 REMOVERS = ("texture", "oracle", "command")

@@ -109,7 +109,7 @@ def _timing_summary(timing: list, stages) -> dict:
 def _write_ply(folder, k: int, anim, r) -> None:
     import numpy as np
 
-    from ..gaussians.core import GaussianSet
+    from ..gaussians.gaussian_set import GaussianSet
     from ..gaussians.ply import write_gaussians_ply
     from ..gaussians.strands import strand_geometry_numpy
 

@@ -23,7 +23,7 @@ def run(args) -> int:
     from ..bald.config import BaldError, load_bald_scene
     from ..bald.pipeline import run_bald
     from ..io.output import OutputDir, OutputError
-    from ..scene import parse_defines
+    from ..mitsuba_scene import parse_defines
 
     t0 = time.perf_counter()
     try:

@@ -21,7 +21,7 @@ def run(args) -> int:
     from ..eval.config import load_eval_scene
     from ..eval.pipeline import evaluate
     from ..io.output import OutputDir
-    from ..scene import parse_defines
+    from ..mitsuba_scene import parse_defines
 
     defines = parse_defines(args.defines)
     cfg = load_eval_scene(args.scene, **defines)

@@ -22,7 +22,7 @@ def run(args) -> int:
     from ..data.dataset import CaptureError
     from ..errors import PhysheadError
     from ..optim.loop import FitInterrupted, fit_scene
-    from ..scene import parse_defines
+    from ..mitsuba_scene import parse_defines
 
     if args.overwrite and args.resume:
         print("physhead-mi fit: give --overwrite or --resume, not both", file=sys.stderr)

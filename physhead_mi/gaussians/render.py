@@ -1,7 +1,7 @@
 """``render_gaussians``: the splatting renderer as a function of arrays and a camera.
 
 No scene, no registered plugin: a fitting loop or a test calls it with a
-:class:`~physhead_mi.gaussians.core.GaussianSet` (Dr.Jit tensors with gradients enabled, or
+:class:`~physhead_mi.gaussians.gaussian_set.GaussianSet` (Dr.Jit tensors with gradients enabled, or
 NumPy) and a :class:`~physhead_mi.data.cameras.Camera`, and differentiates the image with
 ``dr.backward`` / ``dr.forward`` like any Dr.Jit expression. It runs the same core as the
 ``gaussian_splat`` integrator (tile lists of ``tiles``, compositing of ``composite``, the
@@ -23,7 +23,7 @@ import numpy as np
 
 from . import replay, splat, tiles
 from .composite import CompositeConfig, trace
-from .core import GaussianSet, sh_degree_from_count
+from .gaussian_set import GaussianSet, sh_degree_from_count
 from .splat import Footprint, ShapeView
 
 

@@ -1,4 +1,4 @@
-"""Turn a :class:`~physhead_mi.gaussians.core.GaussianSet` into a Mitsuba shape for ``gaussian_splat``.
+"""Turn a :class:`~physhead_mi.gaussians.gaussian_set.GaussianSet` into a Mitsuba shape for ``gaussian_splat``.
 
 The shape is the project's ``gaussians`` plugin (``plugins/shapes/gaussians.py``): a triangle hull
 per Gaussian that finds hits, plus the Gaussian parameters under the names Mitsuba's
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .core import GaussianSet, GaussianSetError, to_ellipsoid_data
+from .gaussian_set import GaussianSet, GaussianSetError, to_ellipsoid_data
 
 PROXIES = ("auto", "ellipsoidsmesh", "hull")
 

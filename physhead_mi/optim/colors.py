@@ -23,7 +23,7 @@ import numpy as np
 
 from ..data.cameras import Camera, camera_to_sensor
 from ..data.dataset import Capture, FrameRecord, write_capture_index
-from ..gaussians.core import GaussianSet
+from ..gaussians.gaussian_set import GaussianSet
 from ..gaussians.ply import read_gaussians_ply, write_gaussians_ply
 from ..gaussians.sh import SH_C0, rgb_to_sh_dc
 from ..gaussians.shape import make_gaussian_shape

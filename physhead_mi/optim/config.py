@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..errors import PhysheadError
-from ..scene import SceneError
+from ..mitsuba_scene import SceneError
 from ..xmlsyntax import Node, Reader, meta, read_scene_file, scene_element
 from .groups import Schedule
 

@@ -331,7 +331,7 @@ class Stage:
 
     def rest_gaussians(self, opt):
         """The fitted hair Gaussians at the rest pose (head frame), NumPy ``GaussianSet``."""
-        from ..gaussians.core import GaussianSet
+        from ..gaussians.gaussian_set import GaussianSet
         from ..gaussians.strands import strand_geometry_numpy
 
         means, scales, quats = strand_geometry_numpy(self.strands.rest, self.cfg.frame,

@@ -38,7 +38,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..scene import SceneError
+from ..mitsuba_scene import SceneError
 from ..xmlsyntax import VALUE_TAGS, Node, Reader, field_kind, meta, parse_xml
 from .effects import COLLIDER_PARAMS, EFFECTS, ColliderSpec, Vec3
 from .solver import SolverConfig

@@ -66,7 +66,7 @@ import drjit as dr
 import numpy as np
 
 from physhead_mi.gaussians import proxy
-from physhead_mi.gaussians.core import (ELLIPSOID_STRUCT_SIZE, GaussianSet, GaussianSetError,
+from physhead_mi.gaussians.gaussian_set import (ELLIPSOID_STRUCT_SIZE, GaussianSet, GaussianSetError,
                                         from_ellipsoid_data, sh_degree_from_count,
                                         to_ellipsoid_data)
 from physhead_mi.plugins.integrators._splat_scene import set_shape_flags
