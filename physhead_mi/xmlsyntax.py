@@ -233,6 +233,14 @@ class Reader:
             kw[name] = self.value(child, field_kind(fields[name]), dict(fields[name].metadata))
         return kw
 
+    def section(self, node: Node, sections: dict, kw: dict) -> None:
+        """``kw[node.tag]``: the dataclass ``sections[node.tag]`` filled from ``node``'s values
+        (a section given twice is an error)."""
+        if node.tag in kw:
+            self.fail(node, f"<{node.tag}> given twice")
+        cls = sections[node.tag]
+        kw[node.tag] = self.build(node, cls, **self.fill(node, cls))
+
     def build(self, node: Node, cls, **kw):
         """``cls(**kw)``; a ``ValueError``/``TypeError`` it raises is reported at ``node``."""
         try:

@@ -152,10 +152,7 @@ def parse_bald_string(text: str, path: str = "<string>", **defines) -> BaldConfi
                 reader.fail(child, "unknown masks type; allowed: 'command'")
             kw["masks"] = _command(reader, child)
         elif child.tag in SECTIONS:
-            if child.tag in kw:
-                reader.fail(child, f"<{child.tag}> given twice")
-            cls = SECTIONS[child.tag]
-            kw[child.tag] = reader.build(child, cls, **reader.fill(child, cls))
+            reader.section(child, SECTIONS, kw)
         else:
             reader.fail(child, f"unknown element in <bald>; allowed: <remover>, <masks>, "
                                f"<{'>, <'.join(SECTIONS)}> and <string name=capture|model>")

@@ -77,10 +77,7 @@ def parse_capture_string(text: str, path: str = "<string>", **defines) -> Captur
             spec = reader.build(child, AreaLightSpec, **reader.fill(child, AreaLightSpec))
             kw["area_lights"].append(dataclasses.asdict(spec))
         elif child.tag in SECTIONS:
-            if child.tag in kw:
-                reader.fail(child, f"<{child.tag}> given twice")
-            cls = SECTIONS[child.tag]
-            kw[child.tag] = reader.build(child, cls, **reader.fill(child, cls))
+            reader.section(child, SECTIONS, kw)
         else:
             reader.fail(child, f"unknown element in <capture>; allowed: "
                                f"<{'>, <'.join(sorted(SECTIONS) + ['area_light'])}> and value elements")
