@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from pathlib import Path
 
@@ -78,7 +77,9 @@ def evaluate(cfg: EvalConfig, out, *, ray_address: str | None = None, progress=p
         "capture": str(cfg.capture), "machine": describe(), "variant": mi.variant(),
         "flip": flip_available(), "lpips": lpips_status(),
         "noise_floor": (cap.manifest.get("ground_truth") or {}).get("noise_floor"),
-        "sets": {s["key"]: {"gt_images": [str(r.image_path) for r in s["records"]],
+        # absolute: the report resolves its paths against the output folder (a relative
+        # -D capture=out/demo/capture would point inside it)
+        "sets": {s["key"]: {"gt_images": [str(Path(r.image_path).resolve()) for r in s["records"]],
                             "views": [[r.timestep_index, r.camera_index] for r in s["records"]],
                             "fps": s["fps"]} for s in sets},
         "rows": rows, "animation": anim, "paper": report.PAPER, "files": {}}
