@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,13 +25,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def cpu_header() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    except OSError:
-        return "CPU: unknown"
-    model = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), "?")
-    flags = next((ln for ln in out.splitlines() if ln.startswith("Flags")), "")
-    return f"CPU: {model}, avx512f: {'yes' if ' avx512f' in flags else 'no'}"
+    from physhead_mi.machine import cpu_flags, cpu_model
+
+    return f"CPU: {cpu_model()}, avx512f: {'yes' if 'avx512f' in cpu_flags() else 'no'}"
 
 
 def small_capture(folder: Path) -> Path:

@@ -62,17 +62,11 @@ def timed(fn, repeats: int = 2, mean: bool = False) -> tuple[np.ndarray, Timing]
 
 def cpu_header() -> str:
     """The CPU model and whether it has AVX-512 (Dr.Jit's LLVM packet width follows it)."""
-    model, flags = "unknown CPU", set()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name") and model == "unknown CPU":
-                model = line.split(":", 1)[1].strip()
-            elif line.startswith("flags") and not flags:
-                flags = set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
     import os
 
+    from physhead_mi.machine import cpu_flags, cpu_model
+
+    model, flags = cpu_model(), cpu_flags()
     return (f"CPU {model}, {os.cpu_count()} cores, avx512f: "
             f"{'yes' if 'avx512f' in flags else 'no'} (avx2: {'yes' if 'avx2' in flags else 'no'})")
 

@@ -520,23 +520,13 @@ def report_targets(out):
 
 
 def cpu_header() -> str:
-    """The CPU model and its widest SIMD (``lscpu``: "Model name", the avx512f / avx2 flags) and
+    """The CPU model and its widest SIMD (``physhead_mi.machine``: the avx512f / avx2 flags) and
     Dr.Jit's native LLVM packet width: every number below depends on them."""
-    import subprocess
-
-    model, flags = "unknown CPU", set()
-    try:
-        text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in text.splitlines():
-            key, _, val = line.partition(":")
-            if key.strip() == "Model name":
-                model = val.strip()
-            elif key.strip() == "Flags":
-                flags = set(val.split())
-    except (OSError, subprocess.SubprocessError):
-        pass
-    simd = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "SSE/other"
     from physhead_mi.llvm import native_packet_width
+    from physhead_mi.machine import cpu_flags, cpu_model
+
+    model, flags = cpu_model(), cpu_flags()
+    simd = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "SSE/other"
 
     return f"CPU {model}, widest SIMD {simd} (avx512f {'yes' if 'avx512f' in flags else 'no'}), " \
            f"Dr.Jit native packet width {native_packet_width()} floats"

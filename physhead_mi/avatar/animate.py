@@ -138,9 +138,6 @@ class AvatarAnimator:
     # ------------------------------------------------------------ one frame
 
     def frame(self, k: int, camera: Camera) -> FrameResult:
-        import drjit as dr
-        import mitsuba as mi
-
         from ..flame.lbs import flame_vertices
         from ..gaussians.binding import ellipsoid_data
         from ..sim.run import strand_stats
@@ -191,8 +188,6 @@ class AvatarAnimator:
         return out
 
     def _rigid(self, R, t):
-        import mitsuba as mi
-
         from ..gaussians.strands import owned_float
 
         return owned_float((self.hair.strands @ R.T + t).astype(np.float32).ravel())
